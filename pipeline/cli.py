@@ -1,0 +1,246 @@
+"""The ``pipeline`` command line: run, show, status, ls, gc, stages (and diff, replay).
+
+Errors are one line on stderr; exit code 2 for bad usage or bad input, 1 when a stage failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from pipeline import __version__
+from pipeline.config import load_config_file, parse_assignments
+from pipeline.core.cache import CACHE_ENV, Cache, dir_size
+from pipeline.core.executors import make_executor
+from pipeline.core.graph import resolve, topo_order
+from pipeline.core.progress import log
+from pipeline.core.runner import Runner
+from pipeline.core.stage import iter_specs, load_stages
+from pipeline.errors import PipelineError, UsageError
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cache", type=Path, default=None, help=f"cache folder (default ${CACHE_ENV} or .pipeline/)")
+    p.add_argument("--plugin", action="append", default=[], help="import a module that registers extra stages")
+
+
+def _params(p: argparse.ArgumentParser) -> None:
+    p.add_argument("target", help="stage to build (see `pipeline stages`)")
+    p.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="parameter for every stage that has KEY, or STAGE.KEY for one stage")
+    p.add_argument("--config", type=Path, default=None, help="TOML file of parameters ([stage] tables allowed)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="pipeline", description="gsplatvnm: GSplatVNM as a cached MCAP pipeline")
+    ap.add_argument("--version", action="version", version=f"gsplatvnm {__version__}")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("run", help="build a target and everything it needs")
+    _params(p)
+    _common(p)
+    p.add_argument("--force", action="append", default=[], metavar="STAGE", help="recompute STAGE even if cached")
+    p.add_argument("--keep-going", action="store_true", help="go on with independent stages after a failure")
+    p.add_argument("--dry-run", "-n", action="store_true", help="print what would run and why")
+    p.add_argument("--executor", choices=("local", "process", "ray"), default="local")
+    p.add_argument("-j", "--jobs", type=int, default=2, help="workers of the process/ray executor")
+    p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
+
+    p = sub.add_parser("show", help="print the manifest of a cached target")
+    _params(p)
+    _common(p)
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("status", help="summary of the cache")
+    _common(p)
+
+    p = sub.add_parser("ls", help="list cached artefacts")
+    _common(p)
+    p.add_argument("--stage", default=None)
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("gc", help="remove leftovers of interrupted runs (and, with --stage, artefacts)")
+    _common(p)
+    p.add_argument("--stage", action="append", default=[], help="also delete every artefact of STAGE")
+    p.add_argument("--dry-run", "-n", action="store_true")
+
+    p = sub.add_parser("stages", help="list the registered stages and their inputs")
+    _common(p)
+    return ap
+
+
+def _gather_params(args: argparse.Namespace) -> dict[str, Any]:
+    params: dict[str, Any] = {}
+    if args.config is not None:
+        params.update(load_config_file(args.config))
+    params.update(parse_assignments(args.param))
+    return params
+
+
+def _cache(args: argparse.Namespace) -> Cache:
+    return Cache(args.cache)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    plugins = tuple(args.plugin)
+    root = resolve(args.target, _gather_params(args))
+    cache = _cache(args)
+    for f in args.force:
+        if f not in {n.name for n in topo_order(root)}:
+            raise UsageError(f"--force {f}: not a stage of target '{args.target}'")
+    if args.dry_run:
+        runner = Runner(cache, None, force=set(args.force), plugins=plugins)
+        for item in runner.plan(root):
+            key = item.key[:12] if item.key else "?" * 12
+            print(f"{item.action:6s} {item.node.name:10s} {key}  {item.reason}")
+        return 0
+    executor = make_executor(args.executor, jobs=args.jobs, address=args.address)
+    t0 = time.time()
+    try:
+        runner = Runner(cache, executor, force=set(args.force), keep_going=args.keep_going, plugins=plugins)
+        report = runner.run(root)
+    finally:
+        executor.shutdown()
+    for _name, err, _code in report.failures:
+        log(f"error: {err}")
+    if report.skipped:
+        log(f"skipped (inputs failed): {', '.join(report.skipped)}")
+    if report.failures:
+        return report.exit_code
+    art = report.artefacts[id(root)]
+    log(f"{args.target}: {art.mcap}  ({len(report.executed)} ran, {len(report.hits)} cached, "
+        f"{time.time() - t0:.1f} s)")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    root = resolve(args.target, _gather_params(args))
+    cache = _cache(args)
+    plan = Runner(cache, None).plan(root)
+    item = plan[-1]
+    art = cache.lookup(item.key) if item.key else None
+    if art is None:
+        raise UsageError(f"target '{args.target}' is not cached ({item.reason}); run `pipeline run {args.target}`")
+    out = dict(art.manifest)
+    out["artefact"] = str(art.mcap.resolve())
+    out["dir"] = str(art.dir.resolve())
+    if args.json:
+        print(json.dumps(out, indent=2, sort_keys=True))
+    else:
+        print(f"target    {args.target}")
+        print(f"artefact  {out['artefact']}")
+        print(f"key       {art.key}")
+        print(f"digest    {art.digest}")
+        print(f"bytes     {out['bytes']}")
+        print(f"seconds   {out['timings']['seconds']}")
+        print("config    " + json.dumps(out["components"]["config"], sort_keys=True))
+        for name, inp in out["inputs"].items():
+            print(f"input     {name}: {inp['stage']} {inp['key'][:12]}")
+        for rel, f in sorted(out["files"].items()):
+            print(f"file      {rel}  {f['bytes']} B  sha256 {str(f['sha256'])[:12]}")
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    cache = _cache(args)
+    per: dict[str, list[int]] = {}
+    for art in cache.iter_artefacts():
+        c = per.setdefault(art.stage, [0, 0])
+        c[0] += 1
+        c[1] += int(art.manifest.get("bytes", 0))
+    print(f"cache {cache.root.resolve()}")
+    for stage_name in sorted(per):
+        n, b = per[stage_name]
+        print(f"  {stage_name:10s} {n:4d} artefacts {b / 1e6:10.1f} MB")
+    stale = cache.stale_staging()
+    print(f"  {len(stale)} leftover staging folders (interrupted runs){'; run `pipeline gc`' if stale else ''}")
+    return 0
+
+
+def cmd_ls(args: argparse.Namespace) -> int:
+    cache = _cache(args)
+    rows = []
+    for art in cache.iter_artefacts():
+        if args.stage and art.stage != args.stage:
+            continue
+        rows.append({
+            "stage": art.stage, "key": art.key, "bytes": art.manifest.get("bytes", 0),
+            "created": art.manifest.get("timings", {}).get("finished", 0),
+            "config": art.manifest.get("components", {}).get("config", {}), "artefact": str(art.mcap),
+        })
+    rows.sort(key=lambda r: (r["stage"], r["created"]))
+    if args.json:
+        print(json.dumps(rows, indent=2, sort_keys=True))
+        return 0
+    for r in rows:
+        when = time.strftime("%Y-%m-%d %H:%M", time.localtime(r["created"]))
+        cfg = " ".join(f"{k}={v}" for k, v in sorted(r["config"].items()))
+        print(f"{r['stage']:10s} {r['key'][:12]} {when} {r['bytes'] / 1e6:8.2f} MB  {cfg[:80]}")
+    return 0
+
+
+def cmd_gc(args: argparse.Namespace) -> int:
+    cache = _cache(args)
+    import shutil
+
+    stale = cache.stale_staging()
+    for d in stale:
+        print(f"{'would remove' if args.dry_run else 'removed'} staging {d.name} ({dir_size(d)} B)")
+        if not args.dry_run:
+            shutil.rmtree(d, ignore_errors=True)
+    n = 0
+    for art in list(cache.iter_artefacts()):
+        if art.stage in args.stage:
+            n += 1
+            print(f"{'would remove' if args.dry_run else 'removed'} {art.stage} {art.key[:12]}")
+            if not args.dry_run:
+                cache.remove(art.key)
+    for lock in cache.locks.glob("*.lock"):
+        if not args.dry_run and not cache.object_dir(lock.stem).exists():
+            lock.unlink(missing_ok=True)
+    print(f"{len(stale)} staging folders, {n} artefacts")
+    return 0
+
+
+def cmd_stages(args: argparse.Namespace) -> int:
+    for spec in iter_specs():
+        import dataclasses
+
+        fields = ", ".join(f.name for f in dataclasses.fields(spec.config))
+        try:
+            deps = ", ".join(f"{k}<-{d.stage}" for k, d in spec.deps(spec.config()).items())
+        except TypeError:
+            deps = "(depends on config)"
+        print(f"{spec.name:10s} {spec.description}")
+        print(f"{'':10s}   inputs: {deps or '-'}; params: {fields}")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "show": cmd_show, "status": cmd_status, "ls": cmd_ls, "gc": cmd_gc,
+            "stages": cmd_stages}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``pipeline`` console script."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    args = build_parser().parse_args(argv)
+    try:
+        load_stages(tuple(getattr(args, "plugin", ())))
+        return COMMANDS[args.cmd](args)
+    except PipelineError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("error: interrupted; the cache is consistent (partial work is in staging/, see `pipeline gc`)",
+              file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

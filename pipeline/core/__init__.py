@@ -1,0 +1,1 @@
+"""The spine: stage registry, graph resolution, content-addressed cache and executors."""

@@ -1,0 +1,141 @@
+"""Content-addressed artefact cache with atomic publication and per-key locks.
+
+Layout under the cache root (default ``.pipeline/``, or ``--cache DIR`` / ``GSPLATVNM_CACHE``)::
+
+    objects/<key[:2]>/<key>/      one published artefact: its files + manifest.json (written last)
+    staging/<key>.<pid>.<rand>/   work in progress; never read; removed on failure, swept by ``gc``
+    locks/<key>.lock              per-key file lock (a concurrent run of the same stage waits)
+    refs/<stage>.json             key components of the latest run of each stage (for ``--dry-run`` reasons)
+
+An artefact directory becomes visible only by an atomic ``rename`` of a complete staging directory whose
+manifest is already inside, so a killed process never leaves a visible half-written artefact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from filelock import FileLock
+
+from pipeline.core.stage import Artefact
+
+MANIFEST = "manifest.json"
+CACHE_ENV = "GSPLATVNM_CACHE"
+
+
+def default_root() -> Path:
+    return Path(os.environ.get(CACHE_ENV, ".pipeline"))
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class Cache:
+    """The artefact store."""
+
+    def __init__(self, root: Path | None = None) -> None:
+        self.root = Path(root) if root is not None else default_root()
+        self.objects = self.root / "objects"
+        self.staging_root = self.root / "staging"
+        self.locks = self.root / "locks"
+        self.refs = self.root / "refs"
+        for d in (self.objects, self.staging_root, self.locks, self.refs):
+            d.mkdir(parents=True, exist_ok=True)
+
+    def object_dir(self, key: str) -> Path:
+        return self.objects / key[:2] / key
+
+    def lookup(self, key: str) -> Artefact | None:
+        """The published artefact of ``key``, or None."""
+        d = self.object_dir(key)
+        mf = d / MANIFEST
+        if not mf.is_file():
+            return None
+        manifest = json.loads(mf.read_text())
+        return Artefact(stage=manifest["stage"], key=key, dir=d, manifest=manifest)
+
+    def lock(self, key: str) -> FileLock:
+        return FileLock(str(self.locks / f"{key}.lock"))
+
+    def new_staging(self, key: str) -> Path:
+        d = self.staging_root / f"{key}.{os.getpid()}.{secrets.token_hex(4)}"
+        d.mkdir(parents=True)
+        return d
+
+    def publish(self, staging: Path, key: str, manifest: dict[str, Any]) -> Artefact:
+        """Write the manifest into ``staging`` and move it into place atomically (replacing an old copy)."""
+        mf = staging / MANIFEST
+        with open(mf, "w") as f:
+            json.dump(manifest, f, indent=2, sort_keys=True)
+            f.flush()
+            os.fsync(f.fileno())
+        _fsync_dir(staging)
+        final = self.object_dir(key)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists():  # --force: move the old copy out of the way first
+            trash = self.staging_root / f"trash.{key}.{secrets.token_hex(4)}"
+            os.rename(final, trash)
+            shutil.rmtree(trash, ignore_errors=True)
+        os.rename(staging, final)
+        _fsync_dir(final.parent)
+        return Artefact(stage=manifest["stage"], key=key, dir=final, manifest=manifest)
+
+    def discard(self, staging: Path) -> None:
+        shutil.rmtree(staging, ignore_errors=True)
+
+    def iter_artefacts(self) -> Iterator[Artefact]:
+        for mf in sorted(self.objects.glob(f"*/*/{MANIFEST}")):
+            art = self.lookup(mf.parent.name)
+            if art is not None:
+                yield art
+
+    def write_ref(self, stage: str, components: dict[str, Any]) -> None:
+        tmp = self.refs / f".{stage}.{os.getpid()}.{secrets.token_hex(4)}"
+        tmp.write_text(json.dumps(components, sort_keys=True, indent=1))
+        os.replace(tmp, self.refs / f"{stage}.json")
+
+    def read_ref(self, stage: str) -> dict[str, Any] | None:
+        p = self.refs / f"{stage}.json"
+        return json.loads(p.read_text()) if p.is_file() else None
+
+    def remove(self, key: str) -> None:
+        d = self.object_dir(key)
+        if d.exists():
+            trash = self.staging_root / f"trash.{key}.{secrets.token_hex(4)}"
+            os.rename(d, trash)
+            shutil.rmtree(trash, ignore_errors=True)
+
+    def stale_staging(self) -> list[Path]:
+        """Staging folders whose writer process is gone (left by a crash or SIGKILL)."""
+        out = []
+        for d in self.staging_root.iterdir():
+            parts = d.name.split(".")
+            pid = int(parts[1]) if len(parts) >= 3 and parts[1].isdigit() else None
+            if pid is None or not _alive(pid):
+                out.append(d)
+        return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def dir_size(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())

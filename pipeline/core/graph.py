@@ -1,0 +1,107 @@
+"""Resolve a target and parameters into a graph of stage nodes (stage + concrete config + input nodes)."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from pipeline.config import build_config, canonical_json, config_to_dict
+from pipeline.core.stage import REGISTRY, StageSpec, get_stage
+from pipeline.errors import UsageError
+
+
+@dataclass(eq=False)
+class Node:
+    """One stage invocation: a stage, its concrete config and its input nodes."""
+
+    spec: StageSpec
+    config: Any
+    inputs: dict[str, Node] = field(default_factory=dict)
+    recipe: str = ""
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def label(self) -> str:
+        return f"{self.name}[{self.recipe[:8]}]"
+
+
+def _recipe(spec: StageSpec, cfg: Any, inputs: Mapping[str, Node]) -> str:
+    doc = {"stage": spec.name, "config": config_to_dict(cfg), "inputs": {k: n.recipe for k, n in inputs.items()}}
+    return hashlib.sha256(canonical_json(doc).encode()).hexdigest()
+
+
+def resolve(target: str, params: Mapping[str, Any]) -> Node:
+    """Build the node graph of ``target``.
+
+    Args:
+        target: a registered stage name.
+        params: global (``key``) and qualified (``stage.key``) parameters.
+
+    Returns:
+        The root node; shared sub-graphs are the same ``Node`` object.
+
+    Raises:
+        UsageError: unknown target, a global parameter that no stage in the graph uses, or a qualified
+            parameter naming an unknown stage or field.
+        ConfigError: an invalid parameter value.
+    """
+    memo: dict[str, Node] = {}
+    used: set[str] = set()
+
+    def visit(name: str, p: Mapping[str, Any], chain: tuple[str, ...]) -> Node:
+        if name in chain:
+            raise UsageError(f"dependency cycle: {' -> '.join((*chain, name))}")
+        spec = get_stage(name)
+        cfg, consumed = build_config(spec.config, name, p)
+        used.update(consumed)
+        inputs = {}
+        for input_name, dep in spec.deps(cfg).items():
+            child = {**p, **dep.params}
+            inputs[input_name] = visit(dep.stage, child, (*chain, name))
+        recipe = _recipe(spec, cfg, inputs)
+        if recipe not in memo:
+            memo[recipe] = Node(spec=spec, config=cfg, inputs=inputs, recipe=recipe)
+        return memo[recipe]
+
+    root = visit(target, params, ())
+    unknown = sorted(set(params) - used)
+    for key in unknown:
+        stage_name, dot, field_name = key.partition(".")
+        if dot and stage_name in REGISTRY:
+            if not any(n.name == stage_name for n in topo_order(root)):
+                continue  # a setting for a stage this target does not need (e.g. from a shared config file)
+            raise UsageError(f"parameter {key!r}: stage '{stage_name}' has no field '{field_name}'")
+        if dot:
+            raise UsageError(f"parameter {key!r}: no stage named '{stage_name}'")
+        raise UsageError(f"unknown parameter {key!r}: no stage of target '{target}' uses it")
+    return root
+
+
+def topo_order(root: Node) -> list[Node]:
+    """Nodes in dependency order (inputs before their consumers), each once."""
+    out: list[Node] = []
+    seen: set[int] = set()
+
+    def visit(n: Node) -> None:
+        if id(n) in seen:
+            return
+        seen.add(id(n))
+        for c in n.inputs.values():
+            visit(c)
+        out.append(n)
+
+    visit(root)
+    return out
+
+
+def downstream(nodes: list[Node], of: Node) -> Iterator[Node]:
+    """Nodes (from ``nodes``) that depend on ``of`` directly or transitively."""
+    bad = {id(of)}
+    for n in nodes:
+        if any(id(c) in bad for c in n.inputs.values()):
+            bad.add(id(n))
+            yield n

@@ -1,0 +1,292 @@
+"""Execute a node graph against the cache: cache hits, locking, atomic publication, failure handling.
+
+:func:`execute_job` is the unit of work every executor runs (in-process, in a process pool or on Ray). It
+recomputes the cache key from the stage, its config and its inputs' digests, takes the key's lock, and either
+returns the cached artefact or runs the stage into a staging folder and publishes it. A failing stage caches
+nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import socket
+import time
+import traceback
+from collections.abc import Mapping
+from concurrent.futures import FIRST_COMPLETED, Future, wait
+from dataclasses import dataclass, field
+from typing import Any
+
+from pipeline import __version__
+from pipeline.config import build_config, canonical_json, config_to_dict
+from pipeline.core.cache import Cache
+from pipeline.core.graph import Node, downstream, topo_order
+from pipeline.core.hashing import digest_of_files, library_version, source_hash, tree_files
+from pipeline.core.progress import log
+from pipeline.core.stage import Artefact, StageContext, StageSpec, get_stage, load_stages
+from pipeline.errors import InputError, PipelineError, StageFailed
+
+KEY_FORMAT = "1"
+
+
+def key_components(spec: StageSpec, cfg: Any, inputs: Mapping[str, Artefact]) -> dict[str, Any]:
+    """Everything the cache key depends on (see README, "Caching")."""
+    return {
+        "format": KEY_FORMAT,
+        "stage": spec.name,
+        "version": spec.version,
+        "code": {m: source_hash(m) for m in sorted(set(spec.code))},
+        "config": config_to_dict(cfg),
+        "inputs": {name: inputs[name].digest for name in sorted(inputs)},
+        "libs": {lib: library_version(lib) for lib in sorted(set(spec.libs))},
+    }
+
+
+def cache_key(components: Mapping[str, Any]) -> str:
+    return hashlib.sha256(canonical_json(dict(components)).encode()).hexdigest()
+
+
+def explain_change(old: Mapping[str, Any] | None, new: Mapping[str, Any]) -> str:
+    """Human-readable reason why the key differs from the stage's previous run."""
+    if old is None:
+        return "never run"
+    reasons: list[str] = []
+    oc, nc = old.get("config", {}), new.get("config", {})
+    for k in sorted(set(oc) | set(nc)):
+        if oc.get(k) != nc.get(k):
+            reasons.append(f"config {k}: {oc.get(k)!r} -> {nc.get(k)!r}")
+    for k in sorted(set(old.get("inputs", {})) | set(new.get("inputs", {}))):
+        if old.get("inputs", {}).get(k) != new.get("inputs", {}).get(k):
+            reasons.append(f"input '{k}' changed")
+    for k in sorted(set(old.get("code", {})) | set(new.get("code", {}))):
+        if old.get("code", {}).get(k) != new.get("code", {}).get(k):
+            reasons.append(f"code of {k} changed")
+    for k in sorted(set(old.get("libs", {})) | set(new.get("libs", {}))):
+        if old.get("libs", {}).get(k) != new.get("libs", {}).get(k):
+            reasons.append(f"library {k}: {old.get('libs', {}).get(k)} -> {new.get('libs', {}).get(k)}")
+    if old.get("version") != new.get("version"):
+        reasons.append(f"stage version {old.get('version')} -> {new.get('version')}")
+    return "; ".join(reasons) if reasons else "artefact missing from the cache"
+
+
+def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
+    """Run (or fetch from the cache) one stage. Never raises: errors come back as a dict.
+
+    Args:
+        job: ``{"cache", "stage", "config", "inputs": {name: key}, "force", "plugins"}``.
+
+    Returns:
+        ``{"ok": True, "key", "hit", "seconds"}`` or ``{"ok": False, "error", "exit_code", "traceback"}``.
+    """
+    try:
+        load_stages(tuple(job.get("plugins", ())))
+        cache = Cache(job["cache"])
+        spec = get_stage(job["stage"])
+        cfg, _ = build_config(spec.config, spec.name, job["config"])
+        inputs: dict[str, Artefact] = {}
+        for name, key in job["inputs"].items():
+            art = cache.lookup(key)
+            if art is None:
+                raise InputError(f"input '{name}' ({key[:12]}) vanished from the cache {cache.root}")
+            inputs[name] = art
+        comps = key_components(spec, cfg, inputs)
+        key = cache_key(comps)
+        with cache.lock(key):
+            if not job.get("force"):
+                hit = cache.lookup(key)
+                if hit is not None:
+                    return {"ok": True, "key": key, "hit": True, "seconds": 0.0}
+            t0 = time.time()
+            staging = cache.new_staging(key)
+            try:
+                meta = {
+                    "stage": spec.name,
+                    "key": key,
+                    "config": canonical_json(comps["config"]),
+                    "code_version": {"pipeline": __version__, "stage": spec.version, "code": comps["code"]},
+                    "inputs": comps["inputs"],
+                    "libs": comps["libs"],
+                }
+                ctx = StageContext(spec, cfg, inputs, staging, meta)
+                spec.fn(ctx, cfg)
+                main = staging / spec.artefact_name
+                if not main.is_file():
+                    raise RuntimeError(f"stage wrote no {spec.artefact_name}")
+                try:
+                    from pipeline.io.mcap_io import McapReader
+
+                    McapReader(main, spec.topics).close()
+                except InputError as e:
+                    raise RuntimeError(f"its own output is invalid: {e}") from None
+                files = tree_files(staging)
+                t1 = time.time()
+                manifest = {
+                    "key": key,
+                    "stage": spec.name,
+                    "description": spec.description,
+                    "artefact_name": spec.artefact_name,
+                    "topics": dict(spec.topics),
+                    "components": comps,
+                    "inputs": {n: {"stage": a.stage, "key": a.key, "digest": a.digest} for n, a in inputs.items()},
+                    "files": files,
+                    "digest": digest_of_files(files),
+                    "bytes": sum(int(f["bytes"]) for f in files.values()),
+                    "timings": {"started": t0, "finished": t1, "seconds": round(t1 - t0, 3)},
+                    "host": {"hostname": socket.gethostname(), "pid": os.getpid(), "python": platform.python_version()},
+                    "pipeline_version": __version__,
+                }
+                cache.publish(staging, key, manifest)
+            except BaseException:
+                cache.discard(staging)
+                raise
+            cache.write_ref(spec.name, comps)
+            return {"ok": True, "key": key, "hit": False, "seconds": round(time.time() - t0, 3)}
+    except PipelineError as e:
+        code = e.exit_code
+        msg = str(e) if isinstance(e, StageFailed) else f"stage '{job['stage']}': {e}"
+        return {"ok": False, "error": msg, "exit_code": code, "traceback": traceback.format_exc()}
+    except Exception as e:  # noqa: BLE001 - any stage error becomes a failed stage, nothing cached
+        return {
+            "ok": False,
+            "error": str(StageFailed(str(job["stage"]), e)),
+            "exit_code": 1,
+            "traceback": traceback.format_exc(),
+        }
+
+
+@dataclass
+class PlanItem:
+    node: Node
+    action: str  # "cached" | "run"
+    reason: str
+    key: str | None
+
+
+@dataclass
+class RunReport:
+    artefacts: dict[int, Artefact] = field(default_factory=dict)
+    executed: list[str] = field(default_factory=list)
+    hits: list[str] = field(default_factory=list)
+    failures: list[tuple[str, str, int]] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+
+    @property
+    def exit_code(self) -> int:
+        return self.failures[0][2] if self.failures else 0
+
+
+class Runner:
+    """Schedules a node graph on an executor; the cache is the single source of truth.
+
+    Args:
+        cache: the artefact store.
+        executor: an object with ``submit(fn, job) -> Future`` (see :mod:`pipeline.core.executors`).
+        force: stage names to recompute even when cached.
+        keep_going: after a failure, go on with the branches that do not depend on it.
+        plugins: plugin modules the workers must import.
+    """
+
+    def __init__(
+        self,
+        cache: Cache,
+        executor: Any,
+        force: set[str] | None = None,
+        keep_going: bool = False,
+        plugins: tuple[str, ...] = (),
+        verbose: bool = True,
+    ) -> None:
+        self.cache = cache
+        self.executor = executor
+        self.force = set(force or ())
+        self.keep_going = keep_going
+        self.plugins = plugins
+        self.verbose = verbose
+
+    def _job(self, node: Node, done: Mapping[int, Artefact]) -> dict[str, Any]:
+        return {
+            "cache": str(self.cache.root),
+            "stage": node.name,
+            "config": config_to_dict(node.config),
+            "inputs": {name: done[id(child)].key for name, child in node.inputs.items()},
+            "force": node.name in self.force,
+            "plugins": list(self.plugins),
+        }
+
+    def plan(self, root: Node) -> list[PlanItem]:
+        """What ``run`` would do, and why, without running anything."""
+        items: list[PlanItem] = []
+        known: dict[int, Artefact | None] = {}
+        rerun: dict[int, str] = {}
+        for node in topo_order(root):
+            changed = [n for n, c in node.inputs.items() if id(c) in rerun]
+            if changed:
+                items.append(PlanItem(node, "run", f"input {', '.join(repr(c) for c in changed)} will be recomputed",
+                                      None))
+                rerun[id(node)] = "input"
+                known[id(node)] = None
+                continue
+            inputs = {n: known[id(c)] for n, c in node.inputs.items()}
+            comps = key_components(node.spec, node.config, inputs)  # type: ignore[arg-type]
+            key = cache_key(comps)
+            art = self.cache.lookup(key)
+            if node.name in self.force:
+                items.append(PlanItem(node, "run", "forced (--force)", key))
+                rerun[id(node)] = "forced"
+            elif art is None:
+                items.append(PlanItem(node, "run", explain_change(self.cache.read_ref(node.name), comps), key))
+                rerun[id(node)] = "changed"
+            else:
+                items.append(PlanItem(node, "cached", "up to date", key))
+            known[id(node)] = art
+        return items
+
+    def run(self, root: Node) -> RunReport:
+        """Run the graph; returns what happened. Failed stages are in ``report.failures``."""
+        order = topo_order(root)
+        report = RunReport()
+        done = report.artefacts
+        pending = list(order)
+        running: dict[Future[dict[str, Any]], Node] = {}
+        blocked: set[int] = set()
+        while pending or running:
+            for node in list(pending):
+                if id(node) in blocked:
+                    pending.remove(node)
+                    report.skipped.append(node.label())
+                    continue
+                if all(id(c) in done for c in node.inputs.values()):
+                    pending.remove(node)
+                    running[self.executor.submit(execute_job, self._job(node, done))] = node
+            if not running:
+                break
+            finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in finished:
+                node = running.pop(fut)
+                res = fut.result()
+                if res["ok"]:
+                    art = self.cache.lookup(res["key"])
+                    assert art is not None
+                    done[id(node)] = art
+                    if res["hit"]:
+                        report.hits.append(node.name)
+                        self._say(f"[cached] {node.name} {res['key'][:12]}")
+                    else:
+                        report.executed.append(node.name)
+                        self._say(f"[done]   {node.name} {res['key'][:12]} ({res['seconds']:.1f} s)")
+                else:
+                    report.failures.append((node.name, res["error"], int(res["exit_code"])))
+                    if os.environ.get("GSPLATVNM_TRACEBACK"):
+                        log(res.get("traceback", ""))
+                    for n in downstream(order, node):
+                        blocked.add(id(n))
+                    if not self.keep_going:
+                        for n in pending:
+                            report.skipped.append(n.label())
+                        pending.clear()
+        return report
+
+    def _say(self, msg: str) -> None:
+        if self.verbose:
+            log(msg)

@@ -1,0 +1,215 @@
+"""Stage declarations: the registry, dependencies and the context a stage function runs in.
+
+A stage is a function ``fn(ctx, cfg) -> None`` from input artefacts and a frozen config dataclass to output
+artefacts, registered with :func:`stage`. It reads inputs only through ``ctx.input(name)`` and writes only into
+``ctx.out_dir`` (its main MCAP through ``ctx.writer()``). Everything else (caching, locking, atomic
+publication, executors) is the runner's job.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import os
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.core import progress as _progress
+from pipeline.errors import UsageError
+from pipeline.io.mcap_io import McapReader, McapWriter
+
+
+@dataclass(frozen=True)
+class Dep:
+    """An input edge: the artefact of ``stage``, resolved with the current parameters plus ``params``."""
+
+    stage: str
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+
+DepsFn = Callable[[Any], Mapping[str, Dep]]
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A registered stage.
+
+    Attributes:
+        name: target name on the command line.
+        fn: the stage function ``fn(ctx, cfg)``.
+        config: frozen dataclass type of its config.
+        deps: inputs as a function of the config: ``{input name: Dep}``.
+        version: bumped by hand when results change for reasons the source hash cannot see.
+        code: modules/packages whose source is part of the cache key (the stage's own module always is).
+        libs: distributions whose versions are part of the cache key.
+        topics: ``{topic: schema}`` the main artefact must contain (checked after the run and when read).
+        description: one line for ``pipeline ls``/``--help``.
+    """
+
+    name: str
+    fn: Callable[[StageContext, Any], None]
+    config: type
+    deps: DepsFn
+    version: str
+    code: tuple[str, ...]
+    libs: tuple[str, ...]
+    topics: Mapping[str, str]
+    description: str
+
+    @property
+    def artefact_name(self) -> str:
+        return f"{self.name}.mcap"
+
+
+REGISTRY: dict[str, StageSpec] = {}
+
+
+def stage(
+    name: str,
+    *,
+    config: type,
+    deps: Mapping[str, str | Dep] | DepsFn | None = None,
+    version: str = "1",
+    code: tuple[str, ...] = (),
+    libs: tuple[str, ...] = (),
+    topics: Mapping[str, str] | None = None,
+    description: str = "",
+) -> Callable[[Callable[[StageContext, Any], None]], Callable[[StageContext, Any], None]]:
+    """Register a stage function (decorator).
+
+    Raises:
+        TypeError: ``config`` is not a frozen dataclass.
+    """
+    if not (dataclasses.is_dataclass(config) and config.__dataclass_params__.frozen):  # type: ignore[attr-defined]
+        raise TypeError(f"stage {name}: config must be a frozen dataclass")
+    if deps is None:
+        deps_fn: DepsFn = lambda cfg: {}  # noqa: E731
+    elif callable(deps):
+        deps_fn = deps
+    else:
+        fixed = {k: v if isinstance(v, Dep) else Dep(v) for k, v in deps.items()}
+        deps_fn = lambda cfg: fixed  # noqa: E731
+
+    def wrap(fn: Callable[[StageContext, Any], None]) -> Callable[[StageContext, Any], None]:
+        REGISTRY[name] = StageSpec(
+            name=name,
+            fn=fn,
+            config=config,
+            deps=deps_fn,
+            version=version,
+            code=(fn.__module__, *code),
+            libs=tuple(libs),
+            topics=dict(topics or {}),
+            description=description or _first_line(fn.__doc__),
+        )
+        return fn
+
+    return wrap
+
+
+def _first_line(doc: str | None) -> str:
+    lines = (doc or "").strip().splitlines()
+    return lines[0] if lines else ""
+
+
+PLUGIN_ENV = "GSPLATVNM_PLUGINS"
+
+
+def load_stages(plugins: tuple[str, ...] = ()) -> dict[str, StageSpec]:
+    """Import the built-in stages and plugin modules (``GSPLATVNM_PLUGINS``, comma separated).
+
+    Raises:
+        UsageError: a plugin module cannot be imported.
+    """
+    importlib.import_module("pipeline.stages")
+    env = tuple(p for p in os.environ.get(PLUGIN_ENV, "").split(",") if p.strip())
+    for mod in (*env, *plugins):
+        try:
+            importlib.import_module(mod.strip())
+        except ImportError as e:
+            raise UsageError(f"plugin module {mod!r} cannot be imported: {e}") from None
+    return REGISTRY
+
+
+def get_stage(name: str) -> StageSpec:
+    """Look up a registered stage. Raises UsageError listing the known targets."""
+    if name not in REGISTRY:
+        raise UsageError(f"unknown target {name!r}; known: {', '.join(sorted(REGISTRY))}")
+    return REGISTRY[name]
+
+
+@dataclass(frozen=True)
+class Artefact:
+    """A published (cached) stage output."""
+
+    stage: str
+    key: str
+    dir: Path
+    manifest: Mapping[str, Any]
+
+    @property
+    def mcap(self) -> Path:
+        return self.dir / str(self.manifest["artefact_name"])
+
+    @property
+    def digest(self) -> str:
+        return str(self.manifest["digest"])
+
+    def open(self, expect: Mapping[str, str] | None = None) -> McapReader:
+        """Open the main MCAP, validating the producing stage's declared topics (or ``expect``)."""
+        topics = expect if expect is not None else self.manifest.get("topics", {})
+        return McapReader(self.mcap, topics)
+
+    def file(self, rel: str) -> Path:
+        return self.dir / rel
+
+
+class StageContext:
+    """What a running stage sees: its config, its inputs and its (staging) output folder."""
+
+    def __init__(
+        self, spec: StageSpec, config: Any, inputs: Mapping[str, Artefact], out_dir: Path, meta: Mapping[str, Any]
+    ) -> None:
+        self.spec = spec
+        self.config = config
+        self.inputs = dict(inputs)
+        self.out_dir = out_dir
+        self._meta = dict(meta)
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def input(self, name: str) -> Artefact:
+        """The input artefact called ``name`` (as declared in the stage's deps)."""
+        return self.inputs[name]
+
+    def open_input(self, name: str, expect: Mapping[str, str] | None = None) -> McapReader:
+        """Open an input's main MCAP, validated against the producer's declared topics (and ``expect``)."""
+        art = self.inputs[name]
+        topics = dict(art.manifest.get("topics", {}))
+        topics.update(expect or {})
+        return McapReader(art.mcap, topics)
+
+    def path(self, rel: str) -> Path:
+        """A path inside the output folder (for sidecars); parent folders are created."""
+        p = self.out_dir / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def writer(self, name: str | None = None) -> McapWriter:
+        """The MCAP writer of the main artefact (or of another MCAP file ``name`` in the output folder)."""
+        return McapWriter(self.path(name or self.spec.artefact_name), self._meta)
+
+    def progress(self, total: int, description: str | None = None) -> AbstractContextManager[_progress.Advance]:
+        return _progress.progress(total, description or self.name)
+
+    def log(self, msg: str) -> None:
+        _progress.log(f"  [{self.name}] {msg}")
+
+
+def iter_specs() -> Iterator[StageSpec]:
+    yield from (REGISTRY[k] for k in sorted(REGISTRY))

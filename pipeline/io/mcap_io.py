@@ -1,0 +1,262 @@
+"""Typed MCAP artefact writer and validating reader.
+
+Every artefact is an MCAP file with protobuf channels (schemas embedded as ``FileDescriptorSet`` so Foxglove and
+Rerun decode them without our code), zstd-compressed chunks, and metadata records:
+
+* ``gsplatvnm.artefact``: stage, config (canonical JSON), code version, input digests, library versions;
+* ``sidecar.<name>``: a large blob stored next to the MCAP (``path`` relative to the MCAP's folder, ``sha256``,
+  ``bytes``, ``media_type``).
+
+Readers validate on open: the file must be a complete MCAP, the required topics present with the expected
+schema names; otherwise :class:`~pipeline.errors.InputError` names the file and topic.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any, TypeVar
+
+from google.protobuf.message import DecodeError, Message
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.exceptions import McapError
+from mcap.reader import McapReader as _RawReader
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from pipeline.core.hashing import sha256_file
+from pipeline.errors import InputError
+from pipeline.io.schemas import file_descriptor_set, message_class
+
+M = TypeVar("M", bound=Message)
+
+ARTEFACT_METADATA = "gsplatvnm.artefact"
+SIDECAR_PREFIX = "sidecar."
+
+
+def timestamp(t_ns: int) -> Timestamp:
+    """A ``google.protobuf.Timestamp`` from integer nanoseconds."""
+    return Timestamp(seconds=t_ns // 1_000_000_000, nanos=t_ns % 1_000_000_000)
+
+
+def seconds_to_ns(t: float) -> int:
+    return int(round(t * 1e9))
+
+
+class McapWriter:
+    """Write protobuf messages to an MCAP file, registering schemas and channels on first use.
+
+    Args:
+        path: output file.
+        metadata: the ``gsplatvnm.artefact`` record (string values; dicts are JSON-encoded).
+        chunk_size: bytes per zstd chunk.
+    """
+
+    def __init__(self, path: Path, metadata: Mapping[str, Any] | None = None, chunk_size: int = 1 << 20) -> None:
+        self.path = Path(path)
+        self._f: IO[bytes] = open(self.path, "wb")
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="gsplatvnm")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, str]] = {}
+        self._closed = False
+        if metadata:
+            self.add_metadata(ARTEFACT_METADATA, metadata)
+
+    def write(self, topic: str, msg: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Append one message. A topic keeps the schema of its first message.
+
+        Raises:
+            TypeError: a later message on ``topic`` has another schema.
+        """
+        name = msg.DESCRIPTOR.full_name
+        if topic not in self._channels:
+            if name not in self._schemas:
+                self._schemas[name] = self._w.register_schema(
+                    name=name, encoding="protobuf", data=file_descriptor_set(msg.DESCRIPTOR)
+                )
+            cid = self._w.register_channel(topic=topic, message_encoding="protobuf", schema_id=self._schemas[name])
+            self._channels[topic] = (cid, name)
+        cid, expected = self._channels[topic]
+        if expected != name:
+            raise TypeError(f"{self.path}: topic {topic!r} carries {expected}, not {name}")
+        self._w.add_message(
+            channel_id=cid,
+            log_time=log_time_ns,
+            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+            data=msg.SerializeToString(deterministic=True),
+        )
+
+    def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
+        """A metadata record; non-string values are JSON-encoded canonically."""
+        enc = {
+            k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, separators=(",", ":"))
+            for k, v in data.items()
+        }
+        self._w.add_metadata(name, enc)
+
+    def add_sidecar(self, name: str, path: Path, media_type: str = "application/octet-stream") -> str:
+        """Reference a blob stored next to the MCAP by sha256. Returns the digest.
+
+        Raises:
+            ValueError: the sidecar is not inside the MCAP's folder.
+        """
+        path = Path(path)
+        rel = path.resolve().relative_to(self.path.parent.resolve()).as_posix()
+        digest = sha256_file(path)
+        self.add_metadata(
+            SIDECAR_PREFIX + name,
+            {"path": rel, "sha256": digest, "bytes": str(path.stat().st_size), "media_type": media_type},
+        )
+        return digest
+
+    def attach(self, name: str, data: bytes, media_type: str = "application/octet-stream", t_ns: int = 0) -> None:
+        """Embed a blob as an MCAP attachment (only where a self-contained file matters)."""
+        self._w.add_attachment(create_time=t_ns, log_time=t_ns, name=name, media_type=media_type, data=data)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._w.finish()
+            self._f.flush()
+            self._f.close()
+            self._closed = True
+
+    def __enter__(self) -> McapWriter:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if et is None:
+            self.close()
+        else:  # leave no half-written file behind
+            self._f.close()
+            self.path.unlink(missing_ok=True)
+            self._closed = True
+
+
+class McapReader:
+    """Open and validate an MCAP artefact.
+
+    Args:
+        path: the MCAP file.
+        expect: required ``{topic: schema name}``; each must be present with that schema.
+
+    Raises:
+        InputError: unreadable, truncated or corrupt file; a required topic missing; a schema not as expected.
+    """
+
+    def __init__(self, path: Path, expect: Mapping[str, str] | None = None) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise InputError(f"{self.path}: file not found")
+        self._f: IO[bytes] = open(self.path, "rb")
+        try:
+            self._r: _RawReader = make_reader(self._f)
+            summary = self._r.get_summary()
+        except (McapError, struct.error, ValueError, EOFError, OSError) as e:
+            self._f.close()
+            raise InputError(f"{self.path}: truncated or corrupt MCAP ({type(e).__name__}: {e})") from None
+        if summary is None:
+            self._f.close()
+            raise InputError(f"{self.path}: truncated or incomplete MCAP (no summary section)")
+        self._summary = summary
+        self.topics: dict[str, str] = {}
+        self.counts: dict[str, int] = {}
+        stats = summary.statistics
+        for cid, ch in summary.channels.items():
+            schema = summary.schemas.get(ch.schema_id)
+            self.topics[ch.topic] = schema.name if schema else ""
+            self.counts[ch.topic] = int(stats.channel_message_counts.get(cid, 0)) if stats else 0
+        for topic, schema_name in (expect or {}).items():
+            if topic not in self.topics:
+                self.close()
+                raise InputError(f"{self.path}: required topic '{topic}' is missing")
+            if self.topics[topic] != schema_name:
+                got = self.topics[topic]
+                self.close()
+                raise InputError(f"{self.path}: topic '{topic}' has schema '{got}', expected '{schema_name}'")
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self) -> McapReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def messages(self, topic: str) -> Iterator[tuple[int, Message]]:
+        """Decoded messages of one topic in log-time order: ``(log_time_ns, message)``.
+
+        Raises:
+            InputError: the topic is absent or a chunk/message cannot be decoded.
+        """
+        if topic not in self.topics:
+            raise InputError(f"{self.path}: required topic '{topic}' is missing")
+        cls = message_class(self.topics[topic])
+        try:
+            for _schema, _ch, m in self._r.iter_messages(topics=[topic], log_time_order=True):
+                msg = cls()
+                msg.ParseFromString(m.data)
+                yield m.log_time, msg
+        except (McapError, DecodeError, struct.error, ValueError, EOFError) as e:
+            raise InputError(f"{self.path}: topic '{topic}': corrupt data ({type(e).__name__}: {e})") from None
+
+    def read_all(self, topic: str, cls: type[M]) -> list[M]:
+        """All messages of a topic as a list, checked to be of class ``cls``."""
+        out: list[M] = []
+        for _, msg in self.messages(topic):
+            if not isinstance(msg, cls):
+                raise InputError(f"{self.path}: topic '{topic}' is not {cls.DESCRIPTOR.full_name}")
+            out.append(msg)
+        return out
+
+    def first(self, topic: str, cls: type[M]) -> M:
+        """The first message of a topic. Raises InputError when the topic is empty."""
+        for msg in self.read_all(topic, cls):
+            return msg
+        raise InputError(f"{self.path}: topic '{topic}' has no messages")
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """All metadata records by name."""
+        try:
+            return {rec.name: dict(rec.metadata) for rec in self._r.iter_metadata()}
+        except (McapError, struct.error, ValueError) as e:
+            raise InputError(f"{self.path}: corrupt metadata ({e})") from None
+
+    def artefact_info(self) -> dict[str, Any]:
+        """The decoded ``gsplatvnm.artefact`` record (JSON values decoded)."""
+        raw = self.metadata().get(ARTEFACT_METADATA, {})
+        out: dict[str, Any] = {}
+        for k, v in raw.items():
+            try:
+                out[k] = json.loads(v)
+            except json.JSONDecodeError:
+                out[k] = v
+        return out
+
+    def sidecars(self) -> dict[str, dict[str, str]]:
+        return {k[len(SIDECAR_PREFIX):]: v for k, v in self.metadata().items() if k.startswith(SIDECAR_PREFIX)}
+
+    def sidecar(self, name: str, verify: bool = True) -> Path:
+        """Path of a sidecar blob, checked against its recorded sha256.
+
+        Raises:
+            InputError: no such sidecar, the file is missing, or its hash differs.
+        """
+        rec = self.sidecars().get(name)
+        if rec is None:
+            raise InputError(f"{self.path}: no sidecar named '{name}'")
+        p = self.path.parent / rec["path"]
+        if not p.is_file():
+            raise InputError(f"{self.path}: sidecar '{name}' file {p} is missing")
+        if verify and sha256_file(p) != rec["sha256"]:
+            raise InputError(f"{self.path}: sidecar '{name}' ({p}) does not match its sha256")
+        return p
+
+    def attachments(self) -> dict[str, bytes]:
+        return {a.name: a.data for a in self._r.iter_attachments()}

@@ -1,0 +1,37 @@
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PLUGIN = "tests.core.fixture_stages"
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def cli_env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    env["GSPLATVNM_PLUGINS"] = PLUGIN
+    env.update(extra)
+    return env
+
+
+def run_cli(*args: str, cache: Path, check: bool = False, **kw: object) -> subprocess.CompletedProcess[str]:
+    """Run ``python -m pipeline`` in a subprocess with the fixture stages loaded."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline", *args, "--cache", str(cache)],
+        cwd=ROOT, env=cli_env(), capture_output=True, text=True, timeout=600, **kw,  # type: ignore[call-overload]
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"pipeline {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr}")
+    return proc
+
+
+@pytest.fixture
+def cache_dir(tmp_path: Path) -> Path:
+    return tmp_path / "cache"

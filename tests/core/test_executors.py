@@ -1,0 +1,64 @@
+"""The process-pool and Ray executors produce the same cached artefacts as the local one."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from pipeline.core.cache import Cache
+from pipeline.core.executors import LocalExecutor, ProcessExecutor, RayExecutor
+from pipeline.core.graph import resolve
+from pipeline.core.runner import Runner
+from pipeline.core.stage import load_stages
+from tests.conftest import PLUGIN, ROOT
+
+PARAMS = {"n": "4", "fx_sum.scale": "3"}
+
+
+@pytest.fixture(autouse=True)
+def _plugins(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("GSPLATVNM_PLUGINS", PLUGIN)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    load_stages((PLUGIN,))
+
+
+def _run(cache: Path, executor: object, target: str = "fx_sum") -> tuple[Runner, object]:
+    root = resolve(target, PARAMS)
+    runner = Runner(Cache(cache), executor, plugins=(PLUGIN,), verbose=False)
+    return runner, runner.run(root)
+
+
+def test_process_executor_matches_local(tmp_path: Path) -> None:
+    _, local = _run(tmp_path / "a", LocalExecutor())
+    ex = ProcessExecutor(2)
+    try:
+        _, proc = _run(tmp_path / "b", ex)
+    finally:
+        ex.shutdown()
+    assert sorted(proc.executed) == ["fx_source", "fx_sum"]  # type: ignore[attr-defined]
+    da = {a.stage: a.digest for a in Cache(tmp_path / "a").iter_artefacts()}
+    db = {a.stage: a.digest for a in Cache(tmp_path / "b").iter_artefacts()}
+    assert da == db, "the process executor produced different artefacts"
+
+
+def test_ray_executor_on_local_ray(tmp_path: Path) -> None:
+    import ray
+
+    ex = RayExecutor(num_cpus=2)
+    try:
+        assert ray.is_initialized()
+        _, rep = _run(tmp_path / "r", ex)
+        assert sorted(rep.executed) == ["fx_source", "fx_sum"]  # type: ignore[attr-defined]
+        _, rep2 = _run(tmp_path / "r", ex)
+        assert rep2.executed == [] and sorted(rep2.hits) == ["fx_source", "fx_sum"]  # type: ignore[attr-defined]
+        _, rep3 = _run(tmp_path / "r", ex, target="fx_pair")
+        assert rep3.failures and rep3.failures[0][0] == "fx_fail"  # type: ignore[attr-defined]
+        assert rep3.exit_code == 1  # type: ignore[attr-defined]
+    finally:
+        ex.shutdown()
+    _, local = _run(tmp_path / "l", LocalExecutor())
+    dr = {a.stage: a.digest for a in Cache(tmp_path / "r").iter_artefacts()}
+    dl = {a.stage: a.digest for a in Cache(tmp_path / "l").iter_artefacts()}
+    assert dr == dl

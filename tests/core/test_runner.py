@@ -1,0 +1,216 @@
+"""Foundation: cache hits, invalidation, atomicity under SIGKILL, concurrency, failures, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from pipeline.core.cache import Cache
+from pipeline.io.mcap_io import McapWriter, timestamp
+from pipeline.io.schemas import pb
+from tests.conftest import ROOT, cli_env, run_cli
+
+
+def _lines(log: Path) -> list[str]:
+    return [ln.split()[0] + " " + ln.split()[1] for ln in log.read_text().splitlines()] if log.exists() else []
+
+
+def _published(cache: Path, stage: str | None = None) -> list[str]:
+    return [a.key for a in Cache(cache).iter_artefacts() if stage is None or a.stage == stage]
+
+
+def test_second_run_is_a_hit_and_one_change_reruns_only_downstream(cache_dir: Path, tmp_path: Path) -> None:
+    log = tmp_path / "log.txt"
+    base = ("-p", f"log={log}")
+    run_cli("run", "fx_sum", *base, cache=cache_dir, check=True)
+    assert _lines(log) == ["start fx_source", "finish fx_source", "start fx_sum", "finish fx_sum"]
+
+    log.unlink()
+    proc = run_cli("run", "fx_sum", *base, cache=cache_dir, check=True)
+    assert not log.exists(), "a fully cached run executed a stage"
+    assert "0 ran, 2 cached" in proc.stderr
+
+    run_cli("run", "fx_sum", *base, "-p", "fx_sum.scale=2", cache=cache_dir, check=True)
+    assert _lines(log) == ["start fx_sum", "finish fx_sum"], "changing fx_sum's config reran its input"
+
+    log.unlink()
+    run_cli("run", "fx_sum", *base, "-p", "n=5", cache=cache_dir, check=True)
+    assert _lines(log) == ["start fx_source", "finish fx_source", "start fx_sum", "finish fx_sum"]
+
+
+def test_dry_run_says_what_changed(cache_dir: Path) -> None:
+    run_cli("run", "fx_sum", cache=cache_dir, check=True)
+    out = run_cli("run", "fx_sum", "-n", "-p", "fx_sum.scale=3", cache=cache_dir, check=True).stdout
+    rows = {ln.split()[1]: ln for ln in out.splitlines()}
+    assert rows["fx_source"].startswith("cached")
+    assert rows["fx_sum"].startswith("run") and "config scale: 1.0 -> 3.0" in rows["fx_sum"]
+    out = run_cli("run", "fx_sum", "-n", "-p", "n=4", cache=cache_dir, check=True).stdout
+    rows = {ln.split()[1]: ln for ln in out.splitlines()}
+    assert "config n: 3 -> 4" in rows["fx_source"]
+    assert "input 'src' will be recomputed" in rows["fx_sum"]
+    assert _published(cache_dir, "fx_sum").__len__() == 1, "a dry run computed something"
+
+
+def test_force_recomputes_only_the_named_stage(cache_dir: Path, tmp_path: Path) -> None:
+    log = tmp_path / "log.txt"
+    run_cli("run", "fx_sum", "-p", f"log={log}", cache=cache_dir, check=True)
+    log.unlink()
+    run_cli("run", "fx_sum", "-p", f"log={log}", "--force", "fx_sum", cache=cache_dir, check=True)
+    assert _lines(log) == ["start fx_sum", "finish fx_sum"]
+    assert len(_published(cache_dir)) == 2
+
+
+def _wait_for(pred, timeout: float = 60.0) -> None:  # type: ignore[no-untyped-def]
+    t0 = time.time()
+    while not pred():
+        if time.time() - t0 > timeout:
+            raise TimeoutError
+        time.sleep(0.05)
+
+
+def _spawn(cache: Path, *args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline", "run", *args, "--cache", str(cache)],
+        cwd=ROOT, env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+
+def test_sigkill_mid_write_leaves_no_visible_artefact(cache_dir: Path, tmp_path: Path) -> None:
+    log, hold = tmp_path / "log.txt", tmp_path / "hold"
+    hold.touch()
+    args = ("fx_source", "-p", "n=6", "-p", f"log={log}", "-p", f"hold={hold}")
+    proc = _spawn(cache_dir, *args)
+    _wait_for(lambda: "holding" in log.read_text() if log.exists() else False)
+    staging = list((cache_dir / "staging").iterdir())
+    assert staging and any(p.stat().st_size > 0 for p in staging[0].rglob("*.mcap")), "nothing half-written"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert _published(cache_dir) == []
+    ls = run_cli("ls", cache=cache_dir, check=True)
+    assert ls.stdout.strip() == ""
+    assert "1 leftover staging" in run_cli("status", cache=cache_dir, check=True).stdout
+
+    hold.unlink()
+    run_cli("run", *args, cache=cache_dir, check=True)
+    assert _lines(log)[-1] == "finish fx_source"
+    assert len(_published(cache_dir)) == 1
+    run_cli("gc", cache=cache_dir, check=True)
+    assert list((cache_dir / "staging").iterdir()) == []
+
+
+def test_two_processes_same_target_execute_once(cache_dir: Path, tmp_path: Path) -> None:
+    log, hold = tmp_path / "log.txt", tmp_path / "hold"
+    hold.touch()
+    args = ("fx_source", "-p", f"log={log}", "-p", f"hold={hold}")
+    a = _spawn(cache_dir, *args)
+    _wait_for(lambda: "holding" in log.read_text() if log.exists() else False)
+    b = _spawn(cache_dir, *args)
+    time.sleep(2.0)  # b is now waiting on the key's lock
+    assert b.poll() is None
+    hold.unlink()
+    outs = [p.communicate(timeout=120) for p in (a, b)]
+    assert a.returncode == 0 and b.returncode == 0, outs
+    assert [ln for ln in _lines(log) if ln.startswith("start")] == ["start fx_source"]
+    assert "[cached] fx_source" in outs[1][1]
+    assert len(_published(cache_dir)) == 1
+
+
+def test_failed_stage_caches_nothing_and_keep_going(cache_dir: Path) -> None:
+    proc = run_cli("run", "fx_pair", cache=cache_dir)
+    assert proc.returncode == 1
+    err = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and "fx_fail" in err[0] and "deliberate failure" in err[0]
+    assert _published(cache_dir, "fx_fail") == [] and _published(cache_dir, "fx_pair") == []
+    assert list((cache_dir / "staging").iterdir()) == [], "the failed stage left staging files"
+
+    proc = run_cli("run", "fx_pair", "--keep-going", cache=cache_dir)
+    assert proc.returncode == 1
+    assert len(_published(cache_dir, "fx_source")) == 1, "--keep-going did not finish the independent branch"
+    assert "skipped" in proc.stderr and "fx_pair" in proc.stderr
+    run_cli("run", "fx_pair", "-p", "fail=false", cache=cache_dir, check=True)
+    assert len(_published(cache_dir, "fx_pair")) == 1
+
+
+def _write_values(path: Path, topic: str = "/fx/values", msg_cls: type = pb.Scalars) -> None:
+    with McapWriter(path, {"stage": "test"}) as w:
+        for i in range(20):
+            m = msg_cls(timestamp=timestamp(i))
+            w.write(topic, m, i)
+
+
+@pytest.mark.parametrize(
+    "case, expect",
+    [
+        ("truncated", "truncated or corrupt MCAP"),
+        ("missing", "required topic '/fx/values' is missing"),
+        ("schema", "topic '/fx/values' has schema 'gsplatvnm.Episode', expected 'gsplatvnm.Scalars'"),
+        ("absent", "file not found"),
+    ],
+)
+def test_bad_input_mcap_is_one_line_exit_2_nothing_cached(cache_dir: Path, tmp_path: Path, case: str,
+                                                          expect: str) -> None:
+    bad = tmp_path / f"{case}.mcap"
+    if case == "truncated":
+        _write_values(bad)
+        data = bad.read_bytes()
+        bad.write_bytes(data[: len(data) * 2 // 3])
+    elif case == "missing":
+        _write_values(bad, topic="/other")
+    elif case == "schema":
+        _write_values(bad, msg_cls=pb.Episode)
+    proc = run_cli("run", "fx_ingest", "-p", f"path={bad}", cache=cache_dir)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
+    assert str(bad) in lines[0] and expect in lines[0]
+    assert _published(cache_dir) == []
+    assert list((cache_dir / "staging").iterdir()) == []
+
+
+def test_good_input_mcap_ingests(cache_dir: Path, tmp_path: Path) -> None:
+    good = tmp_path / "good.mcap"
+    _write_values(good)
+    run_cli("run", "fx_ingest", "-p", f"path={good}", cache=cache_dir, check=True)
+    show = json.loads(run_cli("show", "fx_ingest", "-p", f"path={good}", "--json", cache=cache_dir,
+                              check=True).stdout)
+    assert Path(show["artefact"]).is_file() and show["artefact"].endswith("fx_ingest.mcap")
+    assert show["stage"] == "fx_ingest" and show["components"]["config"] == {"path": str(good)}
+
+
+@pytest.mark.parametrize(
+    "args, expect",
+    [
+        (("run", "nope"), "unknown target 'nope'"),
+        (("run", "fx_sum", "-p", "bogus=1"), "unknown parameter 'bogus'"),
+        (("run", "fx_sum", "-p", "fx_sum.n=1"), "stage 'fx_sum' has no field 'n'"),
+        (("run", "fx_sum", "-p", "n=zero"), "fx_source.n: 'zero' is not a valid int"),
+        (("run", "fx_sum", "-p", "n=0"), "fx_source.n: must be >= 1"),
+        (("run", "fx_sum", "-p", "n"), "is not of the form key=value"),
+        (("show", "fx_sum"), "is not cached"),
+    ],
+)
+def test_usage_errors_are_one_line_exit_2(cache_dir: Path, args: tuple[str, ...], expect: str) -> None:
+    proc = run_cli(*args, cache=cache_dir)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and expect in lines[0], proc.stderr
+
+
+def test_config_file_and_qualified_overrides(cache_dir: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("n = 4\n[fx_sum]\nscale = 0.5\n")
+    run_cli("run", "fx_sum", "--config", str(cfg), "-p", "value=2", cache=cache_dir, check=True)
+    show = json.loads(run_cli("show", "fx_sum", "--config", str(cfg), "-p", "value=2", "--json",
+                              cache=cache_dir, check=True).stdout)
+    from pipeline.io.mcap_io import McapReader
+
+    with McapReader(Path(show["artefact"])) as r:
+        (msg,) = r.read_all("/fx/sum", pb.Scalars)
+    assert msg.values["sum"] == pytest.approx(0.5 * 2 * (0 + 1 + 2 + 3))

@@ -70,6 +70,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage", action="append", default=[], help="also delete every artefact of STAGE")
     p.add_argument("--dry-run", "-n", action="store_true")
 
+    p = sub.add_parser("diff", help="compare two MCAP artefacts (files or targets); exit 1 when they differ")
+    p.add_argument("a", help="an .mcap file or a target name (its cached artefact)")
+    p.add_argument("b", help="an .mcap file or a target name")
+    p.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE", help="params of both targets")
+    p.add_argument("--pa", action="append", default=[], metavar="KEY=VALUE", help="params of target A only")
+    p.add_argument("--pb", action="append", default=[], metavar="KEY=VALUE", help="params of target B only")
+    p.add_argument("--config", type=Path, default=None)
+    p.add_argument("--atol", type=float, default=1e-6)
+    p.add_argument("--rtol", type=float, default=1e-5)
+    p.add_argument("--pose-m", type=float, default=1e-3, help="pose translation tolerance (m)")
+    p.add_argument("--pose-deg", type=float, default=0.1, help="pose rotation tolerance (deg)")
+    p.add_argument("--psnr", type=float, default=40.0, help="images with PSNR >= this (dB) count as equal")
+    p.add_argument("--max-messages", type=int, default=None, help="compare at most N messages per topic")
+    p.add_argument("--md", default=None, metavar="FILE", help="write a Markdown report (- for stdout)")
+    p.add_argument("--json", action="store_true", help="print the per-topic table as JSON")
+    _common(p)
+
     p = sub.add_parser("stages", help="list the registered stages and their inputs")
     _common(p)
     return ap
@@ -208,6 +225,51 @@ def cmd_gc(args: argparse.Namespace) -> int:
     return 0
 
 
+def _artefact_path(spec: str, params: dict[str, Any], args: argparse.Namespace) -> Path:
+    p = Path(spec)
+    if p.suffix == ".mcap" or p.is_file():
+        if not p.is_file():
+            raise UsageError(f"{p}: file not found")
+        return p
+    root = resolve(spec, params)
+    item = Runner(_cache(args), None).plan(root)[-1]
+    art = _cache(args).lookup(item.key) if item.key else None
+    if art is None:
+        raise UsageError(f"target '{spec}' is not cached ({item.reason}); run `pipeline run {spec}` first")
+    return art.mcap
+
+
+def cmd_diff(args: argparse.Namespace) -> int:
+    from pipeline.diff import Tolerance, diff_files
+
+    common = _gather_params(args)
+    pa = _artefact_path(args.a, {**common, **parse_assignments(args.pa)}, args)
+    pb = _artefact_path(args.b, {**common, **parse_assignments(args.pb)}, args)
+    tol = Tolerance(atol=args.atol, rtol=args.rtol, pose_m=args.pose_m, pose_deg=args.pose_deg, psnr_db=args.psnr)
+    report = diff_files(pa, pb, tol, max_messages=args.max_messages)
+    if args.json:
+        print(json.dumps({"ok": report.ok, "topics": report.topics.to_dicts(), "sidecars": report.sidecars.to_dicts(),
+                          "metadata": report.metadata.to_dicts()}, indent=2))
+    elif args.md != "-":
+        import polars as pl
+
+        with pl.Config(tbl_rows=200, tbl_cols=20, fmt_str_lengths=60, tbl_width_chars=200,
+                       tbl_hide_dataframe_shape=True):
+            print(report.topics)
+            if report.sidecars.height:
+                print(report.sidecars)
+            if report.metadata.height:
+                print(f"{report.metadata.height} metadata differences (not failing); see --md")
+        print("same (within tolerance)" if report.ok else "DIFFERENT")
+    if args.md:
+        md = report.to_markdown()
+        if args.md == "-":
+            print(md)
+        else:
+            Path(args.md).write_text(md)
+    return 0 if report.ok else 1
+
+
 def cmd_stages(args: argparse.Namespace) -> int:
     for spec in iter_specs():
         import dataclasses
@@ -223,7 +285,7 @@ def cmd_stages(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": cmd_run, "show": cmd_show, "status": cmd_status, "ls": cmd_ls, "gc": cmd_gc,
-            "stages": cmd_stages}
+            "diff": cmd_diff, "stages": cmd_stages}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

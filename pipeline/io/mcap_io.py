@@ -163,7 +163,7 @@ class McapReader:
         if summary is None:
             self._f.close()
             raise InputError(f"{self.path}: truncated or incomplete MCAP (no summary section)")
-        self._summary = summary
+        self.summary = summary
         self.topics: dict[str, str] = {}
         self.counts: dict[str, int] = {}
         stats = summary.statistics

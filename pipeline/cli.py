@@ -87,6 +87,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the per-topic table as JSON")
     _common(p)
 
+    p = sub.add_parser("replay", help="Rerun recording of a target (and its inputs) or of MCAP files")
+    p.add_argument("target", nargs="+", help="a target name or one or more .mcap files")
+    p.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--config", type=Path, default=None)
+    p.add_argument("--save", type=Path, default=None, help="write the .rrd here (default: <target>.rrd)")
+    p.add_argument("--spawn", action="store_true", help="open the native Rerun viewer on it")
+    p.add_argument("--serve", action="store_true", help="serve it to the Rerun web viewer (port 9090)")
+    p.add_argument("--no-inputs", action="store_true", help="only the target's own artefact")
+    _common(p)
+
     p = sub.add_parser("stages", help="list the registered stages and their inputs")
     _common(p)
     return ap
@@ -270,6 +280,40 @@ def cmd_diff(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from pipeline.replay import build_recording, open_viewer
+
+    items: list[tuple[str, Path]] = []
+    files = [Path(t) for t in args.target if t.endswith(".mcap") or Path(t).is_file()]
+    if files:
+        if len(files) != len(args.target):
+            raise UsageError("replay: give either one target or .mcap files, not both")
+        for f in files:
+            if not f.is_file():
+                raise UsageError(f"{f}: file not found")
+            items.append((f.stem, f))
+        name = files[0].stem
+    else:
+        if len(args.target) != 1:
+            raise UsageError("replay: give one target")
+        name = args.target[0]
+        root = resolve(name, _gather_params(args))
+        cache = _cache(args)
+        plan = Runner(cache, None).plan(root)
+        if plan[-1].action != "cached":
+            raise UsageError(f"target '{name}' is not cached ({plan[-1].reason}); run `pipeline run {name}` first")
+        for item in plan[-1:] if args.no_inputs else plan:
+            art = cache.lookup(item.key) if item.key else None
+            if art is not None:
+                items.append((item.node.name, art.mcap))
+    out = args.save or Path(f"{name}.rrd")
+    entities = build_recording(items, out)
+    log(f"replay: {out} ({len(items)} artefacts, {len(entities)} entities)")
+    if args.spawn or args.serve:
+        return open_viewer(out, serve=args.serve)
+    return 0
+
+
 def cmd_stages(args: argparse.Namespace) -> int:
     for spec in iter_specs():
         import dataclasses
@@ -285,7 +329,7 @@ def cmd_stages(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": cmd_run, "show": cmd_show, "status": cmd_status, "ls": cmd_ls, "gc": cmd_gc,
-            "diff": cmd_diff, "stages": cmd_stages}
+            "diff": cmd_diff, "replay": cmd_replay, "stages": cmd_stages}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

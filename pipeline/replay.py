@@ -1,0 +1,240 @@
+"""Replay MCAP artefacts as a Rerun recording with a blueprint.
+
+Logging is driven by the schema of each topic, so every stage's artefact replays without stage-specific code:
+
+* ``foxglove.FrameTransform`` (parent ``world``) -> ``Transform3D`` at ``world/<stage>/<child frame>`` plus a
+  trajectory line; ``CompressedImage``/``RawImage`` and ``CameraCalibration`` of that frame go under it
+  (``.../image``), so images sit in their camera frustums in 3D and show in the 2D views;
+* ``PointCloud`` -> ``Points3D``; ``PoseInFrame`` -> camera centres and viewing directions;
+* ``gsplatvnm.Scalars``/``RobotState``/``RolloutStep`` -> time series under ``metrics/<stage>/...`` and
+  trajectories; ``Episode`` -> start/goal arrows; ``Plan`` -> line strips; ``Grid`` -> a map image;
+* sidecars: meshes (``.glb/.gltf/.obj/.stl`` as ``Asset3D``, ``.ply`` triangle meshes as ``Mesh3D``) and 3DGS PLY
+  splats (``Ellipsoids3D``).
+
+Timelines: ``sim_time`` (the artefact's log time) and ``step`` (message index per topic).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import subprocess
+import sys
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.io import messages as fx
+from pipeline.io.mcap_io import McapReader
+
+YAW_ARROW = 0.3
+
+
+@dataclass
+class _State:
+    rec: Any
+    stage: str
+    images: list[str] = field(default_factory=list)
+    trails: dict[str, list[tuple[float, float, float]]] = field(default_factory=lambda: defaultdict(list))
+    entities: set[str] = field(default_factory=set)
+
+
+def _ent(*parts: str) -> str:
+    return "/".join(p.strip("/").replace(" ", "_") for p in parts if p and p.strip("/"))
+
+
+def _time(st: _State, t_ns: int, step: int) -> None:
+    st.rec.set_time("sim_time", duration=t_ns / 1e9)
+    st.rec.set_time("step", sequence=step)
+
+
+def _log(st: _State, path: str, obj: Any, static: bool = False) -> None:
+    st.entities.add(path)
+    st.rec.log(path, obj, static=static)
+
+
+def _pose2d_arrow(x: float, y: float, yaw: float) -> tuple[list[float], list[float]]:
+    return [x, y, 0.05], [YAW_ARROW * math.cos(yaw), YAW_ARROW * math.sin(yaw), 0.0]
+
+
+def _replay_topic(st: _State, reader: McapReader, topic: str, schema: str) -> None:
+    import rerun as rr
+
+    base = _ent("world", st.stage)
+    step = 0
+    pose_pts: list[list[float]] = []
+    pose_dirs: list[list[float]] = []
+    for step, (t, msg) in enumerate(reader.messages(topic)):
+        _time(st, t, step)
+        if schema == "foxglove.FrameTransform":
+            T = fx.frame_transform_to_matrix(msg)
+            ent = _ent(base, msg.child_frame_id)
+            _log(st, ent, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+            st.trails[ent].append(tuple(T[:3, 3]))
+            _log(st, _ent(base, "trajectory", msg.child_frame_id), rr.LineStrips3D([st.trails[ent]]))
+        elif schema == "foxglove.CompressedImage":
+            ent = _ent(base, msg.frame_id or topic, "image")
+            if ent not in st.images:
+                st.images.append(ent)
+            _log(st, ent, rr.EncodedImage(contents=msg.data, media_type=f"image/{msg.format or 'png'}"))
+        elif schema == "foxglove.RawImage":
+            ent = _ent(base, msg.frame_id or topic, "depth" if msg.encoding == "32FC1" else "raw")
+            if msg.encoding == "32FC1":
+                d = fx.decode_depth(msg)
+                _log(st, ent, rr.DepthImage(np.where(np.isfinite(d), d, 0.0).astype(np.float32), meter=1.0))
+        elif schema == "foxglove.CameraCalibration":
+            K = fx.calibration_to_K(msg)
+            _log(st, _ent(base, msg.frame_id or topic, "image"),
+                 rr.Pinhole(image_from_camera=K, width=msg.width, height=msg.height,
+                            camera_xyz=rr.ViewCoordinates.RDF), static=True)
+        elif schema == "foxglove.PointCloud":
+            xyz, rgb = fx.point_cloud_to_numpy(msg)
+            _log(st, _ent(base, topic), rr.Points3D(xyz, colors=rgb, radii=0.01))
+        elif schema == "foxglove.PoseInFrame":
+            T = fx.pose_to_matrix(msg.pose)
+            pose_pts.append(list(T[:3, 3]))
+            pose_dirs.append(list(0.2 * T[:3, 2]))
+        elif schema == "foxglove.Grid":
+            cells, _origin, _res = fx.grid_to_numpy(msg)
+            _log(st, _ent("maps", st.stage, topic), rr.Image(np.flipud(cells)), static=True)
+        elif schema == "gsplatvnm.Scalars":
+            for k, v in sorted(msg.values.items()):
+                _log(st, _ent("metrics", st.stage, topic, k), rr.Scalars(float(v)))
+        elif schema in ("gsplatvnm.RobotState", "gsplatvnm.RolloutStep"):
+            p = msg.pose_gt
+            ent = _ent(base, topic)
+            st.trails[ent].append((p.x, p.y, 0.05))
+            _log(st, _ent(ent, "path"), rr.LineStrips3D([st.trails[ent]], colors=[255, 200, 0]))
+            o, v = _pose2d_arrow(p.x, p.y, p.yaw)
+            _log(st, _ent(ent, "robot"), rr.Arrows3D(origins=[o], vectors=[v], colors=[255, 120, 0]))
+            _log(st, _ent("metrics", st.stage, topic, "v"), rr.Scalars(msg.v))
+            _log(st, _ent("metrics", st.stage, topic, "w"), rr.Scalars(msg.w))
+            if schema == "gsplatvnm.RolloutStep":
+                if len(msg.distances):
+                    _log(st, _ent("metrics", st.stage, topic, "distance"), rr.Scalars(min(msg.distances)))
+                wp = np.asarray(msg.waypoints, dtype=np.float64).reshape(-1, 2)
+                if len(wp):
+                    c, s = math.cos(p.yaw), math.sin(p.yaw)
+                    world = [(p.x + c * a - s * b, p.y + s * a + c * b, 0.05) for a, b in wp]
+                    _log(st, _ent(ent, "waypoints"), rr.LineStrips3D([[(p.x, p.y, 0.05), *world]],
+                                                                     colors=[0, 200, 255]))
+        elif schema == "gsplatvnm.Episode":
+            ent = _ent(base, topic, str(msg.index))
+            o1, v1 = _pose2d_arrow(msg.start.x, msg.start.y, msg.start.yaw)
+            o2, v2 = _pose2d_arrow(msg.goal.x, msg.goal.y, msg.goal.yaw)
+            _log(st, ent, rr.Arrows3D(origins=[o1, o2], vectors=[v1, v2], colors=[[0, 220, 0], [220, 0, 0]],
+                                      labels=[f"start {msg.index}", f"goal {msg.index}"]), static=True)
+        elif schema == "gsplatvnm.Plan":
+            pts = [(q.x, q.y, 0.1) for q in msg.poses]
+            if pts:
+                _log(st, _ent(base, topic, str(msg.episode)), rr.LineStrips3D([pts], colors=[255, 0, 255]),
+                     static=True)
+    if pose_pts:
+        _log(st, _ent(base, topic), rr.Arrows3D(origins=pose_pts, vectors=pose_dirs, colors=[80, 160, 255]),
+             static=True)
+
+
+def _replay_sidecars(st: _State, reader: McapReader) -> None:
+    import rerun as rr
+
+    for name, rec in sorted(reader.sidecars().items()):
+        path = reader.path.parent / rec["path"]
+        if not path.is_file():
+            continue
+        suffix = path.suffix.lower()
+        ent = _ent("world", st.stage, name)
+        if suffix in (".glb", ".gltf", ".obj", ".stl"):
+            _log(st, ent, rr.Asset3D(path=path), static=True)
+        elif suffix == ".ply":
+            head = path.read_bytes()[:4096]
+            if b"f_dc_0" in head:
+                _log_splat(st, ent, path)
+            elif b"element face" in head:
+                import open3d as o3d
+
+                mesh = o3d.io.read_triangle_mesh(path)
+                cols = np.asarray(mesh.vertex_colors)
+                _log(st, ent, rr.Mesh3D(vertex_positions=np.asarray(mesh.vertices),
+                                        triangle_indices=np.asarray(mesh.triangles),
+                                        vertex_colors=(cols * 255).astype(np.uint8) if len(cols) else None),
+                     static=True)
+
+
+def _log_splat(st: _State, ent: str, path: Path, max_gaussians: int = 50_000) -> None:
+    """A 3DGS PLY as ellipsoids (1 sigma, colour from the DC SH term)."""
+    import rerun as rr
+
+    from pipeline.splat.ply import read_ply  # the 3DGS PLY reader
+
+    g = read_ply(path)
+    means = g.means.detach().numpy()
+    n = len(means)
+    idx = np.arange(n) if n <= max_gaussians else np.linspace(0, n - 1, max_gaussians).astype(np.int64)
+    scales = np.exp(g.log_scales.detach().numpy())[idx]
+    q = g.quats.detach().numpy()[idx]
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    rgb = np.clip(0.5 + 0.28209479177387814 * g.sh0.detach().numpy()[idx, 0, :], 0, 1)
+    _log(st, ent, rr.Ellipsoids3D(centers=means[idx], half_sizes=scales, quaternions=q[:, [1, 2, 3, 0]],
+                                  colors=(rgb * 255).astype(np.uint8), fill_mode=rr.components.FillMode.Solid),
+         static=True)
+
+
+def build_recording(artefacts: list[tuple[str, Path]], save: Path, app_id: str = "gsplatvnm") -> list[str]:
+    """Log MCAP artefacts into a ``.rrd`` file with a blueprint.
+
+    Args:
+        artefacts: ``(stage name, mcap path)`` in dependency order.
+        save: the ``.rrd`` to write.
+
+    Returns:
+        The entity paths logged (sorted).
+
+    Raises:
+        InputError: an artefact is unreadable.
+    """
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    rec = rr.RecordingStream(app_id)
+    rec.save(str(save))
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    states: list[_State] = []
+    for stage, path in artefacts:
+        st = _State(rec=rec, stage=stage)
+        with McapReader(path) as reader:
+            _replay_sidecars(st, reader)
+            for topic, schema in sorted(reader.topics.items()):
+                _replay_topic(st, reader, topic, schema)
+        states.append(st)
+    images = [e for s in states for e in s.images]
+    views2d = [rrb.Spatial2DView(origin=e, name=e.split("/")[-2] if "/" in e else e) for e in images[:3]]
+    right: list[Any] = []
+    if views2d:
+        right.append(rrb.Horizontal(*views2d))
+    right.append(rrb.TimeSeriesView(origin="metrics", name="metrics"))
+    if any(e.startswith("maps") for s in states for e in s.entities):
+        right.append(rrb.Spatial2DView(origin="maps", name="maps"))
+    blueprint = rrb.Blueprint(
+        rrb.Horizontal(rrb.Spatial3DView(origin="world", name="3D"), rrb.Vertical(*right), column_shares=[3, 2]),
+        collapse_panels=True,
+    )
+    rec.send_blueprint(blueprint)
+    rec.flush()
+    rec.disconnect()
+    return sorted({e for s in states for e in s.entities})
+
+
+def rerun_exe() -> str:
+    exe = Path(sys.executable).parent / "rerun"
+    return str(exe) if exe.exists() else (shutil.which("rerun") or "rerun")
+
+
+def open_viewer(rrd: Path, serve: bool = False, port: int = 9090) -> int:
+    """Open the native viewer on ``rrd`` or serve it to a browser (``--serve``); blocks until it exits."""
+    args = [rerun_exe(), str(rrd)]
+    if serve:
+        args += ["--serve-web", "--web-viewer-port", str(port)]
+    return subprocess.call(args)

@@ -1,0 +1,49 @@
+"""pipeline replay: the .rrd verifies with Rerun and holds the expected entity paths."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.cli import main
+from pipeline.geometry import camera_pose, intrinsics_from_fov
+from pipeline.io import messages as fx
+from pipeline.io.mcap_io import McapWriter, timestamp
+from pipeline.io.schemas import pb
+from pipeline.replay import rerun_exe
+
+
+def _artefact(path: Path) -> Path:
+    rng = np.random.default_rng(0)
+    K = intrinsics_from_fov(32, 18, 120.0)
+    with McapWriter(path, {"stage": "explore"}) as w:
+        for i in range(4):
+            t = i * 500_000_000
+            w.write("/camera/image", fx.compressed_image(
+                fx.encode_png(rng.integers(0, 255, (18, 32, 3)).astype(np.uint8)), "png", t, "camera"), t)
+            w.write("/camera/calibration", fx.camera_calibration(K, 32, 18, t, "camera"), t)
+            w.write("/tf", fx.frame_transform(camera_pose(0.2 * i, 0.0, 0.1 * i, 0.4), t, "world", "camera"), t)
+            w.write("/robot", pb.RobotState(timestamp=timestamp(t), step=i, pose_gt=pb.Pose2D(x=0.2 * i), v=0.2), t)
+            w.write("/train/curve", pb.Scalars(timestamp=timestamp(t), step=i, values={"loss": 1.0 / (i + 1)}), t)
+        w.write("/episodes", pb.Episode(timestamp=timestamp(0), index=0, start=pb.Pose2D(x=0.0),
+                                        goal=pb.Pose2D(x=1.0, y=1.0)), 0)
+        w.write("/sfm/points", fx.point_cloud(rng.random((50, 3)), (rng.random((50, 3)) * 255).astype(np.uint8), 0,
+                                              "world"), 0)
+        w.write("/plan", pb.Plan(timestamp=timestamp(0), episode=0, poses=[pb.Pose2D(x=0.0), pb.Pose2D(x=1.0)]), 0)
+    return path
+
+
+def test_replay_rrd_verifies_and_has_entities(tmp_path: Path) -> None:
+    src = _artefact(tmp_path / "explore.mcap")
+    rrd = tmp_path / "out.rrd"
+    assert main(["replay", str(src), "--save", str(rrd), "--cache", str(tmp_path / "c")]) == 0
+    ver = subprocess.run([rerun_exe(), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
+    assert ver.returncode == 0, ver.stdout + ver.stderr
+    printed = subprocess.run([rerun_exe(), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=120)
+    assert printed.returncode == 0
+    for entity in ("/world/explore/camera", "/world/explore/camera/image", "/world/explore/trajectory/camera",
+                   "/world/explore/robot/path", "/metrics/explore/train/curve/loss", "/world/explore/sfm/points",
+                   "/world/explore/episodes/0", "/world/explore/plan/0"):
+        assert f" - {entity} - " in printed.stdout, f"{entity} missing from the recording"

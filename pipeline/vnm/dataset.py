@@ -1,0 +1,337 @@
+"""NoMaD training samples from trajectories, and an importer for the GNM dataset layout.
+
+A trajectory is a sequence of RGB frames with planar poses (x, y, yaw) sampled at a fixed period (0.5 s in
+our simulator, 4 Hz in the GNM datasets). Sampling follows visualnav-transformer ``vint_dataset.py``:
+
+* current index ``curr`` in [context_size ws, T - end_slack - len_traj_pred ws); context curr-3ws..curr;
+* goal offset ~ U{0 .. min(max_dist_cat, (T - 1 - curr) // ws)}; offset 0 is a **negative** (a random frame
+  of another trajectory, distance label max_dist_cat); otherwise goal = curr + offset ws, label = offset;
+* action labels = the next ``len_traj_pred`` positions (every ws frames) in the current robot frame, tail
+  padded with the last pose, divided by ``metric_waypoint_spacing * ws``;
+* action_mask = min_action_distance < distance < max_action_distance and not negative.
+"""
+
+from __future__ import annotations
+
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from PIL import Image
+
+from pipeline.vnm.errors import DatasetError, VnmConfigError
+from pipeline.vnm.images import normalize_images, resize_images
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """One recorded trajectory.
+
+    Attributes:
+        images: (T, H, W, 3) uint8 RGB frames.
+        poses: (T, 3) float64 planar poses (x, y, yaw) in the world frame (metres, radians).
+        metric_waypoint_spacing: metres per frame step at typical speed (label scale; recon 0.25,
+            our sim at full speed 0.125).
+        name: identifier (folder name for GNM imports).
+    """
+
+    images: NDArray[np.uint8]
+    poses: NDArray[np.float64]
+    metric_waypoint_spacing: float
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        """Validate shapes.
+
+        Raises:
+            DatasetError: images/poses of the wrong shape or length.
+        """
+        if self.images.ndim != 4 or self.images.shape[-1] != 3 or self.images.dtype != np.uint8:
+            raise DatasetError(
+                f"trajectory {self.name!r}: images must be uint8 (T, H, W, 3), "
+                f"got {self.images.dtype} {self.images.shape}"
+            )
+        if self.poses.shape != (self.images.shape[0], 3):
+            raise DatasetError(
+                f"trajectory {self.name!r}: poses must be ({self.images.shape[0]}, 3), got {self.poses.shape}"
+            )
+        if not self.metric_waypoint_spacing > 0:
+            raise DatasetError(f"trajectory {self.name!r}: metric_waypoint_spacing must be > 0")
+
+    def __len__(self) -> int:
+        """Number of frames."""
+        return int(self.images.shape[0])
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """Sampling parameters (defaults: ``nomad.yaml`` / ``data_config.yaml``).
+
+    Attributes:
+        context_size: past frames in the context.
+        len_traj_pred: predicted waypoints.
+        waypoint_spacing: frames between waypoints/context frames.
+        max_dist_cat: largest goal offset (frames / ws) and the negatives' distance label.
+        min_action_distance: action loss only for distance > this.
+        max_action_distance: action loss only for distance < this.
+        end_slack: frames skipped at the end of each trajectory.
+        negative_mining: offset 0 draws a negative goal (ViNG style).
+        negatives_other_traj: draw negatives from a different trajectory when there is more than one.
+        image_size: (w, h) network input.
+        crop_aspect: centre-crop aspect before resizing (None = plain resize; NoMaD training uses 4/3).
+    """
+
+    context_size: int = 3
+    len_traj_pred: int = 8
+    waypoint_spacing: int = 1
+    max_dist_cat: int = 20
+    min_action_distance: int = 3
+    max_action_distance: int = 20
+    end_slack: int = 0
+    negative_mining: bool = True
+    negatives_other_traj: bool = True
+    image_size: tuple[int, int] = (96, 96)
+    crop_aspect: float | None = None
+
+    def __post_init__(self) -> None:
+        """Raises:
+        VnmConfigError: a non-positive size or spacing.
+        """
+        for name in ("len_traj_pred", "waypoint_spacing", "max_dist_cat"):
+            if getattr(self, name) < 1:
+                raise VnmConfigError(f"DatasetConfig.{name} must be >= 1")
+        if self.context_size < 0 or self.end_slack < 0:
+            raise VnmConfigError("DatasetConfig.context_size and end_slack must be >= 0")
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A training batch.
+
+    Attributes:
+        obs: (B, 3 (context_size + 1), h, w) float normalised context frames, oldest first.
+        goal: (B, 3, h, w) float normalised goal images.
+        actions: (B, len_traj_pred, 2) future positions in spacing units (robot frame).
+        distance: (B,) float temporal distance labels.
+        action_mask: (B,) float 1 where the action loss applies.
+        negative: (B,) bool negatives.
+    """
+
+    obs: torch.Tensor
+    goal: torch.Tensor
+    actions: torch.Tensor
+    distance: torch.Tensor
+    action_mask: torch.Tensor
+    negative: torch.Tensor
+
+
+def to_local(positions: NDArray[np.float64], origin: NDArray[np.float64], yaw: float) -> NDArray[np.float64]:
+    """World positions -> robot frame (x forward, y left) of a pose at ``origin`` with heading ``yaw``.
+
+    Args:
+        positions: (N, 2) world xy.
+        origin: (2,) robot xy.
+        yaw: robot heading (rad).
+
+    Returns:
+        (N, 2) local xy.
+    """
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, -s], [s, c]])
+    out: NDArray[np.float64] = (positions - origin) @ rot
+    return out
+
+
+@dataclass
+class NomadDataset:
+    """Sampling index + resized image cache over a list of trajectories.
+
+    Args:
+        trajectories: the source trajectories (at least one with enough frames).
+        cfg: sampling parameters.
+    """
+
+    trajectories: list[Trajectory]
+    cfg: DatasetConfig = field(default_factory=DatasetConfig)
+
+    def __post_init__(self) -> None:
+        """Build the index and the uint8 image cache.
+
+        Raises:
+            DatasetError: no trajectory yields a sample.
+        """
+        c = self.cfg
+        ws = c.waypoint_spacing
+        self._images = [resize_images(t.images, c.image_size, c.crop_aspect) for t in self.trajectories]
+        index: list[tuple[int, int, int]] = []
+        for ti, traj in enumerate(self.trajectories):
+            n = len(traj)
+            begin = c.context_size * ws
+            end = n - c.end_slack - c.len_traj_pred * ws
+            for curr in range(begin, end):
+                max_off = min(c.max_dist_cat, (n - 1 - curr) // ws)
+                index.append((ti, curr, max_off))
+        if not index:
+            raise DatasetError(
+                "trajectories: no samples; each trajectory needs more than "
+                f"{c.context_size * ws + c.len_traj_pred * ws + c.end_slack} frames"
+            )
+        self.index = index
+
+    def __len__(self) -> int:
+        """Number of (trajectory, current frame) samples."""
+        return len(self.index)
+
+    def _actions(self, traj: Trajectory, curr: int) -> NDArray[np.float64]:
+        c = self.cfg
+        ws = c.waypoint_spacing
+        idx = np.minimum(curr + ws * np.arange(c.len_traj_pred + 1), len(traj) - 1)
+        pos = traj.poses[idx, :2]
+        local = to_local(pos, traj.poses[curr, :2], float(traj.poses[curr, 2]))
+        out: NDArray[np.float64] = local[1:] / (traj.metric_waypoint_spacing * ws)
+        return out
+
+    def _negative(self, ti: int, rng: np.random.Generator) -> tuple[int, int]:
+        n_traj = len(self.trajectories)
+        if self.cfg.negatives_other_traj and n_traj > 1:
+            tj = int(rng.integers(0, n_traj - 1))
+            tj = tj + 1 if tj >= ti else tj
+        else:
+            tj = int(rng.integers(0, n_traj))
+        return tj, int(rng.integers(0, len(self.trajectories[tj])))
+
+    def get(
+        self, i: int, rng: np.random.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor, NDArray[np.float64], float, float, bool]:
+        """One sample.
+
+        Args:
+            i: index into :attr:`index`.
+            rng: RNG for the goal draw.
+
+        Returns:
+            (obs uint8 (3 (c + 1), h, w), goal uint8 (3, h, w), actions (T, 2), distance, action_mask,
+            is_negative).
+        """
+        c = self.cfg
+        ws = c.waypoint_spacing
+        ti, curr, max_off = self.index[i]
+        traj = self.trajectories[ti]
+        ctx = [curr - k * ws for k in range(c.context_size, -1, -1)]
+        obs = self._images[ti][ctx].reshape(-1, *self._images[ti].shape[-2:])
+        lo = 0 if c.negative_mining else 1
+        off = int(rng.integers(lo, max(max_off, lo) + 1))
+        negative = off == 0
+        if negative:
+            tj, gt = self._negative(ti, rng)
+            goal = self._images[tj][gt]
+            dist = float(c.max_dist_cat)
+        else:
+            goal = self._images[ti][curr + off * ws]
+            dist = float(off)
+        mask = float(c.min_action_distance < dist < c.max_action_distance and not negative)
+        return obs, goal, self._actions(traj, curr), dist, mask, negative
+
+    def batch(self, indices: NDArray[np.int64], rng: np.random.Generator) -> Batch:
+        """Collate samples into a :class:`Batch` (images normalised here).
+
+        Args:
+            indices: (B,) sample indices.
+            rng: RNG for the goal draws.
+
+        Returns:
+            The batch.
+        """
+        items = [self.get(int(i), rng) for i in indices]
+        return Batch(
+            obs=normalize_images(
+                torch.stack([it[0] for it in items]).reshape(len(items), -1, 3, *items[0][0].shape[-2:])
+            ).flatten(1, 2),
+            goal=normalize_images(torch.stack([it[1] for it in items])),
+            actions=torch.tensor(np.stack([it[2] for it in items]), dtype=torch.float32),
+            distance=torch.tensor([it[3] for it in items], dtype=torch.float32),
+            action_mask=torch.tensor([it[4] for it in items], dtype=torch.float32),
+            negative=torch.tensor([it[5] for it in items], dtype=torch.bool),
+        )
+
+
+def load_gnm_trajectory(folder: str | Path, metric_waypoint_spacing: float) -> Trajectory:
+    """Read one GNM-layout trajectory: ``traj_data.pkl`` ({"position", "yaw"}) + ``{0..T-1}.jpg``.
+
+    Args:
+        folder: the trajectory folder.
+        metric_waypoint_spacing: metres per frame of that dataset (recon 0.25, go_stanford 0.12, ...).
+
+    Returns:
+        The trajectory (images in frame order, poses (T, 3)).
+
+    Raises:
+        DatasetError: missing/invalid ``traj_data.pkl``, missing frames or inconsistent image sizes.
+    """
+    d = Path(folder)
+    pkl = d / "traj_data.pkl"
+    if not pkl.is_file():
+        raise DatasetError(f"{pkl}: missing traj_data.pkl")
+    try:
+        with pkl.open("rb") as f:
+            data = pickle.load(f)  # noqa: S301 - the GNM layout is a pickle by definition
+    except Exception as exc:  # noqa: BLE001
+        raise DatasetError(f"{pkl}: unreadable ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(data, dict) or "position" not in data or "yaw" not in data:
+        raise DatasetError(f"{pkl}: expected a dict with 'position' and 'yaw'")
+    pos = np.asarray(data["position"], dtype=np.float64)
+    yaw = np.asarray(data["yaw"], dtype=np.float64).reshape(-1)
+    if pos.ndim != 2 or pos.shape[1] < 2 or yaw.shape[0] != pos.shape[0]:
+        raise DatasetError(
+            f"{pkl}: 'position' must be (T, 2) and 'yaw' (T,), got {pos.shape} and {yaw.shape}"
+        )
+    frames = []
+    size: tuple[int, int] | None = None
+    for i in range(pos.shape[0]):
+        p = d / f"{i}.jpg"
+        if not p.is_file():
+            raise DatasetError(f"{p}: missing frame {i} of {pos.shape[0]}")
+        with Image.open(p) as im:
+            arr = np.asarray(im.convert("RGB"), dtype=np.uint8)
+        if size is None:
+            size = arr.shape[:2]
+        elif arr.shape[:2] != size:
+            raise DatasetError(f"{p}: image size {arr.shape[:2]} differs from frame 0 {size}")
+        frames.append(arr)
+    poses = np.concatenate([pos[:, :2], yaw[:, None]], axis=1)
+    return Trajectory(np.stack(frames), poses, metric_waypoint_spacing, name=d.name)
+
+
+def load_gnm_dataset(
+    root: str | Path, metric_waypoint_spacing: float, split_file: str | Path | None = None
+) -> list[Trajectory]:
+    """Import a GNM-layout dataset folder (``<root>/<traj>/traj_data.pkl`` + numbered JPEGs).
+
+    Args:
+        root: dataset folder.
+        metric_waypoint_spacing: metres per frame of that dataset.
+        split_file: optional ``traj_names.txt`` (one trajectory folder name per line); default all sub-folders
+            holding a ``traj_data.pkl``, sorted by name.
+
+    Returns:
+        Trajectories in split/sorted order.
+
+    Raises:
+        DatasetError: missing root, empty dataset, or a bad trajectory.
+    """
+    r = Path(root)
+    if not r.is_dir():
+        raise DatasetError(f"{r}: dataset folder not found")
+    if split_file is not None:
+        sp = Path(split_file)
+        if not sp.is_file():
+            raise DatasetError(f"{sp}: split file not found")
+        names = [ln.strip() for ln in sp.read_text().splitlines() if ln.strip()]
+    else:
+        names = sorted(p.name for p in r.iterdir() if (p / "traj_data.pkl").is_file())
+    if not names:
+        raise DatasetError(f"{r}: no trajectories (no */traj_data.pkl)")
+    return [load_gnm_trajectory(r / n, metric_waypoint_spacing) for n in names]

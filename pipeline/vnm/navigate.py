@@ -1,0 +1,316 @@
+"""NoMaD navigation loop over a target image sequence (topological map), independent of the simulator.
+
+Each :meth:`Navigator.step` (one control tick):
+
+1. push the observation into the context queue (the first frame fills the whole queue);
+2. localise: predicted temporal distance from the observation to every target in a window around the last
+   closest node (``radius`` nodes either side; all nodes after tracking was lost); closest = argmin;
+3. subgoal = closest node, or the next node once the closest is within ``close_threshold`` (VNT rule; set
+   it to ``inf`` to always aim at the next node);
+4. sample ``num_samples`` waypoint sets for the subgoal by DDPM, decode to metres in the robot frame and
+   select one (the first, as VNT, or the medoid);
+5. turn the waypoints into (v, w) with MPPI (or VNT's PD rule on one waypoint);
+6. goal reached = localised at the last node with predicted distance < ``reach_threshold`` for
+   ``reach_patience`` consecutive ticks; lost = minimum predicted distance > ``lost_threshold`` for
+   ``lost_patience`` consecutive ticks, in which case the next tick re-localises over all nodes (reported
+   so that the caller can also re-plan).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from pipeline.vnm.diffusion import DDPMScheduler, naction_to_waypoints
+from pipeline.vnm.errors import InputShapeError, VnmConfigError
+from pipeline.vnm.images import preprocess
+from pipeline.vnm.model import NoMaD
+from pipeline.vnm.mppi import MPPI, MPPIConfig
+
+
+@dataclass(frozen=True)
+class NavigatorConfig:
+    """Navigation-loop parameters.
+
+    Attributes:
+        radius: localisation window half-width (nodes).
+        close_threshold: advance the subgoal to the next node when the closest node's distance is below this.
+        num_samples: diffusion samples per tick.
+        selection: "first" (VNT) or "medoid" (sample with the least summed distance to the others).
+        metres_per_unit: metres per waypoint unit; for our own checkpoints use the training data's
+            metric_waypoint_spacing x waypoint_spacing (sim at full speed: 0.25 m/s x 0.5 s = 0.125); the VNT
+            deployment of the official nomad.pth uses MAX_V / RATE = 0.05.
+        waypoint_dt: seconds between predicted waypoints (training-data frame period).
+        controller: "mppi" or "pd" (VNT pd_controller on waypoint ``pd_waypoint``).
+        pd_waypoint: waypoint index used by the PD rule.
+        reach_threshold: predicted distance to the last node that counts as arrived.
+        reach_patience: consecutive ticks at the goal needed for ``reached``.
+        lost_threshold: minimum predicted distance above which a tick counts as lost.
+        lost_patience: consecutive lost ticks before ``lost`` is reported and a global re-localisation runs.
+        batch_nodes: targets encoded per forward pass (bounds memory during global re-localisation).
+        crop_aspect: centre-crop aspect before resizing (must match training).
+        seed: seed of the diffusion sampling (tick t uses seed + t).
+        mppi: MPPI parameters.
+    """
+
+    radius: int = 4
+    close_threshold: float = 3.0
+    num_samples: int = 8
+    selection: str = "first"
+    metres_per_unit: float = 0.125
+    waypoint_dt: float = 0.5
+    controller: str = "mppi"
+    pd_waypoint: int = 2
+    reach_threshold: float = 3.0
+    reach_patience: int = 2
+    lost_threshold: float = 15.0
+    lost_patience: int = 5
+    batch_nodes: int = 16
+    crop_aspect: float | None = None
+    seed: int = 0
+    mppi: MPPIConfig = field(default_factory=MPPIConfig)
+
+    def __post_init__(self) -> None:
+        """Raises:
+        VnmConfigError: a field out of range (named).
+        """
+        if self.selection not in ("first", "medoid"):
+            raise VnmConfigError(
+                f"NavigatorConfig.selection must be 'first' or 'medoid', got {self.selection!r}"
+            )
+        if self.controller not in ("mppi", "pd"):
+            raise VnmConfigError(
+                f"NavigatorConfig.controller must be 'mppi' or 'pd', got {self.controller!r}"
+            )
+        if self.radius < 0 or self.num_samples < 1 or self.batch_nodes < 1:
+            raise VnmConfigError(
+                "NavigatorConfig.radius >= 0, num_samples >= 1 and batch_nodes >= 1 required"
+            )
+        if self.reach_patience < 1 or self.lost_patience < 1:
+            raise VnmConfigError("NavigatorConfig.reach_patience and lost_patience must be >= 1")
+
+
+@dataclass(frozen=True)
+class NavStep:
+    """Result of one tick.
+
+    Attributes:
+        v: linear speed command (m/s).
+        w: angular speed command (rad/s).
+        waypoints: (8, 2) selected waypoints in the robot frame (m).
+        samples: (num_samples, 8, 2) all sampled waypoint sets (m).
+        closest_node: localised target index.
+        subgoal_idx: target index used as the goal.
+        distances: (W,) predicted temporal distances to targets window_start .. window_start + W - 1.
+        window_start: first target index of the window.
+        reached: goal-reached rule fired.
+        lost: tracking-lost rule fired (a global re-localisation runs on the next tick).
+        relocalized: this tick searched all targets.
+    """
+
+    v: float
+    w: float
+    waypoints: NDArray[np.float64]
+    samples: NDArray[np.float64]
+    closest_node: int
+    subgoal_idx: int
+    distances: NDArray[np.float64]
+    window_start: int
+    reached: bool
+    lost: bool
+    relocalized: bool
+
+
+def pd_control(waypoint: NDArray[np.float64], dt: float, v_max: float, w_max: float) -> tuple[float, float]:
+    """VNT ``pd_controller``: reach ``waypoint`` in ``dt`` seconds, clipped to the limits (no reversing).
+
+    Args:
+        waypoint: (2,) robot-frame target (m).
+        dt: time to reach it (s).
+        v_max: maximum linear speed.
+        w_max: maximum angular speed.
+
+    Returns:
+        (v, w).
+    """
+    dx, dy = float(waypoint[0]), float(waypoint[1])
+    if abs(dx) < 1e-8:
+        v, w = 0.0, math.copysign(math.pi / (2 * dt), dy) if abs(dy) > 1e-8 else 0.0
+    else:
+        v, w = dx / dt, math.atan(dy / dx) / dt
+    return float(np.clip(v, 0.0, v_max)), float(np.clip(w, -w_max, w_max))
+
+
+class Navigator:
+    """Stateful navigation loop; one :meth:`step` per observation."""
+
+    def __init__(
+        self,
+        model: NoMaD,
+        targets: NDArray[np.uint8],
+        cfg: NavigatorConfig | None = None,
+        start_node: int = 0,
+    ) -> None:
+        """Prepare the loop.
+
+        Args:
+            model: NoMaD (used in eval mode, no gradients).
+            targets: (N, H, W, 3) uint8 RGB target sequence; the last image is the goal.
+            cfg: loop parameters.
+            start_node: initial closest node.
+
+        Raises:
+            InputShapeError: targets not (N, H, W, 3) uint8 with N >= 1.
+            VnmConfigError: start_node out of range.
+        """
+        t = np.asarray(targets)
+        if t.ndim != 4 or t.shape[-1] != 3 or t.dtype != np.uint8 or t.shape[0] < 1:
+            raise InputShapeError(f"targets: expected uint8 (N, H, W, 3), got {t.dtype} {t.shape}")
+        if not 0 <= start_node < t.shape[0]:
+            raise VnmConfigError(f"start_node: {start_node} outside [0, {t.shape[0]})")
+        self.cfg = cfg or NavigatorConfig()
+        self.model = model.eval()
+        self.mcfg = model.config
+        self.targets = preprocess(t, self.mcfg.image_size, self.cfg.crop_aspect)
+        self.scheduler = DDPMScheduler(self.mcfg.num_diffusion_iters)
+        self.mppi = MPPI(self.cfg.mppi)
+        self.start_node = start_node
+        self.reset(start_node)
+
+    @property
+    def num_nodes(self) -> int:
+        """Number of targets."""
+        return int(self.targets.shape[0])
+
+    def reset(self, start_node: int | None = None) -> None:
+        """Start a new episode (clears the context queue, counters and the MPPI warm start)."""
+        self.closest = self.start_node if start_node is None else start_node
+        self.queue: deque[torch.Tensor] = deque(maxlen=self.mcfg.context_size + 1)
+        self.tokens: deque[torch.Tensor] = deque(maxlen=self.mcfg.context_size + 1)
+        self.tick = 0
+        self.reach_count = 0
+        self.lost_count = 0
+        self.relocalize_next = False
+        self.mppi.reset()
+
+    def relocalize(self) -> None:
+        """Search all targets on the next tick (e.g. after the caller re-planned)."""
+        self.relocalize_next = True
+
+    @torch.inference_mode()
+    def _distances(self, obs: torch.Tensor, start: int, end: int) -> tuple[torch.Tensor, torch.Tensor]:
+        ve = self.model.vision_encoder
+        obs_tok = torch.stack(list(self.tokens), dim=1)  # (1, c + 1, D): cached per frame, shared by nodes
+        conds, dists = [], []
+        for s in range(start, end, self.cfg.batch_nodes):
+            e = min(end, s + self.cfg.batch_nodes)
+            n = e - s
+            goal_tok = ve.encode_goal(obs.expand(n, -1, -1, -1), self.targets[s:e])
+            cond = ve.fuse(obs_tok.expand(n, -1, -1), goal_tok, torch.zeros(n, dtype=torch.long))
+            conds.append(cond)
+            dists.append(self.model.dist_pred_net(cond).squeeze(-1))
+        return torch.cat(conds), torch.cat(dists)
+
+    @torch.inference_mode()
+    def sample_waypoints(self, cond: torch.Tensor, seed: int) -> NDArray[np.float64]:
+        """Diffusion-sample waypoint sets for one context vector.
+
+        Args:
+            cond: (D,) observation/goal context.
+            seed: sampling seed.
+
+        Returns:
+            (num_samples, len_traj_pred, 2) waypoints in metres (robot frame).
+        """
+        k = self.cfg.num_samples
+        gen = torch.Generator().manual_seed(seed)
+        net = self.model.noise_pred_net
+        steps = self.scheduler.timesteps
+        # The condition is shared by all samples: FiLM biases once per step (not per sample and network call).
+        films = net.precompute_film(steps, cond)
+        row = {int(t): i for i, t in enumerate(steps.tolist())}
+
+        def eps_fn(x: torch.Tensor, t: int) -> torch.Tensor:
+            i = row[t]
+            return net.forward_film(x, [f[i : i + 1] for f in films])
+
+        nact = self.scheduler.sample(eps_fn, (k, self.mcfg.len_traj_pred, 2), gen)
+        wp = naction_to_waypoints(nact) * self.cfg.metres_per_unit
+        return wp.double().numpy()
+
+    def _select(self, samples: NDArray[np.float64]) -> NDArray[np.float64]:
+        if self.cfg.selection == "first" or samples.shape[0] == 1:
+            return samples[0]
+        flat = samples.reshape(samples.shape[0], -1)
+        d = np.linalg.norm(flat[:, None] - flat[None], axis=-1).sum(axis=1)
+        return samples[int(np.argmin(d))]
+
+    def step(self, obs_rgb: NDArray[np.uint8]) -> NavStep:
+        """Run one control tick.
+
+        Args:
+            obs_rgb: (H, W, 3) uint8 current camera image.
+
+        Returns:
+            The tick's commands and diagnostics.
+
+        Raises:
+            InputShapeError: not a uint8 (H, W, 3) image.
+        """
+        o = np.asarray(obs_rgb)
+        if o.ndim != 3 or o.shape[-1] != 3 or o.dtype != np.uint8:
+            raise InputShapeError(f"obs_rgb: expected uint8 (H, W, 3), got {o.dtype} {o.shape}")
+        cfg = self.cfg
+        frame = preprocess(o, self.mcfg.image_size, cfg.crop_aspect)[0]
+        with torch.inference_mode():
+            token = self.model.vision_encoder.encode_frames(frame[None])
+        reps = 1 if self.queue else self.mcfg.context_size + 1
+        self.queue.extend([frame] * reps)
+        self.tokens.extend([token] * reps)
+        obs = torch.cat(list(self.queue), dim=0)[None]
+        n = self.num_nodes
+        relocalized = self.relocalize_next
+        if relocalized:
+            start, end = 0, n
+            self.relocalize_next = False
+        else:
+            start, end = max(self.closest - cfg.radius, 0), min(self.closest + cfg.radius + 1, n)
+        conds, dists_t = self._distances(obs, start, end)
+        dists = dists_t.double().numpy()
+        min_idx = int(np.argmin(dists))
+        d_min = float(dists[min_idx])
+        self.closest = start + min_idx
+        sg = min(min_idx + int(d_min < cfg.close_threshold), end - start - 1)
+        samples = self.sample_waypoints(conds[sg], cfg.seed + self.tick)
+        wp = self._select(samples)
+        if cfg.controller == "mppi":
+            v, w = self.mppi.command(wp, cfg.waypoint_dt)
+        else:
+            k = min(cfg.pd_waypoint, wp.shape[0] - 1)
+            v, w = pd_control(wp[k], (k + 1) * cfg.waypoint_dt, cfg.mppi.v_max, cfg.mppi.w_max)
+        at_goal = self.closest == n - 1 and d_min < cfg.reach_threshold
+        self.reach_count = self.reach_count + 1 if at_goal else 0
+        self.lost_count = self.lost_count + 1 if d_min > cfg.lost_threshold else 0
+        lost = self.lost_count >= cfg.lost_patience
+        if lost:
+            self.relocalize_next = True
+            self.lost_count = 0
+        self.tick += 1
+        return NavStep(
+            v=v,
+            w=w,
+            waypoints=wp,
+            samples=samples,
+            closest_node=self.closest,
+            subgoal_idx=start + sg,
+            distances=dists,
+            window_start=start,
+            reached=self.reach_count >= cfg.reach_patience,
+            lost=lost,
+            relocalized=relocalized,
+        )

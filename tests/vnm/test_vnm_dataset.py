@@ -1,0 +1,128 @@
+"""Training-sample construction (labels, negatives, masks) and the GNM layout importer."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from pipeline.vnm.dataset import DatasetConfig, NomadDataset, Trajectory, load_gnm_dataset, to_local
+from pipeline.vnm.errors import DatasetError
+from pipeline.vnm.images import normalize_images, preprocess, resize_images
+
+
+def straight(n: int, yaw: float, name: str, value: int) -> Trajectory:
+    """Constant-heading drive, 0.1 m per frame; frame i is a flat image of brightness value + i."""
+    d = np.array([np.cos(yaw), np.sin(yaw)])
+    pos = np.arange(n)[:, None] * 0.1 * d + np.array([1.0, -2.0])
+    poses = np.concatenate([pos, np.full((n, 1), yaw)], axis=1)
+    imgs = np.stack([np.full((16, 16, 3), value + i, dtype=np.uint8) for i in range(n)])
+    return Trajectory(imgs, poses, metric_waypoint_spacing=0.1, name=name)
+
+
+def test_labels_context_and_masks() -> None:
+    trajs = [straight(30, np.pi / 2, "a", 0), straight(30, 0.0, "b", 100)]
+    cfg = DatasetConfig(image_size=(16, 16))
+    ds = NomadDataset(trajs, cfg)
+    # curr in [3, 30 - 8) per trajectory
+    assert len(ds) == 2 * (30 - 8 - 3)
+    rng = np.random.default_rng(0)
+    seen_neg = seen_pos = 0
+    for i in range(len(ds)):
+        obs, goal, actions, dist, mask, neg = ds.get(i, rng)
+        ti, curr, max_off = ds.index[i]
+        assert max_off == min(20, 29 - curr)
+        # waypoints: 1..8 units straight ahead in the robot frame, whatever the world heading
+        assert np.allclose(actions, np.stack([np.arange(1, 9), np.zeros(8)], 1), atol=1e-9)
+        # context: frames curr-3 .. curr, oldest first
+        base = 100 * ti
+        assert obs.shape == (12, 16, 16)
+        assert [int(obs[3 * k, 0, 0]) for k in range(4)] == [base + curr - 3 + k for k in range(4)]
+        g = int(goal[0, 0, 0])
+        if neg:
+            seen_neg += 1
+            assert dist == 20.0 and mask == 0.0
+            assert (g >= 100) != (ti == 1)  # negatives come from the other trajectory
+        else:
+            seen_pos += 1
+            assert g - base == curr + int(dist) and 1 <= dist <= max_off
+            assert mask == float(3 < dist < 20)
+    assert seen_neg > 0 and seen_pos > 0
+    batch = ds.batch(np.arange(5), np.random.default_rng(1))
+    assert batch.obs.shape == (5, 12, 16, 16) and batch.goal.shape == (5, 3, 16, 16)
+    assert (
+        batch.actions.shape == (5, 8, 2) and batch.distance.shape == (5,) and batch.action_mask.shape == (5,)
+    )
+    assert torch.allclose(
+        batch.obs[0, :3], normalize_images(resize_images(trajs[0].images[0:1], (16, 16)))[0]
+    )
+
+
+def test_labels_when_robot_stops_and_turns() -> None:
+    # Robot stops and turns in place at the end: later labels stay at the stop position.
+    n = 14
+    poses = np.zeros((n, 3))
+    poses[:, 0] = np.minimum(np.arange(n), 10) * 0.1
+    poses[:, 2] = np.where(np.arange(n) > 10, 1.0, 0.0)
+    t = Trajectory(np.zeros((n, 8, 8, 3), np.uint8), poses, 0.1)
+    ds = NomadDataset([t], DatasetConfig(image_size=(8, 8), negative_mining=False))
+    _, _, actions, _, _, _ = ds.get(len(ds) - 1, np.random.default_rng(0))  # curr = 5
+    assert np.allclose(actions[:, 0], [1, 2, 3, 4, 5, 5, 5, 5])
+    assert np.allclose(to_local(np.array([[0.0, 1.0]]), np.zeros(2), np.pi / 2), [[1.0, 0.0]])
+
+
+def test_dataset_errors() -> None:
+    with pytest.raises(DatasetError, match="poses"):
+        Trajectory(np.zeros((5, 8, 8, 3), np.uint8), np.zeros((4, 3)), 0.1, name="x")
+    with pytest.raises(DatasetError, match="no samples"):
+        NomadDataset([straight(8, 0.0, "short", 0)], DatasetConfig(image_size=(16, 16)))
+
+
+def write_gnm(root: Path, name: str, n: int, seed: int, yaw_2d: bool) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    d = root / name
+    d.mkdir(parents=True)
+    pos = np.cumsum(rng.normal(0, 0.1, (n, 2)), axis=0)
+    yaw = rng.uniform(-np.pi, np.pi, (n, 1) if yaw_2d else (n,))
+    with (d / "traj_data.pkl").open("wb") as f:
+        pickle.dump({"position": pos, "yaw": yaw}, f)
+    for i in range(n):
+        img = np.full((12, 16, 3), (10 * i) % 250, np.uint8)
+        img[:, :, 1] = seed * 40
+        Image.fromarray(img).save(d / f"{i}.jpg", quality=95)
+    return pos, yaw.reshape(-1)
+
+
+def test_gnm_importer(tmp_path: Path) -> None:
+    pa, ya = write_gnm(tmp_path, "traj_a", 12, 1, yaw_2d=True)
+    pb, yb = write_gnm(tmp_path, "traj_b", 9, 2, yaw_2d=False)
+    (tmp_path / "notes").mkdir()  # a folder without traj_data.pkl is ignored
+    trajs = load_gnm_dataset(tmp_path, metric_waypoint_spacing=0.25)
+    assert [t.name for t in trajs] == ["traj_a", "traj_b"]
+    assert np.allclose(trajs[0].poses[:, :2], pa) and np.allclose(trajs[0].poses[:, 2], ya)
+    assert np.allclose(trajs[1].poses[:, 2], yb)
+    assert trajs[0].images.shape == (12, 12, 16, 3)
+    assert abs(int(trajs[0].images[5, 0, 0, 0]) - 50) <= 3 and abs(int(trajs[1].images[0, 0, 0, 1]) - 80) <= 3
+    split = tmp_path / "traj_names.txt"
+    split.write_text("traj_b\n")
+    assert [t.name for t in load_gnm_dataset(tmp_path, 0.25, split_file=split)] == ["traj_b"]
+    (tmp_path / "traj_b" / "4.jpg").unlink()
+    with pytest.raises(DatasetError, match="4.jpg"):
+        load_gnm_dataset(tmp_path, 0.25)
+    with pytest.raises(DatasetError, match="not found"):
+        load_gnm_dataset(tmp_path / "missing", 0.25)
+
+
+def test_preprocess_shapes_and_crop() -> None:
+    img = np.zeros((90, 160, 3), np.uint8)
+    img[:, :20] = 255  # left border only: removed by a 4:3 centre crop
+    x = preprocess(img, (32, 24), crop_aspect=4 / 3)
+    assert x.shape == (1, 3, 24, 32) and x.dtype == torch.float32
+    assert torch.allclose(x, preprocess(np.zeros((90, 160, 3), np.uint8), (32, 24), 4 / 3))
+    assert not torch.allclose(
+        preprocess(img, (32, 24)), preprocess(np.zeros((90, 160, 3), np.uint8), (32, 24))
+    )

@@ -1,0 +1,120 @@
+"""Navigation loop: shapes, windowed localisation, subgoal rule, goal-reached and tracking-lost rules."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.vnm.errors import InputShapeError, VnmConfigError
+from pipeline.vnm.model import NoMaD, build_model_seeded
+from pipeline.vnm.navigate import Navigator, NavigatorConfig, pd_control
+
+
+def constant_distance(model: NoMaD, value: float) -> NoMaD:
+    """Set the distance head to predict ``value`` for every input (real weights, no patching)."""
+    last = model.dist_pred_net.network[4]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(value)
+    return model
+
+
+@pytest.fixture()
+def model(tiny_config) -> NoMaD:  # type: ignore[no-untyped-def]
+    return build_model_seeded(tiny_config, 0).eval()
+
+
+def test_step_shapes_and_window(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    targets = tiny_trajectories[0].images[::3]  # 10 nodes, 32x32
+    nav = Navigator(model, targets, NavigatorConfig(radius=2, num_samples=4), start_node=5)
+    out = nav.step(tiny_trajectories[0].images[14])
+    assert out.window_start == 3 and out.distances.shape == (5,)
+    assert out.waypoints.shape == (8, 2) and out.samples.shape == (4, 8, 2)
+    assert np.array_equal(out.waypoints, out.samples[0])  # VNT selection: the first sample
+    assert out.closest_node == 3 + int(np.argmin(out.distances))
+    assert out.subgoal_idx in (out.closest_node, out.closest_node + 1)
+    assert 0.0 <= out.v <= 0.25 and -0.5 <= out.w <= 0.5
+    assert not out.relocalized and len(nav.queue) == 4
+    nav.step(tiny_trajectories[0].images[15])
+    assert len(nav.queue) == 4
+
+
+def test_distances_match_the_official_forward(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    """The navigator's shared-obs batching equals NoMaD.forward on repeated observations."""
+    targets = tiny_trajectories[1].images[:6]
+    nav = Navigator(model, targets, NavigatorConfig(radius=10, num_samples=1))
+    for i in (2, 5, 9):  # distinct frames: the per-frame token cache must match a fresh encoding
+        out = nav.step(tiny_trajectories[1].images[i])
+    obs = torch.cat(list(nav.queue), dim=0)[None].expand(6, -1, -1, -1)
+    with torch.inference_mode():
+        cond = model(
+            "vision_encoder", obs_img=obs, goal_img=nav.targets, input_goal_mask=torch.zeros(6).long()
+        )
+        ref = model("dist_pred_net", obsgoal_cond=cond).squeeze(-1).double().numpy()
+    assert np.allclose(out.distances, ref, atol=1e-4)
+
+
+def test_navigation_is_seeded(tiny_config, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    targets = tiny_trajectories[0].images[:8]
+    runs = []
+    for _ in range(2):
+        nav = Navigator(build_model_seeded(tiny_config, 0), targets, NavigatorConfig(seed=7, num_samples=3))
+        runs.append([nav.step(img) for img in tiny_trajectories[0].images[:3]])
+    for a, b in zip(*runs, strict=True):
+        assert np.array_equal(a.samples, b.samples) and (a.v, a.w) == (b.v, b.w)
+    # different ticks use different noise
+    assert not np.array_equal(runs[0][0].samples, runs[0][1].samples)
+
+
+def test_goal_reached_rule(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    targets = tiny_trajectories[0].images[:5]
+    constant_distance(model, 1.0)
+    nav = Navigator(model, targets, NavigatorConfig(radius=0, reach_patience=2, num_samples=1), start_node=4)
+    first = nav.step(targets[4])
+    second = nav.step(targets[4])
+    assert first.closest_node == 4 and not first.reached and second.reached
+    # Not at the last node: never reached, and the subgoal advances to the next node (distance < 3).
+    nav2 = Navigator(model, targets, NavigatorConfig(radius=0, num_samples=1), start_node=1)
+    outs = [nav2.step(targets[1]) for _ in range(3)]
+    assert not any(o.reached for o in outs) and outs[0].subgoal_idx == 1  # window of one node: stays
+    nav3 = Navigator(model, targets, NavigatorConfig(radius=1, num_samples=1), start_node=1)
+    o3 = nav3.step(targets[1])
+    assert o3.closest_node == 0 and o3.subgoal_idx == 1  # ties -> first; close -> next node
+
+
+def test_tracking_lost_triggers_global_relocalisation(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    targets = tiny_trajectories[0].images[:12]
+    constant_distance(model, 19.0)
+    nav = Navigator(
+        model,
+        targets,
+        NavigatorConfig(radius=1, lost_threshold=15.0, lost_patience=3, num_samples=1),
+        start_node=6,
+    )
+    outs = [nav.step(targets[6]) for _ in range(4)]
+    assert [o.lost for o in outs] == [False, False, True, False]
+    assert [o.relocalized for o in outs] == [False, False, False, True]
+    assert outs[2].distances.shape == (3,) and outs[3].distances.shape == (12,)
+    nav.reset()
+    assert nav.tick == 0 and not nav.queue
+
+
+def test_pd_control_and_input_checks(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    assert pd_control(np.array([0.1, 0.0]), 1.0, 0.25, 0.5) == pytest.approx((0.1, 0.0))
+    v, w = pd_control(np.array([1.0, 1.0]), 1.0, 0.25, 0.5)
+    assert v == 0.25 and w == 0.5
+    v, w = pd_control(np.array([0.0, -1.0]), 1.5, 0.25, 0.5)
+    assert v == 0.0 and w == -0.5
+    targets = tiny_trajectories[0].images[:4]
+    nav = Navigator(model, targets, NavigatorConfig(controller="pd", num_samples=2))
+    out = nav.step(targets[0])
+    assert 0.0 <= out.v <= 0.25 and -0.5 <= out.w <= 0.5
+    with pytest.raises(InputShapeError, match="obs_rgb"):
+        nav.step(targets[0].astype(np.float32))
+    with pytest.raises(InputShapeError, match="targets"):
+        Navigator(model, targets[0])
+    with pytest.raises(VnmConfigError, match="start_node"):
+        Navigator(model, targets, start_node=9)
+    with pytest.raises(VnmConfigError, match="selection"):
+        NavigatorConfig(selection="best")

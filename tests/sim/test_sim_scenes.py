@@ -1,0 +1,150 @@
+"""Scenes: determinism, metadata, definitions, save/load round trip, user meshes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from pipeline.sim.errors import SceneDefinitionError, SceneFileError
+from pipeline.sim.render import CameraConfig, Renderer
+from pipeline.sim.scenes import Scene, build_scene, load_definition
+from tests.sim.conftest import EMPTY_ROOM, write_toml
+
+
+def _arrays(s: Scene) -> list[np.ndarray]:
+    return [s.vertices, s.triangles, s.tri_uv, s.tri_chart, s.charts, s.atlas]
+
+
+def test_build_is_deterministic_and_seed_changes_it(tiny: Scene) -> None:
+    again = build_scene("tiny")
+    for a, b in zip(_arrays(tiny), _arrays(again), strict=True):
+        assert np.array_equal(a, b)
+    other = build_scene("tiny", seed=99)
+    assert not np.array_equal(tiny.atlas, other.atlas) or not np.array_equal(tiny.vertices, other.vertices)
+
+
+def test_metadata_is_jsonable_and_describes_the_room(tiny: Scene) -> None:
+    meta = tiny.metadata()
+    json.dumps(meta)
+    assert meta["name"] == "tiny" and meta["seed"] == 1101
+    assert meta["area_m2"] == pytest.approx(16.0)
+    assert len(meta["rooms"]) == 1 and meta["rooms"][0]["polygon"][2] == [4.0, 4.0]
+    (x0, y0, z0), (x1, y1, z1) = meta["bounds"]
+    assert z0 == pytest.approx(0.0) and z1 == pytest.approx(2.5)
+    assert x1 - x0 == pytest.approx(4.0 + 0.12, abs=0.02)
+    assert len(meta["furniture"]) >= 1
+
+
+def test_eval_env_definitions_have_the_paper_sizes() -> None:
+    areas = {e: sum(r.area for r in load_definition(e).rooms) for e in ("small", "medium", "large")}
+    assert areas["small"] == pytest.approx(44, rel=0.05)
+    assert areas["medium"] == pytest.approx(51, rel=0.05)
+    assert areas["large"] == pytest.approx(190, rel=0.05)
+    assert 2 <= len(load_definition("small").rooms) <= 3
+    assert [r.name for r in load_definition("medium").rooms if r.no_explore] == ["store"]
+
+
+def test_training_family_is_seeded_and_disjoint() -> None:
+    d0, d1 = load_definition("train-0"), load_definition("train-1")
+    assert d0.seed != d1.seed and d0.rooms != d1.rooms
+    assert load_definition("train-0") == d0
+    eval_seeds = {load_definition(e).seed for e in ("tiny", "small", "medium", "large")}
+    assert {d0.seed, d1.seed}.isdisjoint(eval_seeds)
+    assert build_scene("train-0").metadata()["family"] == "train"
+
+
+def test_bad_definitions_raise_clear_errors(tmp_path: Path) -> None:
+    with pytest.raises(SceneDefinitionError, match="unknown env"):
+        build_scene("nowhere", definitions_dir=tmp_path)
+    write_toml(tmp_path, "bad", 'seed = 1\n[[rooms]]\nname = "a"\nrect = [0, 0, -1, 2]\n')
+    with pytest.raises(SceneDefinitionError, match=r"bad\.toml: rooms\[0\].*rect"):
+        build_scene("bad", definitions_dir=tmp_path)
+    write_toml(tmp_path, "nodoor", EMPTY_ROOM + '[[doors]]\nrooms = ["room", "ghost"]\n')
+    with pytest.raises(SceneDefinitionError, match="ghost"):
+        build_scene("nodoor", definitions_dir=tmp_path)
+    with pytest.raises(SceneDefinitionError, match="train-<k>"):
+        build_scene("train-x")
+
+
+def test_save_load_round_trip(tiny: Scene, tmp_path: Path) -> None:
+    files_a = tiny.save(tmp_path / "a")
+    files_b = build_scene("tiny").save(tmp_path / "b")
+    assert [p.name for p in files_a] == ["scene.json", "mesh.ply", "texture.png"]
+    for pa, pb in zip(files_a, files_b, strict=True):
+        assert pa.read_bytes() == pb.read_bytes()
+    loaded = Scene.load(tmp_path / "a")
+    for a, b in zip(_arrays(tiny), _arrays(loaded), strict=True):
+        assert np.array_equal(a, b)
+    assert loaded.metadata() == tiny.metadata()
+    cam = CameraConfig(width=64, height=36)
+    for pose in [(1.0, 1.0, 0.3), (3.0, 2.5, 2.0)]:
+        ra, rb = Renderer(tiny, cam).render_pose(*pose), Renderer(loaded, cam).render_pose(*pose)
+        assert np.array_equal(ra.rgb, rb.rgb) and np.array_equal(ra.depth, rb.depth)
+    # Re-saving the loaded scene reproduces the bytes.
+    for pa, pc in zip(files_a, loaded.save(tmp_path / "c"), strict=True):
+        assert pa.read_bytes() == pc.read_bytes()
+
+
+def test_load_rejects_corrupt_files(tiny: Scene, tmp_path: Path) -> None:
+    tiny.save(tmp_path)
+    data = bytearray((tmp_path / "mesh.ply").read_bytes())
+    data[-1] ^= 0xFF
+    (tmp_path / "mesh.ply").write_bytes(bytes(data))
+    with pytest.raises(SceneFileError, match="mesh.ply"):
+        Scene.load(tmp_path)
+    with pytest.raises(SceneFileError, match="scene.json"):
+        Scene.load(tmp_path / "missing")
+
+
+def test_user_mesh_with_vertex_colours(tmp_path: Path) -> None:
+    box = o3d.geometry.TriangleMesh.create_box(6.0, 6.0, 3.0)
+    box.translate((-3.0, -3.0, -1.0))  # floor at z = -1: the loader moves it to 0
+    box.triangles = o3d.utility.Vector3iVector(np.asarray(box.triangles)[:, ::-1])  # normals inwards
+    box.vertex_colors = o3d.utility.Vector3dVector(np.tile([[0.2, 0.6, 0.4]], (len(box.vertices), 1)))
+    path = tmp_path / "room.ply"
+    assert o3d.io.write_triangle_mesh(str(path), box)
+    scene = build_scene(str(path))
+    assert scene.metadata()["source"] == "mesh:room.ply"
+    assert scene.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-5)
+    assert scene.metadata()["area_m2"] == pytest.approx(36.0, rel=1e-3)
+    r = Renderer(scene, CameraConfig(width=32, height=18))
+    out = r.render_pose(0.0, 0.0, 0.0)
+    assert np.isfinite(out.depth).all()
+    centre = out.rgb[9, 16].astype(float)
+    colour = np.array([0.2, 0.6, 0.4]) * 255
+    ratio = centre / colour
+    assert np.allclose(ratio, ratio[0], atol=0.02) and 0.5 < ratio[0] <= 1.0  # shaded vertex colour
+    assert out.depth[9, 16] == pytest.approx(3.0, abs=1e-4)
+    # Vertex-coloured scenes round-trip through save/load too.
+    loaded = Scene.load(tmp_path / "saved") if scene.save(tmp_path / "saved") else None
+    assert loaded is not None and loaded.vertex_colors is not None and loaded.wrap
+    again = Renderer(loaded, CameraConfig(width=32, height=18)).render_pose(0.0, 0.0, 0.0)
+    assert np.array_equal(again.rgb, out.rgb) and np.array_equal(again.depth, out.depth)
+
+
+def test_user_mesh_textured_obj_orientation(tmp_path: Path) -> None:
+    from PIL import Image
+
+    tex = np.zeros((64, 64, 3), np.uint8)
+    tex[:32] = (255, 0, 0)  # top half red
+    tex[32:] = (0, 0, 255)  # bottom half blue
+    Image.fromarray(tex).save(tmp_path / "tex.png")
+    (tmp_path / "q.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd tex.png\n")
+    (tmp_path / "q.obj").write_text(
+        "mtllib q.mtl\nv 2 -1 0\nv 2 1 0\nv 2 1 2\nv 2 -1 2\nv -5 -5 0\nv 5 -5 0\nv 5 5 0\nv -5 5 0\n"
+        "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nusemtl m\nf 1/1 2/2 3/3\nf 1/1 3/3 4/4\nf 5 6 7\nf 5 7 8\n"
+    )
+    scene = build_scene(str(tmp_path / "q.obj"))
+    out = Renderer(scene, CameraConfig(width=64, height=36, hfov_deg=90.0)).render_pose(0.0, 0.0, 0.0)
+    top, bottom = out.rgb[2, 32].astype(int), out.rgb[16, 32].astype(int)  # above / below the camera height
+    assert top[0] > 100 and top[2] < 30  # red on the upper half of the quad
+    assert bottom[2] > 100 and bottom[0] < 30
+
+
+def test_missing_mesh_file_raises(tmp_path: Path) -> None:
+    with pytest.raises(SceneFileError, match="not found"):
+        build_scene(str(tmp_path / "nope.glb"))

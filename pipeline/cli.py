@@ -136,7 +136,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         executor.shutdown()
     for _name, err, _code in report.failures:
         log(f"error: {err}")
-    if report.skipped:
+    if report.skipped and args.keep_going:
         log(f"skipped (inputs failed): {', '.join(report.skipped)}")
     if report.failures:
         return report.exit_code

@@ -33,7 +33,7 @@ KEY_FORMAT = "1"
 
 def key_components(spec: StageSpec, cfg: Any, inputs: Mapping[str, Artefact]) -> dict[str, Any]:
     """Everything the cache key depends on (see README, "Caching")."""
-    return {
+    comps: dict[str, Any] = {
         "format": KEY_FORMAT,
         "stage": spec.name,
         "version": spec.version,
@@ -42,6 +42,9 @@ def key_components(spec: StageSpec, cfg: Any, inputs: Mapping[str, Artefact]) ->
         "inputs": {name: inputs[name].digest for name in sorted(inputs)},
         "libs": {lib: library_version(lib) for lib in sorted(set(spec.libs))},
     }
+    if spec.external is not None:
+        comps["external"] = dict(spec.external(cfg))
+    return comps
 
 
 def cache_key(components: Mapping[str, Any]) -> str:
@@ -66,6 +69,8 @@ def explain_change(old: Mapping[str, Any] | None, new: Mapping[str, Any]) -> str
     for k in sorted(set(old.get("libs", {})) | set(new.get("libs", {}))):
         if old.get("libs", {}).get(k) != new.get("libs", {}).get(k):
             reasons.append(f"library {k}: {old.get('libs', {}).get(k)} -> {new.get('libs', {}).get(k)}")
+    if old.get("external") != new.get("external"):
+        reasons.append("an external input file changed")
     if old.get("version") != new.get("version"):
         reasons.append(f"stage version {old.get('version')} -> {new.get('version')}")
     return "; ".join(reasons) if reasons else "artefact missing from the cache"
@@ -147,6 +152,15 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
         code = e.exit_code
         msg = str(e) if isinstance(e, StageFailed) else f"stage '{job['stage']}': {e}"
         return {"ok": False, "error": msg, "exit_code": code, "traceback": traceback.format_exc()}
+    except ValueError as e:
+        # Our libraries raise ValueError subclasses for bad input or impossible settings: exit code 2.
+        own = type(e).__module__.startswith("pipeline.")
+        return {
+            "ok": False,
+            "error": f"stage '{job['stage']}': {e}" if own else str(StageFailed(str(job["stage"]), e)),
+            "exit_code": 2 if own else 1,
+            "traceback": traceback.format_exc(),
+        }
     except Exception as e:  # noqa: BLE001 - any stage error becomes a failed stage, nothing cached
         return {
             "ok": False,

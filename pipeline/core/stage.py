@@ -47,6 +47,8 @@ class StageSpec:
         libs: distributions whose versions are part of the cache key.
         topics: ``{topic: schema}`` the main artefact must contain (checked after the run and when read).
         description: one line for ``pipeline ls``/``--help``.
+        external: digests of files outside the cache that the config points at (e.g. a user's mesh), as a
+            function of the config; part of the cache key so that editing such a file reruns the stage.
     """
 
     name: str
@@ -58,6 +60,7 @@ class StageSpec:
     libs: tuple[str, ...]
     topics: Mapping[str, str]
     description: str
+    external: Callable[[Any], Mapping[str, str]] | None = None
 
     @property
     def artefact_name(self) -> str:
@@ -77,6 +80,7 @@ def stage(
     libs: tuple[str, ...] = (),
     topics: Mapping[str, str] | None = None,
     description: str = "",
+    external: Callable[[Any], Mapping[str, str]] | None = None,
 ) -> Callable[[Callable[[StageContext, Any], None]], Callable[[StageContext, Any], None]]:
     """Register a stage function (decorator).
 
@@ -104,6 +108,7 @@ def stage(
             libs=tuple(libs),
             topics=dict(topics or {}),
             description=description or _first_line(fn.__doc__),
+            external=external,
         )
         return fn
 

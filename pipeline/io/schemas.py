@@ -84,7 +84,7 @@ def compile_schemas(src: Path, out: Path) -> list[Path]:
     inc = Path(protoc.__file__).parent / "_proto"
     protos = sorted(p.relative_to(src).as_posix() for p in src.rglob("*.proto"))
     out.mkdir(parents=True, exist_ok=True)
-    rc = protoc.main(["protoc", f"-I{src}", f"-I{inc}", f"--python_out={out}", *protos])
+    rc = protoc.main(["protoc", f"-I{src}", f"-I{inc}", f"--python_out={out}", f"--pyi_out={out}", *protos])
     if rc != 0:
         raise RuntimeError(f"protoc failed on {src} (exit {rc})")
     written = []

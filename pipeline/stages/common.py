@@ -1,0 +1,76 @@
+"""Pieces shared by several stages: camera settings, loading a scene artefact, file digests for the key."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from pipeline.core.hashing import sha256_file
+from pipeline.core.stage import Artefact
+from pipeline.errors import ConfigError, InputError
+
+if TYPE_CHECKING:
+    from pipeline.sim.occupancy import OccupancyGrid
+    from pipeline.sim.render import CameraConfig
+    from pipeline.sim.scenes import Scene
+
+EVAL_ENVS = ("tiny", "small", "medium", "large")
+ENV_HELP = "tiny|small|medium|large|train-<k>|<path to a .glb/.gltf/.obj/.ply mesh>"
+
+
+@dataclass(frozen=True)
+class CameraFields:
+    """The robot's forward camera (paper: 1280x720, 120 deg, 0.4 m; default 320x180, same FOV)."""
+
+    width: int = 320
+    height: int = 180
+    hfov_deg: float = 120.0
+    cam_height: float = 0.4
+    antialias: int = 1
+
+    def camera(self) -> CameraConfig:
+        from pipeline.sim.render import CameraConfig
+
+        try:
+            return CameraConfig(width=self.width, height=self.height, hfov_deg=self.hfov_deg,
+                                height_m=self.cam_height, antialias=self.antialias)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+
+
+def is_mesh_path(env: str) -> bool:
+    return env.lower().endswith((".glb", ".gltf", ".obj", ".ply"))
+
+
+def env_file_digest(env: str) -> dict[str, str]:
+    """``{"env_file": sha256}`` when ``env`` is a user mesh path (so editing the file reruns the scene)."""
+    if not is_mesh_path(env):
+        return {}
+    p = Path(env)
+    if not p.is_file():
+        raise ConfigError(f"env: mesh file {p} not found")
+    return {"env_file": sha256_file(p)}
+
+
+SCENE_TOPICS = {"/scene/info": "gsplatvnm.SceneInfo", "/scene/occupancy": "foxglove.Grid"}
+SCENE_FILES = ("scene.json", "mesh.ply", "texture.png")
+
+
+def load_scene(art: Artefact) -> Scene:
+    """The :class:`~pipeline.sim.scenes.Scene` stored in a ``scene`` artefact (sidecars verified)."""
+    from pipeline.sim.scenes import Scene
+
+    with art.open() as r:
+        for name in SCENE_FILES:
+            r.sidecar(name)
+    try:
+        return Scene.load(art.dir / "scene")
+    except ValueError as e:
+        raise InputError(f"{art.mcap}: scene sidecars unusable: {e}") from None
+
+
+def scene_grid(scene: Scene, robot_radius: float, resolution: float) -> OccupancyGrid:
+    from pipeline.sim.occupancy import OccupancyGrid
+
+    return OccupancyGrid.from_scene(scene, robot_radius=robot_radius, resolution=resolution)

@@ -1,0 +1,76 @@
+"""``scene``: build the environment (procedural or a user's mesh) and its traversability grid."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+from pipeline.config import check_range
+from pipeline.core.stage import StageContext, stage
+from pipeline.errors import ConfigError
+from pipeline.io import messages as fx
+from pipeline.io.mcap_io import timestamp
+from pipeline.io.schemas import pb
+from pipeline.stages.common import SCENE_FILES, SCENE_TOPICS, env_file_digest, is_mesh_path, scene_grid
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Args:
+    env: tiny|small|medium|large|train-<k> or a mesh path (.glb/.gltf/.obj/.ply).
+    scene_seed: overrides the definition's seed (furniture and textures); None keeps it.
+    robot_radius: robot radius (m) the traversability grid is inflated by.
+    grid_resolution: cell size of the grid (m).
+    """
+
+    env: str = "small"
+    scene_seed: int | None = None
+    robot_radius: float = 0.18
+    grid_resolution: float = 0.05
+
+    def __post_init__(self) -> None:
+        check_range("scene", "robot_radius", self.robot_radius, 0.01, 1.0)
+        check_range("scene", "grid_resolution", self.grid_resolution, 0.005, 0.5)
+        if not is_mesh_path(self.env):
+            from pipeline.sim.scenes import load_definition
+
+            try:
+                load_definition(self.env)
+            except ValueError as e:
+                raise ConfigError(f"scene.env: {e}") from None
+
+
+@stage("scene", config=SceneConfig, topics=SCENE_TOPICS, code=("pipeline.sim",), libs=("numpy", "open3d"),
+       external=lambda cfg: env_file_digest(cfg.env),
+       description="build the scene (mesh + texture sidecars), its occupancy grid and metadata")
+def scene_stage(ctx: StageContext, cfg: SceneConfig) -> None:
+    from pipeline.sim.scenes import build_scene
+
+    scene = build_scene(cfg.env, cfg.scene_seed)
+    paths = scene.save(ctx.path("scene/x").parent)
+    grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
+    meta = scene.metadata()
+    (lo, hi) = meta["bounds"]
+    rooms = [
+        pb.Room(name=str(r.get("name", "")), polygon_xy=[float(v) for xy in r.get("polygon", []) for v in xy],
+                area_m2=float(r.get("area_m2", 0.0)), explorable=not r.get("no_explore", False))
+        for r in meta.get("rooms", [])
+    ]
+    info = pb.SceneInfo(
+        timestamp=timestamp(0), name=scene.name, seed=int(meta.get("seed", 0) or 0),
+        area_m2=float(meta.get("area_m2", grid.free_area_m2())), rooms=rooms,
+        bounds=pb.Bounds(min_x=lo[0], min_y=lo[1], min_z=lo[2], max_x=hi[0], max_y=hi[1], max_z=hi[2]),
+        num_triangles=int(meta["num_triangles"]),
+        extra_json=json.dumps({**meta, "free_area_m2": grid.free_area_m2(), "robot_radius": cfg.robot_radius},
+                              sort_keys=True, separators=(",", ":")),
+    )
+    with ctx.writer() as w:
+        for p in paths:
+            assert p.name in SCENE_FILES
+            media = {"ply": "application/x-ply", "png": "image/png", "json": "application/json"}[p.suffix[1:]]
+            w.add_sidecar(p.name, p, media)
+        w.write("/scene/info", info, 0)
+        w.write("/scene/occupancy", fx.grid_u8(grid.layers()["occupancy"], grid.origin, grid.resolution, 0,
+                                               "world"), 0)
+    ctx.log(f"{scene.name}: {info.area_m2:.1f} m2, {len(rooms)} rooms, {info.num_triangles} triangles, "
+            f"free {grid.free_area_m2():.1f} m2")

@@ -1,0 +1,84 @@
+"""scene / explore / episodes stages end to end on the tiny env, through the CLI and the cache."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.core.cache import Cache
+from pipeline.diff import diff_files
+from pipeline.io.mcap_io import McapReader
+from pipeline.io.schemas import pb
+from pipeline.stages.explore import EXPLORE_TOPICS, read_explore
+
+TINY = ["-p", "env=tiny", "-p", "db_size=12", "-p", "width=64", "-p", "height=36"]
+
+
+def _show(target: str, cache: Path, *args: str, capsys: pytest.CaptureFixture[str]) -> dict:  # type: ignore[type-arg]
+    capsys.readouterr()
+    assert main(["show", target, *args, "--json", "--cache", str(cache)]) == 0
+    return json.loads(capsys.readouterr().out)  # type: ignore[no-any-return]
+
+
+def test_explore_tiny_records_requested_frames_every_half_second(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    cache = tmp_path / "c"
+    assert main(["run", "explore", *TINY, "-p", "depth=true", "--cache", str(cache)]) == 0
+    man = _show("explore", cache, *TINY, "-p", "depth=true", capsys=capsys)
+    with McapReader(Path(man["artefact"]), EXPLORE_TOPICS) as r:
+        assert r.counts["/camera/image"] == 12 and r.counts["/camera/depth"] == 12
+        ex = read_explore(r)
+        assert ex["rgb"].shape == (12, 36, 64, 3)
+        assert np.all(np.diff(ex["t_ns"]) == 500_000_000) and ex["t_ns"][0] == 0
+        assert ex["rgb"].std() > 10, "images are blank"
+        assert np.allclose(ex["T_world_cam"][:, 2, 3], 0.4), "camera not at 0.4 m"
+        assert np.allclose(ex["odom"][0], 0.0), "odometry starts at its own origin"
+    # The scene artefact carries the mesh and textures as verified sidecars.
+    scene = _show("scene", cache, "-p", "env=tiny", capsys=capsys)
+    with McapReader(Path(scene["artefact"])) as r:
+        assert set(r.sidecars()) == {"scene.json", "mesh.ply", "texture.png"}
+        info = r.first("/scene/info", pb.SceneInfo)
+        assert info.name == "tiny" and info.area_m2 > 5
+
+
+def test_same_config_and_seed_give_identical_artefacts(tmp_path: Path) -> None:
+    args = ["run", "episodes", "-p", "env=tiny", "-p", "trials=2", "-p", "width=48", "-p", "height=27"]
+    assert main([*args, "--cache", str(tmp_path / "a")]) == 0
+    assert main([*args, "--cache", str(tmp_path / "b")]) == 0
+    da = {a.stage: a.digest for a in Cache(tmp_path / "a").iter_artefacts()}
+    db = {a.stage: a.digest for a in Cache(tmp_path / "b").iter_artefacts()}
+    assert da == db and set(da) == {"scene", "episodes"}
+    ea = next(a for a in Cache(tmp_path / "a").iter_artefacts() if a.stage == "episodes")
+    eb = next(a for a in Cache(tmp_path / "b").iter_artefacts() if a.stage == "episodes")
+    assert diff_files(ea.mcap, eb.mcap).ok
+    assert main([*args, "-p", "seed=5", "--cache", str(tmp_path / "a")]) == 0
+    ec = [a for a in Cache(tmp_path / "a").iter_artefacts() if a.stage == "episodes"]
+    assert len(ec) == 2 and not diff_files(ec[0].mcap, ec[1].mcap).ok, "another seed gave the same episodes"
+
+
+def test_episodes_respect_min_geodesic(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cache = tmp_path / "c"
+    p = ["-p", "env=tiny", "-p", "trials=3", "-p", "min_geodesic=1.5", "-p", "width=48", "-p", "height=27"]
+    assert main(["run", "episodes", *p, "--cache", str(cache)]) == 0
+    man = _show("episodes", cache, *p, capsys=capsys)
+    with McapReader(Path(man["artefact"])) as r:
+        eps = r.read_all("/episodes", pb.Episode)
+        assert len(eps) == 3 and all(e.geodesic_m >= 1.5 and e.geodesic_m >= e.euclidean_m - 1e-6 for e in eps)
+        assert r.counts["/episodes/goal_image"] == 3
+
+
+@pytest.mark.parametrize("args, expect", [
+    (["-p", "env=nowhere"], "unknown env 'nowhere'"),
+    (["-p", "env=/no/such/mesh.glb"], "mesh file /no/such/mesh.glb not found"),
+    (["-p", "env=tiny", "-p", "db_size=0"], "explore.db_size: 0 is outside"),
+])
+def test_bad_scene_config_is_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str],
+                                    expect: str) -> None:
+    assert main(["run", "explore", *args, "--cache", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expect in err[0], err
+    assert list(Cache(tmp_path / "c").iter_artefacts()) == []

@@ -1,0 +1,99 @@
+"""The golden dataset: a small, fully regenerated slice of the pipeline that CI diffs against committed copies.
+
+Usage::
+
+    python tools/golden.py check     # regenerate into a temporary cache and diff against datasets/golden/
+    python tools/golden.py update    # after an intended change: regenerate and overwrite datasets/golden/
+
+``check`` exits 1 when any artefact differs beyond the diff tolerances (``pipeline diff``), and writes the
+Markdown report to ``--report`` (default: ``golden-report.md`` in the working directory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pipeline.core.cache import Cache  # noqa: E402
+from pipeline.core.graph import resolve, topo_order  # noqa: E402
+from pipeline.core.stage import load_stages  # noqa: E402
+from pipeline.diff import Tolerance, diff_files  # noqa: E402
+
+GOLDEN = ROOT / "datasets" / "golden"
+
+# target -> parameters; every artefact of each target's graph is part of the golden set.
+TARGETS: dict[str, dict[str, str]] = {
+    "explore": {"env": "tiny", "db_size": "16", "width": "64", "height": "36", "depth": "true", "seed": "0"},
+    "episodes": {"env": "tiny", "trials": "3", "width": "64", "height": "36", "seed": "0",
+                 "min_geodesic": "1.5"},
+}
+TOLERANCE = Tolerance(atol=1e-5, rtol=1e-5, pose_m=1e-4, pose_deg=0.01, psnr_db=45.0)
+
+
+def regenerate(cache_dir: Path) -> dict[str, Path]:
+    """Run the golden targets into ``cache_dir``; returns ``{artefact name: mcap path}``."""
+    from pipeline.core.executors import LocalExecutor
+    from pipeline.core.runner import Runner
+
+    load_stages()
+    cache = Cache(cache_dir)
+    out: dict[str, Path] = {}
+    for target, params in TARGETS.items():
+        root = resolve(target, params)
+        report = Runner(cache, LocalExecutor(), verbose=False).run(root)
+        if report.failures:
+            raise SystemExit(f"golden: {target} failed: {report.failures[0][1]}")
+        for node in topo_order(root):
+            art = report.artefacts[id(node)]
+            out[f"{node.name}.mcap"] = art.mcap
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("mode", choices=("check", "update"))
+    ap.add_argument("--report", type=Path, default=Path("golden-report.md"))
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        fresh = regenerate(Path(tmp) / "cache")
+        if args.mode == "update":
+            GOLDEN.mkdir(parents=True, exist_ok=True)
+            for old in GOLDEN.glob("*.mcap"):
+                old.unlink()
+            lines = ["# Golden dataset", "", "Regenerate with `python tools/golden.py update`; CI runs `check`.",
+                     "", "| artefact | bytes | targets |", "|---|---|---|"]
+            for name, path in sorted(fresh.items()):
+                shutil.copyfile(path, GOLDEN / name)
+                lines.append(f"| {name} | {path.stat().st_size} | "
+                             f"{', '.join(f'{t} ({p})' for t, p in TARGETS.items())} |")
+            (GOLDEN / "README.md").write_text("\n".join(lines) + "\n")
+            print(f"golden: wrote {len(fresh)} artefacts to {GOLDEN}")
+            return 0
+        ok = True
+        md = []
+        for name, path in sorted(fresh.items()):
+            ref = GOLDEN / name
+            if not ref.is_file():
+                print(f"golden: {name} is not in {GOLDEN} (run `python tools/golden.py update`)")
+                ok = False
+                continue
+            rep = diff_files(ref, path, TOLERANCE)
+            md.append(rep.to_markdown())
+            print(f"golden: {name}: {'same' if rep.ok else 'DIFFERENT'}")
+            if not rep.ok:
+                print(rep.topics.filter(rep.topics["status"] != "same"))
+                if rep.sidecars.height:
+                    print(rep.sidecars.filter(rep.sidecars["status"] != "same"))
+            ok &= rep.ok
+        args.report.write_text("\n".join(md))
+        return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

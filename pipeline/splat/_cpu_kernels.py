@@ -1,0 +1,346 @@
+"""Numba kernels of the ``cpu`` rasterizer: binning, forward compositing and its hand-written backward.
+
+Each raster kernel runs one tile per ``prange`` iteration and loops Gaussians (front to back) outside pixels,
+visiting only the pixels of the Gaussian's ``alpha >= 1/255`` box inside the tile. Per-pixel state (T, and
+in the backward the running sum of composited features) lives in tile-local arrays, so the backward replays
+the forward in the same order with the same arithmetic -- no division to undo transmittance, no atomics:
+every intersection belongs to exactly one tile and gets its own gradient row.
+
+Arrays are float32 or float64 (one compiled specialisation each, cached on disk by ``cache=True``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.splat._project import ALPHA_THRESHOLD, MAX_ALPHA, TRANSMITTANCE_THRESHOLD
+
+Arr = NDArray[np.floating]
+IArr = NDArray[np.int64]
+
+_A_T = ALPHA_THRESHOLD
+
+
+def kernel_constants(dtype: type[np.floating]) -> Arr:
+    """The ``consts`` argument of the raster kernels for ``dtype`` (float32 or float64)."""
+    return np.array([0.5, MAX_ALPHA, ALPHA_THRESHOLD, TRANSMITTANCE_THRESHOLD, 1.0], dtype=dtype)
+
+
+@numba.njit(cache=True, nogil=True)
+def bin_gaussians(
+    order: NDArray[np.int64],
+    rects: NDArray[np.int64],
+    n_per_cam: int,
+    tiles_x: int,
+    n_t: int,
+    n_cams: int,
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Counting-sort intersections by tile, keeping the depth order of ``order``.
+
+    Args:
+        order: (V,) flat ``camera * N + gaussian`` indices of visible Gaussians sorted by depth.
+        rects: (C * N, 4) int64 half-open tile ranges ``(tx0, tx1, ty0, ty1)``.
+        n_per_cam: N.
+        tiles_x: tiles per row.
+        n_t: tiles per camera (tiles_x * tiles_y).
+        n_cams: C.
+
+    Returns:
+        ``(isect_offsets (C * n_t + 1,), flatten_ids (I,))``.
+    """
+    n_tiles_total = n_cams * n_t
+    offsets = np.zeros(n_tiles_total + 1, dtype=np.int64)
+    for g in order:
+        base = (g // n_per_cam) * n_t
+        for ty in range(rects[g, 2], rects[g, 3]):
+            for tx in range(rects[g, 0], rects[g, 1]):
+                offsets[base + ty * tiles_x + tx + 1] += 1
+    for t in range(n_tiles_total):
+        offsets[t + 1] += offsets[t]
+    fill = offsets[:-1].copy()
+    ids = np.empty(offsets[n_tiles_total], dtype=np.int64)
+    for g in order:
+        base = (g // n_per_cam) * n_t
+        for ty in range(rects[g, 2], rects[g, 3]):
+            for tx in range(rects[g, 0], rects[g, 1]):
+                t = base + ty * tiles_x + tx
+                ids[fill[t]] = g
+                fill[t] += 1
+    return offsets, ids
+
+
+@numba.njit(cache=True, parallel=True, nogil=True)
+def raster_fwd(
+    xy: Arr,
+    conic: Arr,
+    opac: Arr,
+    feat: Arr,
+    ext: Arr,
+    offsets: IArr,
+    n_cams: int,
+    width: int,
+    height: int,
+    tile_size: int,
+    out_f: Arr,
+    out_t: Arr,
+    out_last: IArr,
+    consts: Arr,
+    pcx: Arr,
+    pcy: Arr,
+) -> None:
+    """Forward compositing (see module docstring).
+
+    Args:
+        xy: (I, 2) per-intersection pixel centres.
+        conic: (I, 3) per-intersection conics ``(a, b, c)``.
+        opac: (I,) opacities.
+        feat: (I, D) features.
+        ext: (I, 2) half-widths of the alpha box in pixels.
+        offsets: (C * tiles + 1,) int64 tile list starts.
+        n_cams: C.
+        width: W.
+        height: H.
+        tile_size: tile edge in pixels.
+        out_f: (C, H, W, D) output features (written).
+        out_t: (C, H, W) output final transmittance (written).
+        out_last: (C, H, W) int64 exclusive end index of each pixel's contributors (written).
+        consts: (5,) ``[0.5, MAX_ALPHA, ALPHA_THRESHOLD, TRANSMITTANCE_THRESHOLD, 1]`` in the array dtype, so
+            that float32 inputs are composited in float32 arithmetic (see :func:`kernel_constants`).
+        pcx: (W,) pixel-centre x coordinates ``j + 0.5`` in the array dtype.
+        pcy: (H,) pixel-centre y coordinates ``i + 0.5``.
+    """
+    half = consts[0]
+    a_max = consts[1]
+    a_thr = consts[2]
+    t_min = consts[3]
+    one = consts[4]
+    tiles_x = (width + tile_size - 1) // tile_size
+    tiles_y = (height + tile_size - 1) // tile_size
+    n_t = tiles_x * tiles_y
+    D = feat.shape[1]
+    for t in numba.prange(n_cams * n_t):
+        cam = t // n_t
+        tt = t - cam * n_t
+        ty = tt // tiles_x
+        x0 = (tt - ty * tiles_x) * tile_size
+        y0 = ty * tile_size
+        x1 = min(x0 + tile_size, width)
+        y1 = min(y0 + tile_size, height)
+        tw = x1 - x0
+        npx = tw * (y1 - y0)
+        start = offsets[t]
+        end = offsets[t + 1]
+        T = np.ones(npx, dtype=out_f.dtype)
+        acc = np.zeros((npx, D), dtype=out_f.dtype)
+        last = np.full(npx, end, dtype=np.int64)
+        done = np.zeros(npx, dtype=np.bool_)
+        n_done = 0
+        for k in range(start, end):
+            if n_done == npx:
+                break
+            gx = xy[k, 0]
+            gy = xy[k, 1]
+            ca = conic[k, 0]
+            cb = conic[k, 1]
+            cc = conic[k, 2]
+            o = opac[k]
+            # Pixels with sigma beyond ln(255 o) (+ margin) are below the alpha threshold: skip exp there.
+            sig_max = math.log(max(o, 1e-30) / _A_T) + 1e-5
+            px_lo = max(x0, int(math.ceil(gx - ext[k, 0] - 0.5)))
+            px_hi = min(x1 - 1, int(math.floor(gx + ext[k, 0] - 0.5)))
+            py_lo = max(y0, int(math.ceil(gy - ext[k, 1] - 0.5)))
+            py_hi = min(y1 - 1, int(math.floor(gy + ext[k, 1] - 0.5)))
+            for py in range(py_lo, py_hi + 1):
+                dy = gy - pcy[py]
+                row = (py - y0) * tw - x0
+                for px in range(px_lo, px_hi + 1):
+                    i = row + px
+                    if done[i]:
+                        continue
+                    dx = gx - pcx[px]
+                    sigma = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if sigma < 0.0 or sigma > sig_max:
+                        continue
+                    alpha = min(a_max, o * math.exp(-sigma))
+                    if alpha < a_thr:
+                        continue
+                    Ti = T[i]
+                    next_t = Ti * (one - alpha)
+                    if next_t <= t_min:
+                        done[i] = True
+                        n_done += 1
+                        last[i] = k
+                        continue
+                    w = alpha * Ti
+                    for d in range(D):
+                        acc[i, d] += w * feat[k, d]
+                    T[i] = next_t
+        for i in range(npx):
+            py = y0 + i // tw
+            px = x0 + i % tw
+            out_t[cam, py, px] = T[i]
+            out_last[cam, py, px] = last[i]
+            for d in range(D):
+                out_f[cam, py, px, d] = acc[i, d]
+
+
+@numba.njit(cache=True, parallel=True, nogil=True)
+def raster_bwd(
+    xy: Arr,
+    conic: Arr,
+    opac: Arr,
+    feat: Arr,
+    ext: Arr,
+    offsets: IArr,
+    n_cams: int,
+    width: int,
+    height: int,
+    tile_size: int,
+    img_f: Arr,
+    img_t: Arr,
+    img_last: IArr,
+    v_f: Arr,
+    v_a: Arr,
+    g_xy: Arr,
+    g_conic: Arr,
+    g_opac: Arr,
+    g_feat: Arr,
+    consts: Arr,
+    pcx: Arr,
+    pcy: Arr,
+) -> None:
+    """Backward of :func:`raster_fwd`: per-intersection gradients.
+
+    Args:
+        xy, conic, opac, feat, ext, offsets, n_cams, width, height, tile_size: as :func:`raster_fwd`.
+        img_f: (C, H, W, D) forward features.
+        img_t: (C, H, W) forward final transmittance.
+        img_last: (C, H, W) int64 forward contributor ends.
+        v_f: (C, H, W, D) dL/dfeatures.
+        v_a: (C, H, W) dL/dalpha (alpha = 1 - T_final).
+        g_xy: (I, 2) output dL/dxy (written).
+        g_conic: (I, 3) output dL/dconic (written).
+        g_opac: (I,) output dL/dopacity (written).
+        g_feat: (I, D) output dL/dfeat (written).
+        consts, pcx, pcy: as :func:`raster_fwd`.
+
+    For Gaussian k with transmittance T_k before it and S_k = sum_{j<=k} f_j w_j:
+    dL/dalpha_k = v_f . (f_k T_k - (F - S_k) / (1 - alpha_k)) + v_a T_final / (1 - alpha_k).
+    """
+    half = consts[0]
+    a_max = consts[1]
+    a_thr = consts[2]
+    one = consts[4]
+    tiles_x = (width + tile_size - 1) // tile_size
+    tiles_y = (height + tile_size - 1) // tile_size
+    n_t = tiles_x * tiles_y
+    D = feat.shape[1]
+    for t in numba.prange(n_cams * n_t):
+        cam = t // n_t
+        tt = t - cam * n_t
+        ty = tt // tiles_x
+        x0 = (tt - ty * tiles_x) * tile_size
+        y0 = ty * tile_size
+        x1 = min(x0 + tile_size, width)
+        y1 = min(y0 + tile_size, height)
+        tw = x1 - x0
+        npx = tw * (y1 - y0)
+        start = offsets[t]
+        end = offsets[t + 1]
+        if end == start:
+            continue
+        T = np.ones(npx, dtype=img_f.dtype)
+        S = np.zeros((npx, D), dtype=img_f.dtype)
+        F = np.empty((npx, D), dtype=img_f.dtype)
+        VF = np.empty((npx, D), dtype=img_f.dtype)
+        VA = np.empty(npx, dtype=img_f.dtype)
+        last = np.empty(npx, dtype=np.int64)
+        k_stop = start
+        for i in range(npx):
+            py = y0 + i // tw
+            px = x0 + i % tw
+            last[i] = img_last[cam, py, px]
+            k_stop = max(k_stop, last[i])
+            VA[i] = v_a[cam, py, px] * img_t[cam, py, px]
+            for d in range(D):
+                F[i, d] = img_f[cam, py, px, d]
+                VF[i, d] = v_f[cam, py, px, d]
+        gf = np.zeros(D, dtype=img_f.dtype)
+        for k in range(start, end):
+            if k >= k_stop:
+                g_xy[k, 0] = 0.0
+                g_xy[k, 1] = 0.0
+                g_conic[k, 0] = 0.0
+                g_conic[k, 1] = 0.0
+                g_conic[k, 2] = 0.0
+                g_opac[k] = 0.0
+                for d in range(D):
+                    g_feat[k, d] = 0.0
+                continue
+            gx = xy[k, 0]
+            gy = xy[k, 1]
+            ca = conic[k, 0]
+            cb = conic[k, 1]
+            cc = conic[k, 2]
+            o = opac[k]
+            # Pixels with sigma beyond ln(255 o) (+ margin) are below the alpha threshold: skip exp there.
+            sig_max = math.log(max(o, 1e-30) / _A_T) + 1e-5
+            sx = 0.0
+            sy = 0.0
+            sa = 0.0
+            sb = 0.0
+            sc = 0.0
+            so = 0.0
+            for d in range(D):
+                gf[d] = 0.0
+            px_lo = max(x0, int(math.ceil(gx - ext[k, 0] - 0.5)))
+            px_hi = min(x1 - 1, int(math.floor(gx + ext[k, 0] - 0.5)))
+            py_lo = max(y0, int(math.ceil(gy - ext[k, 1] - 0.5)))
+            py_hi = min(y1 - 1, int(math.floor(gy + ext[k, 1] - 0.5)))
+            for py in range(py_lo, py_hi + 1):
+                dy = gy - pcy[py]
+                row = (py - y0) * tw - x0
+                for px in range(px_lo, px_hi + 1):
+                    i = row + px
+                    if k >= last[i]:
+                        continue
+                    dx = gx - pcx[px]
+                    sigma = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if sigma < 0.0 or sigma > sig_max:
+                        continue
+                    vis = math.exp(-sigma)
+                    ao = o * vis
+                    alpha = min(a_max, ao)
+                    if alpha < a_thr:
+                        continue
+                    Ti = T[i]
+                    w = alpha * Ti
+                    ra = one / (one - alpha)
+                    v_alpha = VA[i] * ra
+                    for d in range(D):
+                        fk = feat[k, d]
+                        s_new = S[i, d] + fk * w
+                        S[i, d] = s_new
+                        v_alpha += VF[i, d] * (fk * Ti - (F[i, d] - s_new) * ra)
+                        gf[d] += w * VF[i, d]
+                    T[i] = Ti * (one - alpha)
+                    if ao <= a_max:
+                        v_sigma = -ao * v_alpha
+                        so += vis * v_alpha
+                        sa += 0.5 * dx * dx * v_sigma
+                        sb += dx * dy * v_sigma
+                        sc += 0.5 * dy * dy * v_sigma
+                        sx += v_sigma * (ca * dx + cb * dy)
+                        sy += v_sigma * (cb * dx + cc * dy)
+            g_xy[k, 0] = sx
+            g_xy[k, 1] = sy
+            g_conic[k, 0] = sa
+            g_conic[k, 1] = sb
+            g_conic[k, 2] = sc
+            g_opac[k] = so
+            for d in range(D):
+                g_feat[k, d] = gf[d]

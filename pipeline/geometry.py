@@ -61,8 +61,9 @@ def camera_pose(x: float, y: float, yaw: float, cam_height: float, pitch: float 
     """
     T = pose2d_to_matrix(x, y, yaw, cam_height)
     c, s = math.cos(pitch), math.sin(pitch)
-    # Pitch about the camera x axis (right): positive pitch tilts the forward axis down (towards +y_cam).
-    R_pitch = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    # Rotation about the camera x axis (right) taking the forward axis (0, 0, 1) to (0, s, c): towards +y_cam,
+    # which is down in OpenCV axes, so positive pitch looks down.
+    R_pitch = np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
     T[:3, :3] = T[:3, :3] @ R_ROBOT_CAM @ R_pitch
     return T
 

@@ -32,6 +32,9 @@ TARGETS: dict[str, dict[str, str]] = {
     "explore": {"env": "tiny", "db_size": "16", "width": "64", "height": "36", "depth": "true", "seed": "0"},
     "episodes": {"env": "tiny", "trials": "3", "width": "64", "height": "36", "seed": "0",
                  "min_geodesic": "1.5"},
+    # A short splat: SfM on 40 frames, then 150 training steps.
+    "splat": {"env": "tiny", "db_size": "40", "initial_spin": "false", "seed": "0", "iterations": "150",
+              "cap_max": "2000"},
 }
 TOLERANCE = Tolerance(atol=1e-5, rtol=1e-5, pose_m=1e-4, pose_deg=0.01, psnr_db=45.0)
 
@@ -51,7 +54,7 @@ def regenerate(cache_dir: Path) -> dict[str, Path]:
             raise SystemExit(f"golden: {target} failed: {report.failures[0][1]}")
         for node in topo_order(root):
             art = report.artefacts[id(node)]
-            out[f"{node.name}.mcap"] = art.mcap
+            out[f"{node.name}-{node.recipe[:8]}.mcap"] = art.mcap
     return out
 
 

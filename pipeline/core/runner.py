@@ -138,7 +138,7 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
                     "files": files,
                     "digest": digest_of_files(files),
                     "bytes": sum(int(f["bytes"]) for f in files.values()),
-                    "timings": {"started": t0, "finished": t1, "seconds": round(t1 - t0, 3)},
+                    "timings": {"started": t0, "finished": t1, "seconds": round(t1 - t0, 3), "stage": ctx.timings},
                     "host": {"hostname": socket.gethostname(), "pid": os.getpid(), "python": platform.python_version()},
                     "pipeline_version": __version__,
                 }

@@ -183,6 +183,7 @@ class StageContext:
         self.inputs = dict(inputs)
         self.out_dir = out_dir
         self._meta = dict(meta)
+        self.timings: dict[str, float] = {}
 
     @property
     def name(self) -> str:
@@ -214,6 +215,11 @@ class StageContext:
 
     def log(self, msg: str) -> None:
         _progress.log(f"  [{self.name}] {msg}")
+
+    def record_timing(self, name: str, seconds: float) -> None:
+        """A wall-clock measurement for the manifest (``timings.stage``); artefacts themselves stay
+        deterministic, so timings never go into the MCAP."""
+        self.timings[name] = round(float(seconds), 4)
 
 
 def iter_specs() -> Iterator[StageSpec]:

@@ -35,6 +35,7 @@ class ExploreStageConfig(CameraFields):
     odom_noise_v, odom_noise_w: multiplicative wheel-odometry noise (std per step).
     image_format: jpeg (quality 95) or png.
     depth: also record metric depth (RawImage 32FC1, for evaluation and the golden dataset).
+    initial_spin: start with a small circle to look around (tiny DBs for SfM are better without it).
     """
 
     db_size: int = 300
@@ -45,6 +46,7 @@ class ExploreStageConfig(CameraFields):
     odom_noise_w: float = 0.02
     image_format: Literal["jpeg", "png"] = "jpeg"
     depth: bool = False
+    initial_spin: bool = True
 
     def __post_init__(self) -> None:
         check_range("explore", "db_size", self.db_size, 1, 100_000)
@@ -72,7 +74,8 @@ def explore_stage(ctx: StageContext, cfg: ExploreStageConfig) -> None:
     encode = fx.encode_png if cfg.image_format == "png" else fx.encode_jpeg
     with ctx.writer() as w, ctx.progress(cfg.db_size, "explore") as advance:
         w.write("/camera/calibration", fx.camera_calibration(K, cam.width, cam.height, 0, "camera"), 0)
-        for fr in explore(scene, renderer, robot, grid, ExploreConfig(db_size=cfg.db_size, seed=cfg.seed)):
+        ecfg = ExploreConfig(db_size=cfg.db_size, seed=cfg.seed, initial_spin=cfg.initial_spin)
+        for fr in explore(scene, renderer, robot, grid, ecfg):
             t = seconds_to_ns(fr.t)
             w.write("/camera/image", fx.compressed_image(encode(fr.rgb), cfg.image_format, t, "camera"), t)
             if cfg.depth:

@@ -100,7 +100,7 @@ class Episode(_message.Message):
     def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., index: _Optional[int] = ..., start: _Optional[_Union[Pose2D, _Mapping]] = ..., goal: _Optional[_Union[Pose2D, _Mapping]] = ..., geodesic_m: _Optional[float] = ..., euclidean_m: _Optional[float] = ...) -> None: ...
 
 class SfmStats(_message.Message):
-    __slots__ = ("timestamp", "num_images", "num_registered", "num_points", "mean_reprojection_error_px", "scale", "sim3_rowmajor_3x4", "odometry_rmse_m", "extraction_s", "matching_s", "mapping_s", "pairing", "mapper", "ate_m", "rotation_error_deg", "scale_error_rel", "gt_sim3_rowmajor_3x4", "registered_fraction")
+    __slots__ = ("timestamp", "num_images", "num_registered", "num_points", "mean_reprojection_error_px", "scale", "sim3_rowmajor_3x4", "odometry_rmse_m", "pairing", "mapper", "ate_m", "rotation_error_deg", "scale_error_rel", "gt_sim3_rowmajor_3x4", "registered_fraction")
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     NUM_IMAGES_FIELD_NUMBER: _ClassVar[int]
     NUM_REGISTERED_FIELD_NUMBER: _ClassVar[int]
@@ -109,9 +109,6 @@ class SfmStats(_message.Message):
     SCALE_FIELD_NUMBER: _ClassVar[int]
     SIM3_ROWMAJOR_3X4_FIELD_NUMBER: _ClassVar[int]
     ODOMETRY_RMSE_M_FIELD_NUMBER: _ClassVar[int]
-    EXTRACTION_S_FIELD_NUMBER: _ClassVar[int]
-    MATCHING_S_FIELD_NUMBER: _ClassVar[int]
-    MAPPING_S_FIELD_NUMBER: _ClassVar[int]
     PAIRING_FIELD_NUMBER: _ClassVar[int]
     MAPPER_FIELD_NUMBER: _ClassVar[int]
     ATE_M_FIELD_NUMBER: _ClassVar[int]
@@ -127,9 +124,6 @@ class SfmStats(_message.Message):
     scale: float
     sim3_rowmajor_3x4: _containers.RepeatedScalarFieldContainer[float]
     odometry_rmse_m: float
-    extraction_s: float
-    matching_s: float
-    mapping_s: float
     pairing: str
     mapper: str
     ate_m: float
@@ -137,7 +131,7 @@ class SfmStats(_message.Message):
     scale_error_rel: float
     gt_sim3_rowmajor_3x4: _containers.RepeatedScalarFieldContainer[float]
     registered_fraction: float
-    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., num_images: _Optional[int] = ..., num_registered: _Optional[int] = ..., num_points: _Optional[int] = ..., mean_reprojection_error_px: _Optional[float] = ..., scale: _Optional[float] = ..., sim3_rowmajor_3x4: _Optional[_Iterable[float]] = ..., odometry_rmse_m: _Optional[float] = ..., extraction_s: _Optional[float] = ..., matching_s: _Optional[float] = ..., mapping_s: _Optional[float] = ..., pairing: _Optional[str] = ..., mapper: _Optional[str] = ..., ate_m: _Optional[float] = ..., rotation_error_deg: _Optional[float] = ..., scale_error_rel: _Optional[float] = ..., gt_sim3_rowmajor_3x4: _Optional[_Iterable[float]] = ..., registered_fraction: _Optional[float] = ...) -> None: ...
+    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., num_images: _Optional[int] = ..., num_registered: _Optional[int] = ..., num_points: _Optional[int] = ..., mean_reprojection_error_px: _Optional[float] = ..., scale: _Optional[float] = ..., sim3_rowmajor_3x4: _Optional[_Iterable[float]] = ..., odometry_rmse_m: _Optional[float] = ..., pairing: _Optional[str] = ..., mapper: _Optional[str] = ..., ate_m: _Optional[float] = ..., rotation_error_deg: _Optional[float] = ..., scale_error_rel: _Optional[float] = ..., gt_sim3_rowmajor_3x4: _Optional[_Iterable[float]] = ..., registered_fraction: _Optional[float] = ...) -> None: ...
 
 class Scalars(_message.Message):
     __slots__ = ("timestamp", "step", "values")
@@ -157,14 +151,13 @@ class Scalars(_message.Message):
     def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., step: _Optional[int] = ..., values: _Optional[_Mapping[str, float]] = ...) -> None: ...
 
 class SplatInfo(_message.Message):
-    __slots__ = ("timestamp", "num_gaussians", "sh_degree", "ply_sha256", "ply_bytes", "compact_bytes", "train_seconds", "iterations", "heldout_psnr", "heldout_ssim", "heldout_perceptual", "backend")
+    __slots__ = ("timestamp", "num_gaussians", "sh_degree", "ply_sha256", "ply_bytes", "compact_bytes", "iterations", "heldout_psnr", "heldout_ssim", "heldout_perceptual", "backend")
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     NUM_GAUSSIANS_FIELD_NUMBER: _ClassVar[int]
     SH_DEGREE_FIELD_NUMBER: _ClassVar[int]
     PLY_SHA256_FIELD_NUMBER: _ClassVar[int]
     PLY_BYTES_FIELD_NUMBER: _ClassVar[int]
     COMPACT_BYTES_FIELD_NUMBER: _ClassVar[int]
-    TRAIN_SECONDS_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     HELDOUT_PSNR_FIELD_NUMBER: _ClassVar[int]
     HELDOUT_SSIM_FIELD_NUMBER: _ClassVar[int]
@@ -176,16 +169,15 @@ class SplatInfo(_message.Message):
     ply_sha256: str
     ply_bytes: int
     compact_bytes: int
-    train_seconds: float
     iterations: int
     heldout_psnr: float
     heldout_ssim: float
     heldout_perceptual: float
     backend: str
-    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., num_gaussians: _Optional[int] = ..., sh_degree: _Optional[int] = ..., ply_sha256: _Optional[str] = ..., ply_bytes: _Optional[int] = ..., compact_bytes: _Optional[int] = ..., train_seconds: _Optional[float] = ..., iterations: _Optional[int] = ..., heldout_psnr: _Optional[float] = ..., heldout_ssim: _Optional[float] = ..., heldout_perceptual: _Optional[float] = ..., backend: _Optional[str] = ...) -> None: ...
+    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., num_gaussians: _Optional[int] = ..., sh_degree: _Optional[int] = ..., ply_sha256: _Optional[str] = ..., ply_bytes: _Optional[int] = ..., compact_bytes: _Optional[int] = ..., iterations: _Optional[int] = ..., heldout_psnr: _Optional[float] = ..., heldout_ssim: _Optional[float] = ..., heldout_perceptual: _Optional[float] = ..., backend: _Optional[str] = ...) -> None: ...
 
 class PoseEstimate(_message.Message):
-    __slots__ = ("timestamp", "episode", "role", "estimate", "truth", "loss", "confidence", "position_error_m", "yaw_error_deg", "trials", "seconds", "pe_success")
+    __slots__ = ("timestamp", "episode", "role", "estimate", "truth", "loss", "confidence", "position_error_m", "yaw_error_deg", "trials", "pe_success")
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     EPISODE_FIELD_NUMBER: _ClassVar[int]
     ROLE_FIELD_NUMBER: _ClassVar[int]
@@ -196,7 +188,6 @@ class PoseEstimate(_message.Message):
     POSITION_ERROR_M_FIELD_NUMBER: _ClassVar[int]
     YAW_ERROR_DEG_FIELD_NUMBER: _ClassVar[int]
     TRIALS_FIELD_NUMBER: _ClassVar[int]
-    SECONDS_FIELD_NUMBER: _ClassVar[int]
     PE_SUCCESS_FIELD_NUMBER: _ClassVar[int]
     timestamp: _timestamp_pb2.Timestamp
     episode: int
@@ -208,9 +199,8 @@ class PoseEstimate(_message.Message):
     position_error_m: float
     yaw_error_deg: float
     trials: int
-    seconds: float
     pe_success: bool
-    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., episode: _Optional[int] = ..., role: _Optional[str] = ..., estimate: _Optional[_Union[Pose2D, _Mapping]] = ..., truth: _Optional[_Union[Pose2D, _Mapping]] = ..., loss: _Optional[float] = ..., confidence: _Optional[float] = ..., position_error_m: _Optional[float] = ..., yaw_error_deg: _Optional[float] = ..., trials: _Optional[int] = ..., seconds: _Optional[float] = ..., pe_success: _Optional[bool] = ...) -> None: ...
+    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., episode: _Optional[int] = ..., role: _Optional[str] = ..., estimate: _Optional[_Union[Pose2D, _Mapping]] = ..., truth: _Optional[_Union[Pose2D, _Mapping]] = ..., loss: _Optional[float] = ..., confidence: _Optional[float] = ..., position_error_m: _Optional[float] = ..., yaw_error_deg: _Optional[float] = ..., trials: _Optional[int] = ..., pe_success: _Optional[bool] = ...) -> None: ...
 
 class Plan(_message.Message):
     __slots__ = ("timestamp", "episode", "poses", "length_m", "ok", "reason", "method")
@@ -277,7 +267,7 @@ class RolloutStep(_message.Message):
     def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., episode: _Optional[int] = ..., step: _Optional[int] = ..., pose_gt: _Optional[_Union[Pose2D, _Mapping]] = ..., odom: _Optional[_Union[Pose2D, _Mapping]] = ..., v: _Optional[float] = ..., w: _Optional[float] = ..., waypoints: _Optional[_Iterable[float]] = ..., closest_node: _Optional[int] = ..., subgoal: _Optional[int] = ..., distances: _Optional[_Iterable[float]] = ..., reached: _Optional[bool] = ..., lost: _Optional[bool] = ...) -> None: ...
 
 class RolloutOutcome(_message.Message):
-    __slots__ = ("timestamp", "episode", "method", "success", "steps", "path_length_m", "geodesic_m", "final_distance_m", "spl", "reason", "seconds")
+    __slots__ = ("timestamp", "episode", "method", "success", "steps", "path_length_m", "geodesic_m", "final_distance_m", "spl", "reason", "sim_time_s")
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     EPISODE_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
@@ -288,7 +278,7 @@ class RolloutOutcome(_message.Message):
     FINAL_DISTANCE_M_FIELD_NUMBER: _ClassVar[int]
     SPL_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
-    SECONDS_FIELD_NUMBER: _ClassVar[int]
+    SIM_TIME_S_FIELD_NUMBER: _ClassVar[int]
     timestamp: _timestamp_pb2.Timestamp
     episode: int
     method: str
@@ -299,11 +289,11 @@ class RolloutOutcome(_message.Message):
     final_distance_m: float
     spl: float
     reason: str
-    seconds: float
-    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., episode: _Optional[int] = ..., method: _Optional[str] = ..., success: _Optional[bool] = ..., steps: _Optional[int] = ..., path_length_m: _Optional[float] = ..., geodesic_m: _Optional[float] = ..., final_distance_m: _Optional[float] = ..., spl: _Optional[float] = ..., reason: _Optional[str] = ..., seconds: _Optional[float] = ...) -> None: ...
+    sim_time_s: float
+    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., episode: _Optional[int] = ..., method: _Optional[str] = ..., success: _Optional[bool] = ..., steps: _Optional[int] = ..., path_length_m: _Optional[float] = ..., geodesic_m: _Optional[float] = ..., final_distance_m: _Optional[float] = ..., spl: _Optional[float] = ..., reason: _Optional[str] = ..., sim_time_s: _Optional[float] = ...) -> None: ...
 
 class EvaluationRow(_message.Message):
-    __slots__ = ("timestamp", "env", "db_size", "method", "episode", "success", "spl", "pe_success", "vf_success", "path_length_m", "steps", "seconds", "storage_bytes")
+    __slots__ = ("timestamp", "env", "db_size", "method", "episode", "success", "spl", "pe_success", "vf_success", "path_length_m", "steps", "sim_time_s", "storage_bytes")
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     ENV_FIELD_NUMBER: _ClassVar[int]
     DB_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -315,7 +305,7 @@ class EvaluationRow(_message.Message):
     VF_SUCCESS_FIELD_NUMBER: _ClassVar[int]
     PATH_LENGTH_M_FIELD_NUMBER: _ClassVar[int]
     STEPS_FIELD_NUMBER: _ClassVar[int]
-    SECONDS_FIELD_NUMBER: _ClassVar[int]
+    SIM_TIME_S_FIELD_NUMBER: _ClassVar[int]
     STORAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     timestamp: _timestamp_pb2.Timestamp
     env: str
@@ -328,6 +318,6 @@ class EvaluationRow(_message.Message):
     vf_success: bool
     path_length_m: float
     steps: int
-    seconds: float
+    sim_time_s: float
     storage_bytes: int
-    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., env: _Optional[str] = ..., db_size: _Optional[int] = ..., method: _Optional[str] = ..., episode: _Optional[int] = ..., success: _Optional[bool] = ..., spl: _Optional[float] = ..., pe_success: _Optional[bool] = ..., vf_success: _Optional[bool] = ..., path_length_m: _Optional[float] = ..., steps: _Optional[int] = ..., seconds: _Optional[float] = ..., storage_bytes: _Optional[int] = ...) -> None: ...
+    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., env: _Optional[str] = ..., db_size: _Optional[int] = ..., method: _Optional[str] = ..., episode: _Optional[int] = ..., success: _Optional[bool] = ..., spl: _Optional[float] = ..., pe_success: _Optional[bool] = ..., vf_success: _Optional[bool] = ..., path_length_m: _Optional[float] = ..., steps: _Optional[int] = ..., sim_time_s: _Optional[float] = ..., storage_bytes: _Optional[int] = ...) -> None: ...

@@ -1,0 +1,145 @@
+"""``sfm``: camera poses and sparse points from the exploration images (pycolmap), in metres via odometry."""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pipeline.config import check_range
+from pipeline.core.stage import Dep, StageContext, stage
+from pipeline.errors import ConfigError
+from pipeline.io import messages as fx
+from pipeline.io.mcap_io import timestamp
+from pipeline.io.schemas import pb
+from pipeline.stages.explore import read_explore
+
+SFM_TOPICS = {
+    "/sfm/poses": "foxglove.PoseInFrame",
+    "/sfm/points": "foxglove.PointCloud",
+    "/camera/calibration": "foxglove.CameraCalibration",
+    "/sfm/stats": "gsplatvnm.SfmStats",
+}
+COLMAP_FILES = ("cameras.bin", "images.bin", "points3D.bin")
+
+
+@dataclass(frozen=True)
+class SfmStageConfig:
+    """Args:
+    camera_model: PINHOLE (known intrinsics) or SIMPLE_RADIAL/OPENCV (self-calibrated).
+    pairing: auto (exhaustive up to 300 images, else sequential + odometry proximity) | exhaustive |
+        sequential | sequential+odometry.
+    mapper: incremental (COLMAP) or global (GLOMAP).
+    max_features: SIFT features per image.
+    gate_mode: fail (raise) or warn when a quality gate fails.
+    min_registered_fraction: gate on the registered fraction.
+    seed: COLMAP / RANSAC seed.
+    """
+
+    camera_model: Literal["PINHOLE", "SIMPLE_RADIAL", "OPENCV"] = "PINHOLE"
+    pairing: Literal["auto", "exhaustive", "sequential", "sequential+odometry"] = "auto"
+    mapper: Literal["incremental", "global"] = "incremental"
+    max_features: int = 4096
+    gate_mode: Literal["fail", "warn"] = "fail"
+    min_registered_fraction: float = 0.9
+    seed: int = 0
+    num_threads: int = -1
+
+    def __post_init__(self) -> None:
+        check_range("sfm", "max_features", self.max_features, 64, 65536)
+        check_range("sfm", "min_registered_fraction", self.min_registered_fraction, 0.0, 1.0)
+
+
+@stage("sfm", config=SfmStageConfig, deps=lambda cfg: {"explore": Dep("explore")}, topics=SFM_TOPICS,
+       code=("pipeline.sfm",), libs=("numpy", "pycolmap"),
+       description="pycolmap SfM: poses, sparse points, Sim(3) to metres from odometry, quality gates")
+def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
+    from pipeline.sfm.config import SfmConfig
+    from pipeline.sfm.evaluate import evaluate_poses, scale_error
+    from pipeline.sfm.run import run_sfm
+
+    with ctx.open_input("explore") as r:
+        ex = read_explore(r)
+    rgb, T_gt, odom, t_ns = ex["rgb"], ex["T_world_cam"], ex["odom"], ex["t_ns"]
+    names = [f"{i:05d}" for i in range(len(rgb))]
+    try:
+        scfg = SfmConfig(camera_model=cfg.camera_model, pairing=cfg.pairing, mapper=cfg.mapper,
+                         max_features=cfg.max_features, gate_mode=cfg.gate_mode,
+                         min_registered_fraction=cfg.min_registered_fraction, seed=cfg.seed,
+                         num_threads=cfg.num_threads)
+    except ValueError as e:
+        raise ConfigError(f"sfm: {e}") from None
+    with ctx.progress(3, "sfm (extract, match, map)") as advance, tempfile.TemporaryDirectory() as tmp:
+        seen: set[str] = set()
+
+        def on_progress(step: str, done: int, total: int) -> None:
+            if done >= total and step not in seen and step in ("extract", "match", "map"):
+                seen.add(step)
+                advance()
+
+        res = run_sfm(list(rgb), names, ex["K"], odom, scfg, Path(tmp), on_progress=on_progress)
+        for f in COLMAP_FILES:
+            dst = ctx.path(f"colmap/{f}")
+            dst.write_bytes((res.model_dir / f).read_bytes())
+    model, st, al = res.model, res.stats, res.alignment
+    idx = {n: i for i, n in enumerate(names)}
+    ev = evaluate_poses(model.poses, {n: T_gt[i] for i, n in enumerate(names)})
+    scale_err = scale_error(al.sim.scale, ev.sim.scale) if al is not None else float("nan")
+    sim = al.sim.matrix()[:3, :4] if al is not None else np.eye(4)[:3]
+    stats = pb.SfmStats(
+        timestamp=timestamp(0), num_images=st.num_images, num_registered=st.num_registered,
+        num_points=st.num_points, mean_reprojection_error_px=st.mean_reprojection_error_px,
+        scale=al.sim.scale if al is not None else 0.0, sim3_rowmajor_3x4=[float(v) for v in sim.reshape(-1)],
+        odometry_rmse_m=al.rmse_m if al is not None else 0.0, pairing=st.pairing, mapper=cfg.mapper,
+        ate_m=ev.ate_rmse_m, rotation_error_deg=ev.rot_err_mean_deg, scale_error_rel=scale_err,
+        gt_sim3_rowmajor_3x4=[float(v) for v in ev.sim.matrix()[:3, :4].reshape(-1)],
+        registered_fraction=st.registered_fraction,
+    )
+    for name, sec in (("extract_s", st.t_extract_s), ("match_s", st.t_match_s), ("map_s", st.t_map_s)):
+        ctx.record_timing(name, sec)
+    cam = model.camera
+    with ctx.writer() as w:
+        for f in COLMAP_FILES:
+            w.add_sidecar(f"colmap/{f}", ctx.out_dir / "colmap" / f)
+        w.write("/sfm/stats", stats, 0)
+        K = _camera_K(cam.model, cam.params)
+        w.write("/camera/calibration", fx.camera_calibration(K, cam.width, cam.height, 0, "camera"), 0)
+        for name in sorted(model.poses, key=lambda n: idx[n]):
+            t = int(t_ns[idx[name]])
+            w.write("/sfm/poses", fx.pose_in_frame(model.poses[name], t, "sfm"), t)
+        w.write("/sfm/points", fx.point_cloud(model.points_xyz, model.points_rgb, 0, "sfm"), 0)
+    ctx.log(f"registered {st.num_registered}/{st.num_images}, {st.num_points} points, "
+            f"{st.mean_reprojection_error_px:.2f} px; vs truth: ATE {ev.ate_rmse_m * 100:.1f} cm, "
+            f"rot {ev.rot_err_mean_deg:.2f} deg, odometry scale error {100 * scale_err:.1f} %")
+
+
+def _camera_K(model: str, params: tuple[float, ...]) -> np.ndarray:
+    if model == "PINHOLE":
+        fx_, fy_, cx, cy = params[:4]
+    else:  # SIMPLE_RADIAL: f, cx, cy, k / OPENCV: fx, fy, cx, cy, ...
+        fx_, cx, cy = (params[0], params[1], params[2]) if model == "SIMPLE_RADIAL" else (params[0], params[2],
+                                                                                           params[3])
+        fy_ = params[0] if model == "SIMPLE_RADIAL" else params[1]
+    return np.array([[fx_, 0.0, cx], [0.0, fy_, cy], [0.0, 0.0, 1.0]])
+
+
+def read_sfm(reader) -> dict:  # type: ignore[no-untyped-def, type-arg]
+    """Decode an sfm artefact: poses (t_ns -> T_sfm_cam), points, K, the metric_from_sfm Sim(3) (4x4, from
+    odometry) and the world_from_sfm Sim(3) fitted to ground truth (``gt_sim3``, for evaluation only)."""
+    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+
+    stats = reader.first("/sfm/stats", pb.SfmStats)
+    poses = {int(m.timestamp.seconds * 1_000_000_000 + m.timestamp.nanos): fx.pose_to_matrix(m.pose)
+             for m in reader.read_all("/sfm/poses", PoseInFrame)}
+    xyz, rgb = fx.point_cloud_to_numpy(reader.first("/sfm/points", PointCloud))
+    sim, gt = np.eye(4), np.eye(4)
+    sim[:3, :4] = np.asarray(stats.sim3_rowmajor_3x4, dtype=np.float64).reshape(3, 4)
+    gt[:3, :4] = np.asarray(stats.gt_sim3_rowmajor_3x4, dtype=np.float64).reshape(3, 4)
+    cal = reader.first("/camera/calibration", CameraCalibration)
+    return {"poses": poses, "xyz": xyz, "rgb": rgb, "K": fx.calibration_to_K(cal), "width": cal.width,
+            "height": cal.height, "sim3": sim, "gt_sim3": gt, "scale": stats.scale, "stats": stats}

@@ -1,0 +1,73 @@
+"""sfm and splat stages on the tiny env: registered poses in metres, a COLMAP sidecar, a trained PLY."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.io.mcap_io import McapReader
+from pipeline.io.schemas import pb
+from pipeline.stages.sfm import read_sfm
+
+P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "initial_spin=false"]
+
+
+def _artefact(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixture[str]) -> Path:
+    capsys.readouterr()
+    assert main(["show", target, *args, "--json", "--cache", str(cache)]) == 0
+    return Path(json.loads(capsys.readouterr().out)["artefact"])
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    c = tmp_path_factory.mktemp("cache")
+    assert main(["run", "splat", *P, "-p", "iterations=200", "-p", "cap_max=3000", "--cache", str(c)]) == 0
+    return c
+
+
+def test_sfm_registers_tiny_in_metres(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import pycolmap
+
+    path = _artefact("sfm", cache, P, capsys)
+    with McapReader(path) as r:
+        st = r.first("/sfm/stats", pb.SfmStats)
+        assert st.num_registered / st.num_images >= 0.95
+        assert st.ate_m < 0.02 * 5.0  # < 2 % of the room's extent
+        assert st.scale_error_rel < 0.05, "metric scale from odometry alone is off by more than 5 %"
+        sf = read_sfm(r)
+        rec = pycolmap.Reconstruction(str(r.sidecar("colmap/images.bin").parent))
+        assert rec.num_reg_images() == st.num_registered
+    # The odometry Sim(3) puts the cameras at their true height above the floor.
+    heights = [(sf["sim3"] @ T)[2, 3] for T in sf["poses"].values()]
+    assert np.allclose(heights, 0.4, atol=0.03)
+
+
+def test_splat_trains_and_writes_a_standard_ply(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from pipeline.splat.ply import read_ply
+
+    path = _artefact("splat", cache, [*P, "-p", "iterations=200", "-p", "cap_max=3000"], capsys)
+    with McapReader(path) as r:
+        info = r.first("/splat/info", pb.SplatInfo)
+        model = read_ply(r.sidecar("splat.ply"))
+        evals = r.read_all("/splat/eval", pb.Scalars)
+        assert r.counts["/splat/heldout/render"] == r.counts["/splat/heldout/truth"] > 0
+        head = r.sidecar("splat.ply").read_bytes()[:2000]
+    assert model.num_gaussians == info.num_gaussians <= 3000
+    assert evals[-1].values["psnr"] > evals[0].values["psnr"] + 3, "training did not improve held-out PSNR"
+    assert info.heldout_psnr > 18
+    assert b"f_dc_0" in head and b"rot_3" in head and b"scale_2" in head and b"opacity" in head
+
+
+def test_sfm_failure_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Five frames cannot make a COLMAP model (the mapper needs 10 registered images).
+    rc = main(["run", "sfm", "-p", "env=tiny", "-p", "db_size=5", "-p", "width=96", "-p", "height=54",
+               "--cache", str(tmp_path / "c")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and err[-1].startswith("error: stage 'sfm' failed: ")
+    from pipeline.core.cache import Cache
+
+    assert {a.stage for a in Cache(tmp_path / "c").iter_artefacts()} == {"scene", "explore"}

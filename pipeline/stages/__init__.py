@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import importlib
 
-STAGE_MODULES: tuple[str, ...] = ("scene", "explore", "episodes")
+STAGE_MODULES: tuple[str, ...] = ("scene", "explore", "episodes", "sfm", "splat")
 
 for _m in STAGE_MODULES:
     importlib.import_module(f"pipeline.stages.{_m}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -45,8 +46,9 @@ def resolve(target: str, params: Mapping[str, Any]) -> Node:
         The root node; shared sub-graphs are the same ``Node`` object.
 
     Raises:
-        UsageError: unknown target, a global parameter that no stage in the graph uses, or a qualified
-            parameter naming an unknown stage or field.
+        UsageError: unknown target, a parameter that no registered stage has, or a qualified parameter
+            naming an unknown stage or field. (A known parameter that this target's stages do not use is
+            ignored, so one parameter set can drive several targets.)
         ConfigError: an invalid parameter value.
     """
     memo: dict[str, Node] = {}
@@ -68,16 +70,17 @@ def resolve(target: str, params: Mapping[str, Any]) -> Node:
         return memo[recipe]
 
     root = visit(target, params, ())
-    unknown = sorted(set(params) - used)
-    for key in unknown:
+    known_fields = {f.name for spec in REGISTRY.values() for f in dataclasses.fields(spec.config)}
+    for key in sorted(set(params) - used):
         stage_name, dot, field_name = key.partition(".")
-        if dot and stage_name in REGISTRY:
-            if not any(n.name == stage_name for n in topo_order(root)):
-                continue  # a setting for a stage this target does not need (e.g. from a shared config file)
-            raise UsageError(f"parameter {key!r}: stage '{stage_name}' has no field '{field_name}'")
-        if dot:
+        if not dot:
+            if key in known_fields:
+                continue  # a setting of stages this target does not need (shared parameter sets)
+            raise UsageError(f"unknown parameter {key!r}: no stage has a field of that name")
+        if stage_name not in REGISTRY:
             raise UsageError(f"parameter {key!r}: no stage named '{stage_name}'")
-        raise UsageError(f"unknown parameter {key!r}: no stage of target '{target}' uses it")
+        if field_name not in {f.name for f in dataclasses.fields(REGISTRY[stage_name].config)}:
+            raise UsageError(f"parameter {key!r}: stage '{stage_name}' has no field '{field_name}'")
     return root
 
 

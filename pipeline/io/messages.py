@@ -49,7 +49,7 @@ def decode_image(msg: CompressedImage) -> NDArray[np.uint8]:
     from PIL import Image
 
     with Image.open(io.BytesIO(msg.data)) as im:
-        return np.asarray(im.convert("RGB"))
+        return np.array(im.convert("RGB"))
 
 
 def compressed_image(data: bytes, fmt: str, t_ns: int, frame_id: str) -> CompressedImage:

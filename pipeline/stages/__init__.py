@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import importlib
 
-STAGE_MODULES: tuple[str, ...] = ("scene", "explore", "episodes", "sfm", "splat")
+STAGE_MODULES: tuple[str, ...] = (
+    "scene", "explore", "episodes", "sfm", "splat", "localize", "plan", "targets",
+)
 
 for _m in STAGE_MODULES:
     importlib.import_module(f"pipeline.stages.{_m}")

@@ -189,6 +189,7 @@ def test_good_input_mcap_ingests(cache_dir: Path, tmp_path: Path) -> None:
     [
         (("run", "nope"), "unknown target 'nope'"),
         (("run", "fx_sum", "-p", "bogus=1"), "unknown parameter 'bogus'"),
+        (("run", "fx_sum", "-p", "nostage.n=1"), "no stage named 'nostage'"),
         (("run", "fx_sum", "-p", "fx_sum.n=1"), "stage 'fx_sum' has no field 'n'"),
         (("run", "fx_sum", "-p", "n=zero"), "fx_source.n: 'zero' is not a valid int"),
         (("run", "fx_sum", "-p", "n=0"), "fx_source.n: must be >= 1"),

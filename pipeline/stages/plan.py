@@ -1,0 +1,108 @@
+"""``plan``: A* from the estimated start to the estimated goal on the splat's clearance map."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.config import check_range
+from pipeline.core.stage import Dep, StageContext, stage
+from pipeline.geometry import matrix_to_pose2d
+from pipeline.io import messages as fx
+from pipeline.io.mcap_io import McapReader, timestamp
+from pipeline.io.schemas import pb
+from pipeline.stages.localize import ellipsoids, read_estimates, splat_cameras
+from pipeline.stages.splat import SPLAT_FRAME, load_splat
+
+PLAN_TOPICS = {"/plan/paths": "gsplatvnm.Plan", "/plan/occupancy": "foxglove.Grid"}
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """Args:
+    resolution: clearance grid cell (m).
+    robot_radius: inflation radius (m).
+    confidence_scale: ellipsoid semi-axes = confidence_scale x Gaussian scales (SAFER-Splat).
+    opacity_min: Gaussians below this opacity are not obstacles.
+    band_low, band_high: height band (m) of the robot body; Gaussians outside it are ignored (floor, ceiling).
+    proximity_weight, proximity_margin: extra A* cost near obstacles.
+    spacing: distance between consecutive planned poses = target views (m).
+    snap_radius: a start/goal estimate inside an obstacle moves to free space within this distance (m).
+    margin: the grid covers the DB cameras' bounding box grown by this (m).
+    """
+
+    resolution: float = 0.05
+    robot_radius: float = 0.18
+    confidence_scale: float = 1.0
+    opacity_min: float = 0.1
+    band_low: float = 0.1
+    band_high: float = 1.2
+    proximity_weight: float = 2.0
+    proximity_margin: float = 0.5
+    spacing: float = 0.5
+    snap_radius: float = 0.5
+    margin: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_range("plan", "resolution", self.resolution, 0.01, 0.5)
+        check_range("plan", "spacing", self.spacing, 0.05, 5.0)
+        check_range("plan", "band_high", self.band_high, self.band_low, 10.0)
+
+
+@dataclass(frozen=True)
+class PlannedPath:
+    poses: NDArray[np.float64]
+    ok: bool
+    reason: str
+
+
+@stage("plan", config=PlanConfig, deps=lambda cfg: {"localize": Dep("localize"), "splat": Dep("splat")},
+       topics=PLAN_TOPICS, code=("pipeline.nav",), libs=("numpy", "scipy"),
+       description="collision-aware A* in the splat between the estimated start and goal")
+def plan_stage(ctx: StageContext, cfg: PlanConfig) -> None:
+    from pipeline.nav.astar import PlannerConfig, plan_path
+    from pipeline.nav.clearance import ClearanceConfig, GridSpec, build_clearance_map
+
+    with ctx.open_input("splat") as r:
+        model = load_splat(r)
+        _, T_db = splat_cameras(r)
+    with ctx.open_input("localize") as r:
+        est = read_estimates(r)
+    xy = np.array([matrix_to_pose2d(T)[:2] for T in T_db])
+    pts = np.concatenate([xy, [[m.estimate.x, m.estimate.y] for m in est.values()]])
+    lo, hi = pts.min(axis=0) - cfg.margin, pts.max(axis=0) + cfg.margin
+    grid = GridSpec.from_bounds(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), cfg.resolution)
+    cmap = build_clearance_map(ellipsoids(model, cfg.confidence_scale, cfg.opacity_min), grid,
+                               ClearanceConfig(z_min=cfg.band_low, z_max=cfg.band_high,
+                                               robot_radius=cfg.robot_radius))
+    pcfg = PlannerConfig(proximity_weight=cfg.proximity_weight, proximity_margin=cfg.proximity_margin,
+                         spacing=cfg.spacing, snap_radius=cfg.snap_radius)
+    episodes = sorted({e for e, _ in est})
+    n_ok = 0
+    with ctx.writer() as w:
+        occ = np.where(cmap.obstacle, 100, np.where(cmap.occupied, 50, 0)).astype(np.uint8)
+        w.write("/plan/occupancy", fx.grid_u8(occ, (grid.x_min, grid.y_min), grid.resolution, 0, SPLAT_FRAME), 0)
+        for e in episodes:
+            s, g = est[(e, "start")].estimate, est[(e, "goal")].estimate
+            t = e * 1_000_000_000
+            try:
+                p = plan_path(cmap, (s.x, s.y, s.yaw), (g.x, g.y, g.yaw), pcfg)
+            except ValueError as err:  # NoPathError / BlockedEndpointError: recorded, not fatal
+                w.write("/plan/paths", pb.Plan(timestamp=timestamp(t), episode=e, ok=False, reason=str(err),
+                                               method="astar"), t)
+                continue
+            n_ok += 1
+            w.write("/plan/paths", pb.Plan(
+                timestamp=timestamp(t), episode=e, ok=True, method="astar", length_m=float(p.length),
+                poses=[pb.Pose2D(x=float(x), y=float(y), yaw=float(a)) for x, y, a in p.poses]), t)
+    ctx.log(f"{n_ok}/{len(episodes)} episodes planned on a {grid.nx}x{grid.ny} grid")
+
+
+def read_plans(reader: McapReader) -> dict[int, PlannedPath]:
+    out = {}
+    for m in reader.read_all("/plan/paths", pb.Plan):
+        poses = np.array([[q.x, q.y, q.yaw] for q in m.poses], dtype=np.float64).reshape(-1, 3)
+        out[m.episode] = PlannedPath(poses=poses, ok=m.ok, reason=m.reason)
+    return out

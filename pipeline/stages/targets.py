@@ -1,0 +1,153 @@
+"""``targets``: the point-of-view image sequences the VNM follows, one per episode, ending with the goal image.
+
+Methods:
+
+* ``gsplatvnm``: images rendered in the splat along the ``plan`` stage's path (the paper's method);
+* ``oracle``: images rendered by the simulator along the ground-truth shortest path (an upper bound that
+  separates VNM tracking from localisation and planning).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.config import check_range
+from pipeline.core.stage import Dep, StageContext, stage
+from pipeline.io import messages as fx
+from pipeline.io.mcap_io import McapReader, timestamp
+from pipeline.io.schemas import pb
+from pipeline.stages.common import CameraFields, load_scene, scene_grid
+
+TARGET_TOPICS = {"/targets/plan": "gsplatvnm.Plan", "/targets/images": "foxglove.CompressedImage"}
+METHODS = ("gsplatvnm", "oracle")
+
+
+@dataclass(frozen=True)
+class TargetsConfig(CameraFields):
+    """Args:
+    method: gsplatvnm (splat renders along the plan) or oracle (simulator renders along the true shortest path).
+    spacing: distance between consecutive target views (m).
+    robot_radius: robot radius (m) of the oracle's traversability grid.
+    """
+
+    method: Literal["gsplatvnm", "oracle"] = "gsplatvnm"
+    spacing: float = 0.5
+    robot_radius: float = 0.18
+    grid_resolution: float = 0.05
+
+    def __post_init__(self) -> None:
+        check_range("targets", "spacing", self.spacing, 0.05, 5.0)
+
+
+@dataclass(frozen=True)
+class TargetSequence:
+    """The targets of one episode: images (M, H, W, 3) uint8 and their poses (M, 3); ok=False if none."""
+
+    images: NDArray[np.uint8]
+    poses: NDArray[np.float64]
+    ok: bool
+    reason: str
+
+
+def _deps(cfg: TargetsConfig) -> dict[str, Dep]:
+    if cfg.method == "oracle":
+        return {"scene": Dep("scene"), "episodes": Dep("episodes")}
+    return {"plan": Dep("plan"), "splat": Dep("splat"), "episodes": Dep("episodes")}
+
+
+def _t(episode: int, k: int) -> int:
+    return (episode * 100_000 + k) * 1_000_000
+
+
+@stage("targets", config=TargetsConfig, deps=_deps, topics=TARGET_TOPICS, code=("pipeline.nav", "pipeline.sim"),
+       libs=("numpy", "open3d", "torch", "pillow"),
+       description="target view sequences per episode (splat renders along the plan, or the oracle's)")
+def targets_stage(ctx: StageContext, cfg: TargetsConfig) -> None:
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    from pipeline.nav.astar import resample_path
+
+    with ctx.open_input("episodes") as r:
+        episodes = r.read_all("/episodes", pb.Episode)
+        goal_images = {int(m.frame_id.split("/")[1]): m for m in r.read_all("/episodes/goal_image",
+                                                                             CompressedImage)}
+    with ctx.writer() as w, ctx.progress(len(episodes), f"targets ({cfg.method})") as advance:
+        if cfg.method == "oracle":
+            from pipeline.sim.render import Renderer
+
+            scene = load_scene(ctx.input("scene"))
+            grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
+            renderer = Renderer(scene, cfg.camera())
+            for ep in episodes:
+                path = grid.shortest_path((ep.start.x, ep.start.y), (ep.goal.x, ep.goal.y), smooth=True)
+                if len(path) == 0:
+                    _write_plan(w, ep.index, np.zeros((0, 3)), False, "goal unreachable", cfg.method)
+                    advance()
+                    continue
+                poses = resample_path(path, cfg.spacing)[1:]  # the start view is the robot's own observation
+                _write_plan(w, ep.index, poses, True, "", cfg.method)
+                for k, (x, y, yaw) in enumerate(poses):
+                    rgb = renderer.render_pose(float(x), float(y), float(yaw)).rgb
+                    w.write("/targets/images", fx.compressed_image(fx.encode_png(rgb), "png", _t(ep.index, k),
+                                                                   f"episode/{ep.index}/{k}"), _t(ep.index, k))
+                _write_goal(w, ep.index, len(poses), goal_images[ep.index])
+                advance()
+        else:
+            from pipeline.stages.localize import splat_camera
+            from pipeline.stages.plan import read_plans
+            from pipeline.stages.splat import load_splat
+
+            with ctx.open_input("plan") as r:
+                plans = read_plans(r)
+            with ctx.open_input("splat") as r:
+                model = load_splat(r)
+                cam = splat_camera(r, cfg, width=cfg.width)  # the robot camera's resolution
+            for ep in episodes:
+                plan = plans.get(ep.index)
+                if plan is None or not plan.ok:
+                    _write_plan(w, ep.index, np.zeros((0, 3)), False, plan.reason if plan else "no plan",
+                                cfg.method)
+                    advance()
+                    continue
+                poses = plan.poses[1:]
+                _write_plan(w, ep.index, poses, True, "", cfg.method)
+                images = cam.render(model, poses)
+                for k, rgb in enumerate(images):
+                    w.write("/targets/images", fx.compressed_image(fx.encode_png(rgb), "png", _t(ep.index, k),
+                                                                   f"episode/{ep.index}/{k}"), _t(ep.index, k))
+                _write_goal(w, ep.index, len(poses), goal_images[ep.index])
+                advance()
+
+
+def _write_plan(w, episode: int, poses: np.ndarray, ok: bool, reason: str, method: str) -> None:  # type: ignore
+    length = float(np.sum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1))) if len(poses) > 1 else 0.0
+    msg = pb.Plan(timestamp=timestamp(_t(episode, 0)), episode=episode, ok=ok, reason=reason, method=method,
+                  length_m=length, poses=[pb.Pose2D(x=float(x), y=float(y), yaw=float(a)) for x, y, a in poses])
+    w.write("/targets/plan", msg, _t(episode, 0))
+
+
+def _write_goal(w, episode: int, k: int, goal_msg) -> None:  # type: ignore[no-untyped-def]
+    """The episode's goal image is the last target (as in the paper: I_0 ... I_{M-1}, then the goal)."""
+    t = _t(episode, k)
+    w.write("/targets/images", fx.compressed_image(goal_msg.data, goal_msg.format, t, f"episode/{episode}/{k}"), t)
+
+
+def read_targets(reader: McapReader) -> dict[int, TargetSequence]:
+    """Target sequences by episode index (images in order, ending with the goal image)."""
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    plans = {p.episode: p for p in reader.read_all("/targets/plan", pb.Plan)}
+    images: dict[int, list[NDArray[np.uint8]]] = {e: [] for e in plans}
+    for m in reader.read_all("/targets/images", CompressedImage):
+        e = int(m.frame_id.split("/")[1])
+        images.setdefault(e, []).append(fx.decode_image(m))
+    out = {}
+    for e, p in plans.items():
+        poses = np.array([[q.x, q.y, q.yaw] for q in p.poses], dtype=np.float64).reshape(-1, 3)
+        ims = np.stack(images[e]) if images.get(e) else np.zeros((0, 1, 1, 3), np.uint8)
+        out[e] = TargetSequence(images=ims, poses=poses, ok=p.ok and len(ims) > 0, reason=p.reason)
+    return out

@@ -1,0 +1,103 @@
+"""localize, plan and targets on the tiny env with a trained splat."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+from pipeline.cli import main
+from pipeline.geometry import matrix_to_pose2d
+from pipeline.io.mcap_io import McapReader
+from pipeline.io.schemas import pb
+from pipeline.stages.targets import read_targets
+
+P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "initial_spin=false", "-p", "depth=true", "-p", "iterations=600",
+     "-p", "cap_max=6000", "-p", "trials=2", "-p", "min_geodesic=1.5", "-p", "n_trials=48"]
+
+
+def _artefact(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixture[str]) -> Path:
+    capsys.readouterr()
+    assert main(["show", target, *args, "--json", "--cache", str(cache)]) == 0
+    return Path(json.loads(capsys.readouterr().out)["artefact"])
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    c = tmp_path_factory.mktemp("cache")
+    assert main(["run", "targets", *P, "--cache", str(c)]) == 0
+    assert main(["run", "targets", *P, "-p", "method=oracle", "--cache", str(c)]) == 0
+    return c
+
+
+def test_localize_plan_targets_artefacts(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with McapReader(_artefact("localize", cache, P, capsys)) as r:
+        est = r.read_all("/localize/estimates", pb.PoseEstimate)
+        assert sorted((m.episode, m.role) for m in est) == [(0, "goal"), (0, "start"), (1, "goal"), (1, "start")]
+        assert all(m.trials == 48 and 0.0 <= m.confidence <= 1.0 and m.position_error_m >= 0 for m in est)
+    with McapReader(_artefact("plan", cache, P, capsys)) as r:
+        plans = r.read_all("/plan/paths", pb.Plan)
+        assert [p.episode for p in plans] == [0, 1]
+        for p in plans:
+            assert p.ok == (len(p.poses) > 0) and (p.ok or p.reason)
+    with McapReader(_artefact("episodes", cache, P, capsys)) as r:
+        goals = {int(m.frame_id.split("/")[1]): m.data for m in r.read_all("/episodes/goal_image", CompressedImage)}
+    for method in ("gsplatvnm", "oracle"):
+        with McapReader(_artefact("targets", cache, [*P, "-p", f"method={method}"], capsys)) as r:
+            seqs = read_targets(r)
+            last = {}
+            for m in r.read_all("/targets/images", CompressedImage):
+                last[int(m.frame_id.split("/")[1])] = m.data
+        assert sorted(seqs) == [0, 1]
+        for e, s in seqs.items():
+            if s.ok:
+                assert len(s.images) == len(s.poses) + 1, "targets = plan views + the goal image"
+                assert last[e] == goals[e], "the last target is the episode's goal image"
+    oracle = read_targets(McapReader(_artefact("targets", cache, [*P, "-p", "method=oracle"], capsys)))
+    assert all(s.ok for s in oracle.values()), "the oracle reaches every sampled goal"
+    for s in oracle.values():
+        steps = np.linalg.norm(np.diff(s.poses[:, :2], axis=0), axis=1)
+        assert np.all(steps <= 0.5 + 1e-6)
+
+
+def test_pose_search_recovers_a_heldout_view(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """DB views the splat was not trained on are found within 0.3 m and 15 degrees (splat frame).
+
+    Views facing a wall at close range (median depth < 1 m) are left out: a single textured wall has no
+    parallax to pin the pose down (the notes' "single-wall views" problem), so no image loss can.
+    """
+    from pipeline.nav.perceptual import EfficientNetPerceptual
+    from pipeline.nav.posesearch import PoseSearchConfig, make_collision_fn, pose_error, search_pose
+    from pipeline.stages.explore import read_explore
+    from pipeline.stages.localize import _resize, ellipsoids, splat_camera, splat_cameras
+    from pipeline.stages.splat import load_splat
+
+    with McapReader(_artefact("splat", cache, P, capsys)) as r:
+        model, cam = load_splat(r), splat_camera(r)
+        t_db, T_db = splat_cameras(r)
+    from pipeline.io.messages import decode_depth
+
+    with McapReader(_artefact("explore", cache, P, capsys)) as r:
+        ex = read_explore(r)
+        depth = [decode_depth(m) for _, m in r.messages("/camera/depth")]
+    idx = {int(t): i for i, t in enumerate(ex["t_ns"])}
+    poses = np.array([matrix_to_pose2d(T) for T in T_db])
+    med = [float(np.median(np.where(np.isfinite(d), d, 10.0))) for d in depth]
+    # The training's held-out views (holdout_every=8) that see more than one wall.
+    held = [k for k in range(len(t_db)) if k % 8 == 0 and med[idx[int(t_db[k])]] >= 1.0][:2]
+    assert len(held) == 2
+    train = [k for k in range(len(t_db)) if k % 8 != 0]
+    metric = EfficientNetPerceptual()
+    db_rgb = np.stack([_resize(ex["rgb"][idx[int(t_db[k])]], cam.width, cam.height) for k in train])
+    db_desc = metric.descriptor(db_rgb)
+    collide = make_collision_fn(ellipsoids(model, 1.0, 0.1).in_band(0.1, 1.2), cam.rig.height, 0.18)
+    act = model.activated()
+    for k in held:
+        target = _resize(ex["rgb"][idx[int(t_db[k])]], cam.width, cam.height)
+        est = search_pose(target, lambda q: cam.render(act, q), collide, poses[train], db_desc,
+                          PoseSearchConfig(n_trials=300, seed=k), metric=metric)
+        pos, yaw = pose_error(est, poses[k])
+        assert pos <= 0.3 and yaw <= 15.0, f"held-out view {k}: {pos:.2f} m, {yaw:.1f} deg"

@@ -207,8 +207,18 @@ class StageContext:
         return p
 
     def writer(self, name: str | None = None) -> McapWriter:
-        """The MCAP writer of the main artefact (or of another MCAP file ``name`` in the output folder)."""
-        return McapWriter(self.path(name or self.spec.artefact_name), self._meta)
+        """The MCAP writer of the main artefact (or of another MCAP file ``name`` in the output folder).
+
+        The main artefact's declared topics are registered up front, so a topic that ends up with no messages
+        (e.g. no episode could be planned) is still present, with its schema, for the readers' validation.
+        """
+        from pipeline.io.schemas import message_class
+
+        w = McapWriter(self.path(name or self.spec.artefact_name), self._meta)
+        if name is None:
+            for topic, schema in sorted(self.spec.topics.items()):
+                w.declare(topic, message_class(schema).DESCRIPTOR)
+        return w
 
     def progress(self, total: int, description: str | None = None) -> AbstractContextManager[_progress.Advance]:
         return _progress.progress(total, description or self.name)

@@ -66,6 +66,17 @@ class McapWriter:
         if metadata:
             self.add_metadata(ARTEFACT_METADATA, metadata)
 
+    def declare(self, topic: str, descriptor: Any) -> None:
+        """Register a topic's channel (and schema) before, or without, any message on it."""
+        name = descriptor.full_name
+        if topic not in self._channels:
+            if name not in self._schemas:
+                self._schemas[name] = self._w.register_schema(
+                    name=name, encoding="protobuf", data=file_descriptor_set(descriptor)
+                )
+            cid = self._w.register_channel(topic=topic, message_encoding="protobuf", schema_id=self._schemas[name])
+            self._channels[topic] = (cid, name)
+
     def write(self, topic: str, msg: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Append one message. A topic keeps the schema of its first message.
 

@@ -153,7 +153,7 @@ def _resize(rgb: NDArray[np.uint8], w: int, h: int) -> NDArray[np.uint8]:
 
     if rgb.shape[1] == w and rgb.shape[0] == h:
         return rgb
-    return np.asarray(Image.fromarray(rgb).resize((w, h), Image.Resampling.BOX))
+    return np.array(Image.fromarray(rgb).resize((w, h), Image.Resampling.BOX))
 
 
 def _external(cfg: LocalizeConfig) -> dict[str, str]:

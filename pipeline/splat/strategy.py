@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from pipeline.errors import ConfigError
+from pipeline.splat._project import quat_to_rotmat
 
 
 class StrategyError(ConfigError):
@@ -39,33 +40,6 @@ class StrategyError(ConfigError):
 
 
 # ------------------------------------------------------------------------------------------------- helpers
-
-
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices of (w, x, y, z) quaternions.
-
-    Args:
-        quats: (N, 4) quaternions (normalised inside).
-
-    Returns:
-        (N, 3, 3) rotation matrices.
-    """
-    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z),
-            2 * (x * y - w * z),
-            2 * (x * z + w * y),
-            2 * (x * y + w * z),
-            1 - 2 * (x * x + z * z),
-            2 * (y * z - w * x),
-            2 * (x * z - w * y),
-            2 * (y * z + w * x),
-            1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(-1, 3, 3)
 
 
 def update_params_and_optimizers(

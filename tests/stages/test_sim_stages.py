@@ -82,3 +82,32 @@ def test_bad_scene_config_is_exit_2(tmp_path: Path, capsys: pytest.CaptureFixtur
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and expect in err[0], err
     assert list(Cache(tmp_path / "c").iter_artefacts()) == []
+
+
+def _box_room(path: Path, seed: int) -> None:
+    import open3d as o3d
+
+    room = o3d.geometry.TriangleMesh.create_box(4.0, 3.0, 2.5)
+    room.triangles = o3d.utility.Vector3iVector(np.asarray(room.triangles)[:, ::-1])  # normals inwards
+    pillar = o3d.geometry.TriangleMesh.create_box(0.4, 0.4, 2.5)
+    pillar.translate((2.5, 1.5, 0.0))
+    mesh = (room + pillar).subdivide_midpoint(3)
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.random.default_rng(seed).random((len(mesh.vertices), 3)))
+    o3d.io.write_triangle_mesh(str(path), mesh)
+
+
+def test_user_mesh_as_env_and_its_content_in_the_key(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    mesh = tmp_path / "room.ply"
+    _box_room(mesh, 0)
+    args = ["-p", f"env={mesh}", "-p", "db_size=6", "-p", "width=64", "-p", "height=36"]
+    cache = tmp_path / "c"
+    assert main(["run", "explore", *args, "--cache", str(cache)]) == 0
+    man = _show("explore", cache, *args, capsys=capsys)
+    with McapReader(Path(man["artefact"]), EXPLORE_TOPICS) as r:
+        ex = read_explore(r)
+        assert ex["rgb"].shape == (6, 36, 64, 3) and ex["rgb"].std() > 5
+    _box_room(mesh, 1)  # same path, new content: the scene must be rebuilt
+    capsys.readouterr()
+    assert main(["run", "explore", *args, "-n", "--cache", str(cache)]) == 0
+    plan = capsys.readouterr().out
+    assert "an external input file changed" in plan and plan.count("run ") == 2

@@ -12,7 +12,7 @@ from __future__ import annotations
 import importlib
 
 STAGE_MODULES: tuple[str, ...] = (
-    "scene", "explore", "episodes", "sfm", "splat", "localize", "plan", "targets",
+    "scene", "explore", "episodes", "sfm", "splat", "localize", "plan", "targets", "vnm", "rollout",
 )
 
 for _m in STAGE_MODULES:

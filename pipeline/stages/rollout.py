@@ -1,0 +1,295 @@
+"""``rollout``: the closed loop in the simulator, one run per episode following its target image sequence.
+
+Per episode: the robot starts at the episode's start pose; every 0.5 s step renders the observation at the
+true pose, runs :class:`pipeline.vnm.navigate.Navigator` (closest-node localisation, DDPM waypoints, MPPI) and
+applies (v, w) with :class:`pipeline.sim.robot.RobotSim`, until the navigator's goal-reached rule fires or
+``max_steps``. Success = the final position within the success radius of the goal (ground truth); SPL =
+success x geodesic / max(geodesic, path length). An episode without usable targets is a recorded failure.
+
+Output ``rollout.mcap``: ``/rollout/steps`` (RolloutStep per step), ``/rollout/outcome`` (RolloutOutcome per
+episode), ``/rollout/observation`` and ``/rollout/subgoal`` (jpeg, frame ids ``episode/<i>`` and
+``episode/<i>/subgoal``), ``/rollout/summary`` (success rate, mean SPL). Wall-clock times (control-step
+time) only go to the log: artefacts are deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+
+from pipeline.config import check_range
+from pipeline.core.stage import Dep, StageContext, stage
+from pipeline.io import messages as fx
+from pipeline.io.mcap_io import McapWriter, seconds_to_ns, timestamp
+from pipeline.io.schemas import pb
+from pipeline.stages.common import CameraFields, load_scene, scene_grid
+
+if TYPE_CHECKING:
+    from pipeline.sim.occupancy import OccupancyGrid
+    from pipeline.sim.render import Renderer
+    from pipeline.stages.targets import TargetSequence
+    from pipeline.stages.vnm import LoadedVnm
+
+ROLLOUT_TOPICS = {
+    "/rollout/outcome": "gsplatvnm.RolloutOutcome",
+    "/rollout/summary": "gsplatvnm.Scalars",
+}
+ROLLOUT_METADATA = "gsplatvnm.rollout"
+LARGE_ENV_RADIUS = 1.0  # paper: 1.0 m on skokloster-castle (our `large`), 0.5 m elsewhere
+DEFAULT_RADIUS = 0.5
+
+
+@dataclass(frozen=True)
+class RolloutConfig(CameraFields):
+    """Args:
+    max_steps: control steps (0.5 s each) before an episode is abandoned (paper: 500).
+    success_radius: success if the final position is within this distance of the goal (m); None: 1.0 m on
+        env `large`, else 0.5 m.
+    robot_radius: robot radius (m) of the traversability grid the robot moves on.
+    odom_noise_v, odom_noise_w: multiplicative wheel-odometry noise.
+    diffusion_samples: waypoint sets sampled per step.
+    selection: which sample is tracked: first (VNT) or medoid.
+    controller: mppi or pd (VNT's PD rule).
+    nav_radius: localisation window half-width (nodes).
+    close_threshold: advance the subgoal when the closest node's predicted distance is below this.
+    reach_threshold, reach_patience: goal-reached rule (predicted distance to the last node, ticks).
+    lost_threshold, lost_patience: tracking-lost rule (then a global re-localisation).
+    crop_aspect: centre-crop aspect of the network input (must match the model's training; None: none).
+    mppi_samples, mppi_horizon, mppi_lambda: MPPI sampled sequences, horizon (steps) and temperature.
+    seed: seed of the diffusion sampling, MPPI and odometry noise (per episode offsets).
+    image_format: observation images written as jpeg (quality 90).
+    """
+
+    max_steps: int = 500
+    success_radius: float | None = None
+    robot_radius: float = 0.18
+    grid_resolution: float = 0.05
+    odom_noise_v: float = 0.02
+    odom_noise_w: float = 0.02
+    diffusion_samples: int = 8
+    selection: Literal["first", "medoid"] = "first"
+    controller: Literal["mppi", "pd"] = "mppi"
+    nav_radius: int = 4
+    close_threshold: float = 3.0
+    reach_threshold: float = 3.0
+    reach_patience: int = 2
+    lost_threshold: float = 15.0
+    lost_patience: int = 5
+    crop_aspect: float | None = None
+    mppi_samples: int = 512
+    mppi_horizon: int = 8
+    mppi_lambda: float = 0.02
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_range("rollout", "max_steps", self.max_steps, 1, 1_000_000)
+        if self.success_radius is not None:
+            check_range("rollout", "success_radius", self.success_radius, 0.01, 100.0)
+        check_range("rollout", "robot_radius", self.robot_radius, 0.01, 1.0)
+        check_range("rollout", "diffusion_samples", self.diffusion_samples, 1, 256)
+        check_range("rollout", "nav_radius", self.nav_radius, 0, 10_000)
+        check_range("rollout", "reach_patience", self.reach_patience, 1, 10_000)
+        check_range("rollout", "lost_patience", self.lost_patience, 1, 10_000)
+        check_range("rollout", "mppi_samples", self.mppi_samples, 2, 1_000_000)
+        check_range("rollout", "mppi_horizon", self.mppi_horizon, 1, 1000)
+        check_range("rollout", "mppi_lambda", self.mppi_lambda, 1e-9, 1e9)
+        if self.crop_aspect is not None:
+            check_range("rollout", "crop_aspect", self.crop_aspect, 0.1, 10.0)
+
+
+def success_radius_for(env_name: str, configured: float | None) -> float:
+    """The success radius: the configured one, else 1.0 m on ``large`` and 0.5 m elsewhere (paper)."""
+    if configured is not None:
+        return float(configured)
+    return LARGE_ENV_RADIUS if env_name == "large" else DEFAULT_RADIUS
+
+
+def spl(success: bool, geodesic: float, path_length: float) -> float:
+    """Success weighted by path length: S l / max(l, p) (Anderson et al. 2018); 0 when l is not finite."""
+    if not success or not math.isfinite(geodesic) or geodesic <= 0:
+        return 0.0
+    return float(geodesic / max(geodesic, path_length))
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Outcome of one closed-loop episode (also written as RolloutOutcome)."""
+
+    episode: int
+    success: bool
+    steps: int
+    path_length_m: float
+    geodesic_m: float
+    final_distance_m: float
+    spl: float
+    reason: str
+    seconds: float  # wall clock (not written to the artefact)
+    control_ms: float  # mean wall-clock ms of Navigator.step (VNM + MPPI), not written
+
+
+def _navigator_config(cfg: RolloutConfig, vnm: LoadedVnm, episode: int) -> Any:
+    from pipeline.vnm.mppi import MPPIConfig
+    from pipeline.vnm.navigate import NavigatorConfig
+
+    ep_seed = cfg.seed * 1_000_003 + episode * 10_007
+    return NavigatorConfig(
+        radius=cfg.nav_radius, close_threshold=cfg.close_threshold, num_samples=cfg.diffusion_samples,
+        selection=cfg.selection, metres_per_unit=vnm.metres_per_unit, waypoint_dt=0.5,
+        controller=cfg.controller, reach_threshold=cfg.reach_threshold, reach_patience=cfg.reach_patience,
+        lost_threshold=cfg.lost_threshold, lost_patience=cfg.lost_patience, crop_aspect=cfg.crop_aspect,
+        seed=ep_seed,
+        mppi=MPPIConfig(horizon=cfg.mppi_horizon, num_samples=cfg.mppi_samples, dt=0.5,
+                        lambda_=cfg.mppi_lambda, seed=ep_seed),
+    )
+
+
+def run_episode(
+    w: McapWriter,
+    episode: Any,
+    targets: TargetSequence | None,
+    vnm: LoadedVnm,
+    renderer: Renderer,
+    grid: OccupancyGrid,
+    cfg: RolloutConfig,
+    radius: float,
+    method: str,
+) -> EpisodeResult:
+    """Run one episode in closed loop and write its steps, images and outcome.
+
+    Args:
+        w: the rollout MCAP writer.
+        episode: the ``gsplatvnm.Episode`` message (start, goal, geodesic).
+        targets: its target sequence (None or ok=False: recorded as a failure).
+        vnm: the model and its waypoint scale.
+        renderer: simulator renderer (the robot's camera).
+        grid: traversability grid (inflated by the robot radius).
+        cfg: rollout settings.
+        radius: success radius (m).
+        method: the targets' method name (for the outcome record).
+
+    Returns:
+        The episode's result.
+    """
+    from pipeline.sim.robot import RobotConfig, RobotSim
+    from pipeline.vnm.navigate import Navigator
+
+    i = int(episode.index)
+    start = (float(episode.start.x), float(episode.start.y), float(episode.start.yaw))
+    goal = np.array([episode.goal.x, episode.goal.y], dtype=np.float64)
+    block = max(1000.0, math.ceil((cfg.max_steps + 1) * 0.5 / 1000.0) * 1000.0)
+    t_base = i * block
+    t0 = time.perf_counter()
+
+    def outcome(success: bool, steps: int, length: float, final: float, reason: str,
+                ctl_ms: float) -> EpisodeResult:
+        res = EpisodeResult(i, success, steps, length, float(episode.geodesic_m), final,
+                            spl(success, float(episode.geodesic_m), length), reason, time.perf_counter() - t0,
+                            ctl_ms)
+        t = seconds_to_ns(t_base)
+        w.write("/rollout/outcome", pb.RolloutOutcome(
+            timestamp=timestamp(t), episode=i, method=method, success=res.success, steps=res.steps,
+            path_length_m=res.path_length_m, geodesic_m=res.geodesic_m, final_distance_m=res.final_distance_m,
+            spl=res.spl, reason=res.reason, sim_time_s=0.5 * res.steps), t)
+        return res
+
+    start_dist = float(np.hypot(*(np.array(start[:2]) - goal)))
+    if targets is None or not targets.ok:
+        why = "no target sequence" if targets is None else (targets.reason or "empty target sequence")
+        return outcome(False, 0, 0.0, start_dist, f"targets: {why}", 0.0)
+    nav = Navigator(vnm.model, targets.images, _navigator_config(cfg, vnm, i))
+    robot = RobotSim(grid, RobotConfig(radius=cfg.robot_radius, odom_noise_v=cfg.odom_noise_v,
+                                       odom_noise_w=cfg.odom_noise_w),
+                     start, np.random.default_rng([cfg.seed, i]))
+    length = 0.0
+    ctl = 0.0
+    reason = f"max_steps ({cfg.max_steps}) without reaching"
+    steps = 0
+    for k in range(cfg.max_steps):
+        pose = robot.pose
+        odom = robot.odom
+        obs = renderer.render_pose(*pose).rgb
+        c0 = time.perf_counter()
+        out = nav.step(obs)
+        ctl += time.perf_counter() - c0
+        t = seconds_to_ns(t_base + k * 0.5)
+        w.write("/rollout/steps", pb.RolloutStep(
+            timestamp=timestamp(t), episode=i, step=k,
+            pose_gt=pb.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]),
+            odom=pb.Pose2D(x=odom[0], y=odom[1], yaw=odom[2]),
+            v=0.0 if out.reached else out.v, w=0.0 if out.reached else out.w,
+            waypoints=[float(v) for v in out.waypoints.reshape(-1)], closest_node=out.closest_node,
+            subgoal=out.subgoal_idx, distances=[float(d) for d in out.distances], reached=out.reached,
+            lost=out.lost), t)
+        w.write("/rollout/observation",
+                fx.compressed_image(fx.encode_jpeg(obs, 90), "jpeg", t, f"episode/{i}"), t)
+        sub = targets.images[out.subgoal_idx]
+        w.write("/rollout/subgoal",
+                fx.compressed_image(fx.encode_jpeg(sub, 90), "jpeg", t, f"episode/{i}/subgoal"), t)
+        steps = k + 1
+        if out.reached:
+            reason = "navigator: goal reached"
+            break
+        length += robot.step(out.v, out.w).moved
+    final = float(np.hypot(*(np.array(robot.pose[:2]) - goal)))
+    success = final <= radius
+    if not success and reason.startswith("navigator"):
+        reason = f"navigator stopped {final:.2f} m from the goal (radius {radius} m)"
+    return outcome(success, steps, length, final, reason, 1000.0 * ctl / max(1, steps))
+
+
+def _deps(cfg: RolloutConfig) -> dict[str, Dep]:
+    return {"scene": Dep("scene"), "episodes": Dep("episodes"), "targets": Dep("targets"), "vnm": Dep("vnm")}
+
+
+@stage("rollout", config=RolloutConfig, deps=_deps, topics=ROLLOUT_TOPICS,
+       code=("pipeline.vnm", "pipeline.sim"), libs=("numpy", "torch", "open3d", "pillow"),
+       description="closed-loop NoMaD + MPPI rollouts in the simulator following the target sequences")
+def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
+    from pipeline.sim.render import Renderer
+    from pipeline.stages.targets import read_targets
+    from pipeline.stages.vnm import load_vnm
+
+    scene = load_scene(ctx.input("scene"))
+    with ctx.input("scene").open() as r:
+        env_name = r.first("/scene/info", pb.SceneInfo).name
+    with ctx.open_input("episodes") as r:
+        episodes = r.read_all("/episodes", pb.Episode)
+    with ctx.open_input("targets") as r:
+        targets = read_targets(r)
+    method = str(ctx.input("targets").manifest.get("components", {}).get("config", {}).get("method", ""))
+    vnm = load_vnm(ctx.input("vnm"))
+    grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
+    renderer = Renderer(scene, cfg.camera())
+    radius = success_radius_for(env_name, cfg.success_radius)
+    results: list[EpisodeResult] = []
+    with ctx.writer() as w, ctx.progress(len(episodes), f"rollout ({method or 'targets'})") as advance:
+        w.write("/camera/calibration",
+                fx.camera_calibration(renderer.K, cfg.width, cfg.height, 0, "camera"), 0)
+        for ep in episodes:
+            results.append(run_episode(w, ep, targets.get(int(ep.index)), vnm, renderer, grid, cfg, radius,
+                                       method))
+            advance()
+        n = max(1, len(results))
+        ran = [r for r in results if r.steps > 0]
+        summary = {
+            "success_rate": sum(r.success for r in results) / n,
+            "spl": sum(r.spl for r in results) / n,
+            "episodes": float(len(results)),
+            "success_radius_m": radius,
+        }
+        # Wall-clock times stay out of the artefact (deterministic outputs); they go to the log.
+        control_ms = float(np.mean([r.control_ms for r in ran])) if ran else 0.0
+        w.write("/rollout/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=summary), 0)
+        w.add_metadata(ROLLOUT_METADATA, {"env": env_name, "method": method, "success_radius_m": radius,
+                                          "metres_per_unit": vnm.metres_per_unit, **summary})
+    ctx.log(f"{env_name}/{method}: SR {summary['success_rate']:.2f}, SPL {summary['spl']:.2f} over "
+            f"{len(results)} episodes, control step (VNM + MPPI) {control_ms:.0f} ms")
+
+
+def read_outcomes(reader: Any) -> list[Any]:
+    """The RolloutOutcome messages of a rollout artefact, in episode order."""
+    return sorted(reader.read_all("/rollout/outcome", pb.RolloutOutcome), key=lambda o: o.episode)

@@ -1,0 +1,256 @@
+"""``vnm``: train NoMaD on exploration trajectories of the training scenes, or load a checkpoint.
+
+With ``checkpoint`` set to a file (default: the checkpoint shipped in ``datasets/checkpoints/``) the stage
+loads it (strict key check) instead of training, and the file's sha256 is part of the cache key. With
+``checkpoint=`` (empty) or ``checkpoint=none`` it trains on ``num_scenes`` exploration runs of the training
+family ``train-<k>`` (never the evaluation envs). Output ``vnm.mcap``: the checkpoint as the sidecar
+``nomad.pt``, ``/vnm/info`` (a summary), ``/vnm/train`` (the training curve, when trained) and the metadata
+record ``gsplatvnm.vnm`` (model config, metres per waypoint unit, provenance).
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from pipeline.config import check_range
+from pipeline.core.hashing import sha256_file
+from pipeline.core.stage import Artefact, Dep, StageContext, stage
+from pipeline.errors import ConfigError, InputError
+from pipeline.io.mcap_io import McapReader, timestamp
+from pipeline.io.schemas import pb
+
+if TYPE_CHECKING:
+    from pipeline.vnm.model import NoMaD
+
+VNM_TOPICS = {"/vnm/info": "gsplatvnm.Scalars"}
+VNM_METADATA = "gsplatvnm.vnm"
+CHECKPOINT_SIDECAR = "nomad.pt"
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_CHECKPOINT = "datasets/checkpoints/nomad.pt"
+TRAIN_WORDS = ("", "none", "train")
+# Our simulator at full speed: v_max x dt = 0.25 m/s x 0.5 s per frame (label scale of the training data).
+SIM_METRIC_WAYPOINT_SPACING = 0.125
+# The VNT deployment scale of the official nomad.pth (MAX_V / RATE), used when a file carries no scale.
+OFFICIAL_METRES_PER_UNIT = 0.05
+
+
+@dataclass(frozen=True)
+class VnmStageConfig:
+    """Args:
+    model: small (CPU-trainable, 64x64) or full (published nomad.yaml, 96x96).
+    num_scenes: training scenes train-0 .. train-(num_scenes-1), one exploration run each.
+    traj_len: images per exploration run (0.5 s apart).
+    data_width, data_height: resolution of the training images (same 120 deg FOV as the robot's camera).
+    steps: optimiser steps.
+    batch_size: samples per step.
+    lr: peak learning rate (AdamW, warm-up then cosine).
+    warmup_steps: linear warm-up steps.
+    alpha: distance-loss weight (published 1e-4; larger helps short CPU runs train the distance head).
+    mask_distance_loss: train the distance head only on goal-conditioned samples (published: all samples,
+        so half of them carry labels the masked goal cannot explain).
+    seed: seed of the initialisation, sampling and noise (exploration run k uses seed k).
+    checkpoint: a NoMaD checkpoint to load instead of training (ours or an official nomad.pth; relative
+        paths are looked up in the working directory, then the repository root); empty or "none": train.
+    metres_per_unit: metres per waypoint unit; None: from the checkpoint file (ours), 0.05 for an official
+        bare state dict, 0.125 (sim full speed x 0.5 s) when trained here.
+    """
+
+    model: Literal["small", "full"] = "small"
+    num_scenes: int = 6
+    traj_len: int = 300
+    data_width: int = 128
+    data_height: int = 72
+    steps: int = 2000
+    batch_size: int = 32
+    lr: float = 3e-4
+    warmup_steps: int = 50
+    alpha: float = 1e-4
+    mask_distance_loss: bool = False
+    seed: int = 0
+    checkpoint: str = DEFAULT_CHECKPOINT
+    metres_per_unit: float | None = None
+
+    def __post_init__(self) -> None:
+        check_range("vnm", "num_scenes", self.num_scenes, 1, 10_000)
+        check_range("vnm", "traj_len", self.traj_len, 16, 100_000)
+        check_range("vnm", "data_width", self.data_width, 16, 4096)
+        check_range("vnm", "data_height", self.data_height, 9, 4096)
+        check_range("vnm", "steps", self.steps, 1, 10_000_000)
+        check_range("vnm", "batch_size", self.batch_size, 1, 4096)
+        check_range("vnm", "warmup_steps", self.warmup_steps, 0, 10_000_000)
+        check_range("vnm", "alpha", self.alpha, 0.0, 1.0)
+        if not self.lr > 0:
+            raise ConfigError(f"vnm.lr: {self.lr!r} must be > 0")
+        if self.metres_per_unit is not None and not self.metres_per_unit > 0:
+            raise ConfigError(f"vnm.metres_per_unit: {self.metres_per_unit!r} must be > 0")
+
+    @property
+    def trains(self) -> bool:
+        """True when the stage trains (no checkpoint file given)."""
+        return self.checkpoint.strip().lower() in TRAIN_WORDS
+
+
+def resolve_checkpoint(checkpoint: str) -> Path:
+    """The checkpoint file a config names: absolute, else relative to the working directory, else to the repo.
+
+    Raises:
+        ConfigError: no such file.
+    """
+    p = Path(checkpoint).expanduser()
+    for cand in ((p,) if p.is_absolute() else (Path.cwd() / p, REPO_ROOT / p)):
+        if cand.is_file():
+            return cand.resolve()
+    hint = " (train one with -p vnm.checkpoint=none)" if checkpoint == DEFAULT_CHECKPOINT else ""
+    raise ConfigError(f"vnm.checkpoint: file {checkpoint!r} not found{hint}")
+
+
+def _external(cfg: VnmStageConfig) -> dict[str, str]:
+    return {} if cfg.trains else {"checkpoint": sha256_file(resolve_checkpoint(cfg.checkpoint))}
+
+
+def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
+    if not cfg.trains:
+        return {}
+    return {
+        f"traj{k}": Dep("explore", {"env": f"train-{k}", "seed": str(k), "db_size": str(cfg.traj_len),
+                                    "width": str(cfg.data_width), "height": str(cfg.data_height)})
+        for k in range(cfg.num_scenes)
+    }
+
+
+def _model_config(name: str) -> Any:
+    from pipeline.vnm.model import NomadConfig
+
+    return NomadConfig.small() if name == "small" else NomadConfig()
+
+
+def _load_given(cfg: VnmStageConfig) -> tuple[NoMaD, float, dict[str, Any]]:
+    """Load ``cfg.checkpoint``; returns (model, metres per unit, provenance)."""
+    import torch
+
+    from pipeline.vnm.errors import CheckpointError
+    from pipeline.vnm.model import load_checkpoint
+
+    path = resolve_checkpoint(cfg.checkpoint)
+    try:
+        model = load_checkpoint(path)
+    except CheckpointError as e:
+        raise InputError(f"vnm.checkpoint: {e}") from None
+    mpu = cfg.metres_per_unit
+    meta: dict[str, Any] = {}
+    if mpu is None:
+        obj = torch.load(str(path), map_location="cpu", weights_only=True)
+        meta = dict(obj.get("gsplatvnm", {})) if isinstance(obj, dict) else {}
+        mpu = float(meta.get("metres_per_unit", OFFICIAL_METRES_PER_UNIT))
+    return model, float(mpu), {"source": path.name, "source_sha256": sha256_file(path), "file_meta": meta}
+
+
+def _trajectories(ctx: StageContext, cfg: VnmStageConfig) -> list[Any]:
+    from pipeline.stages.explore import read_explore
+    from pipeline.vnm.dataset import Trajectory
+
+    out = []
+    for k in range(cfg.num_scenes):
+        with ctx.open_input(f"traj{k}") as r:
+            ex = read_explore(r)
+        out.append(Trajectory(images=ex["rgb"], poses=ex["pose_gt"],
+                              metric_waypoint_spacing=SIM_METRIC_WAYPOINT_SPACING, name=f"train-{k}"))
+    return out
+
+
+@stage("vnm", config=VnmStageConfig, deps=_deps, topics=VNM_TOPICS, external=_external,
+       code=("pipeline.vnm",), libs=("numpy", "torch"),
+       description="NoMaD trained on training-scene exploration runs (or a given checkpoint), nomad.pt")
+def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
+    import torch
+
+    from pipeline.vnm.model import count_parameters
+    from pipeline.vnm.train import TrainConfig, TrainStep, evaluate_loss, train
+
+    t0 = time.time()
+    ckpt = ctx.path(CHECKPOINT_SIDECAR)
+    curve: list[TrainStep] = []
+    final: dict[str, float] = {}
+    if cfg.trains:
+        trajs = _trajectories(ctx, cfg)
+        tcfg = TrainConfig(model=_model_config(cfg.model), steps=cfg.steps, batch_size=cfg.batch_size,
+                           lr=cfg.lr, alpha=cfg.alpha, mask_distance_loss=cfg.mask_distance_loss,
+                           warmup_steps=min(cfg.warmup_steps, cfg.steps - 1), seed=cfg.seed)
+        every = max(1, cfg.steps // 20)
+        recent: list[TrainStep] = []
+
+        def on_step(row: TrainStep) -> None:
+            advance()
+            recent.append(row)
+            if len(recent) == every:
+                ctx.log(f"step {row.step + 1}: loss {sum(r.loss for r in recent) / every:.4f}, distance "
+                        f"{sum(r.dist_loss for r in recent) / every:.2f}, diffusion "
+                        f"{sum(r.diffusion_loss for r in recent) / every:.4f}")
+                recent.clear()
+
+        with ctx.progress(cfg.steps, f"vnm training ({cfg.model})") as advance:
+            model, curve = train(trajs, tcfg, on_step=on_step)
+        final = evaluate_loss(model, trajs, tcfg)
+        ws = tcfg.data.waypoint_spacing
+        mpu = cfg.metres_per_unit or SIM_METRIC_WAYPOINT_SPACING * ws
+        prov: dict[str, Any] = {"source": "trained", "train_scenes": [t.name for t in trajs],
+                                "train_frames": sum(len(t) for t in trajs)}
+        sd = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+        torch.save({"model": sd, "config": model.config.to_dict(),
+                    "gsplatvnm": {"metres_per_unit": mpu, "train_steps": cfg.steps,
+                                  "train_scenes": ",".join(prov["train_scenes"])}}, str(ckpt))
+    else:
+        model, mpu, prov = _load_given(cfg)
+        shutil.copyfile(resolve_checkpoint(cfg.checkpoint), ckpt)
+    info = {"num_parameters": float(count_parameters(model)), "metres_per_unit": mpu,
+            "train_steps": float(len(curve)),
+            **{f"final_{k}": v for k, v in final.items()}}
+    with ctx.writer() as w:
+        w.add_sidecar(CHECKPOINT_SIDECAR, ckpt, "application/x-pytorch")
+        w.write("/vnm/info", pb.Scalars(timestamp=timestamp(0), step=len(curve), values=info), 0)
+        for row in curve:
+            t = row.step * 1_000_000
+            w.write("/vnm/train", pb.Scalars(timestamp=timestamp(t), step=row.step,
+                                             values={"loss": row.loss, "dist_loss": row.dist_loss,
+                                                     "diffusion_loss": row.diffusion_loss, "lr": row.lr}), t)
+        w.add_metadata(VNM_METADATA, {"model_config": model.config.to_dict(), "metres_per_unit": mpu,
+                                      "provenance": prov, "final_loss": final})
+    ctx.log(f"{'trained' if cfg.trains else 'loaded'} NoMaD in {time.time() - t0:.0f} s "
+            f"({int(info['num_parameters'])} parameters), {mpu} m/unit"
+            + (f", final loss {final['loss']:.4f}" if final else ""))
+
+
+@dataclass(frozen=True)
+class LoadedVnm:
+    """A ``vnm`` artefact opened for navigation: the model (eval mode) and its waypoint scale."""
+
+    model: NoMaD
+    metres_per_unit: float
+    checkpoint: Path
+
+
+def load_vnm(art: Artefact) -> LoadedVnm:
+    """Load the NoMaD model of a ``vnm`` artefact (sidecar verified, strict key check).
+
+    Raises:
+        InputError: the sidecar or its metadata is missing or unusable.
+    """
+    import json
+
+    from pipeline.vnm.errors import CheckpointError
+    from pipeline.vnm.model import load_checkpoint
+
+    with McapReader(art.mcap, VNM_TOPICS) as r:
+        path = r.sidecar(CHECKPOINT_SIDECAR)
+        meta = r.metadata().get(VNM_METADATA)
+    if meta is None or "metres_per_unit" not in meta:
+        raise InputError(f"{art.mcap}: metadata record {VNM_METADATA!r} with metres_per_unit is missing")
+    try:
+        model = load_checkpoint(path)
+    except CheckpointError as e:
+        raise InputError(f"{art.mcap}: {e}") from None
+    return LoadedVnm(model=model, metres_per_unit=float(json.loads(meta["metres_per_unit"])), checkpoint=path)

@@ -1,0 +1,149 @@
+"""vnm (training / checkpoint loading) and rollout (closed loop) stages, through the CLI and the cache."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.cli import main
+from pipeline.core.graph import resolve, topo_order
+from pipeline.core.stage import load_stages
+from pipeline.io.mcap_io import McapReader, McapWriter
+from pipeline.io.schemas import pb
+from pipeline.stages.rollout import ROLLOUT_TOPICS, RolloutConfig, run_episode, spl, success_radius_for
+from pipeline.stages.targets import TargetSequence
+from pipeline.stages.vnm import CHECKPOINT_SIDECAR, DEFAULT_CHECKPOINT, REPO_ROOT, VNM_TOPICS, load_vnm
+from pipeline.vnm.model import load_checkpoint
+
+TRAIN = ["-p", "vnm.checkpoint=none", "-p", "num_scenes=2", "-p", "traj_len=24", "-p", "data_width=48",
+         "-p", "data_height=27", "-p", "vnm.steps=3", "-p", "batch_size=4"]
+SHIPPED = REPO_ROOT / DEFAULT_CHECKPOINT
+
+
+def _show(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixture[str]) -> dict:  # type: ignore[type-arg]
+    capsys.readouterr()
+    assert main(["show", target, *args, "--json", "--cache", str(cache)]) == 0
+    return json.loads(capsys.readouterr().out)  # type: ignore[no-any-return]
+
+
+def test_vnm_trains_only_on_training_scenes() -> None:
+    load_stages()
+    params = {"vnm.checkpoint": "none", "num_scenes": "3", "env": "small", "seed": "7", "db_size": "999"}
+    root = resolve("vnm", params)
+    envs = sorted(n.config.env for n in topo_order(root) if n.name == "scene")
+    assert envs == ["train-0", "train-1", "train-2"], "a user's env leaked into the training data"
+    explores = sorted((n.config.seed, n.config.db_size) for n in topo_order(root) if n.name == "explore")
+    assert explores == [(0, 300), (1, 300), (2, 300)]
+    loaded = resolve("vnm", {"vnm.checkpoint": str(SHIPPED), "num_scenes": "3"})
+    assert loaded.inputs == {}, "loading a checkpoint must not depend on training data"
+
+
+def test_vnm_stage_writes_a_checkpoint_that_reloads_strictly(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    cache = tmp_path / "c"
+    assert main(["run", "vnm", *TRAIN, "--cache", str(cache)]) == 0
+    man = _show("vnm", cache, TRAIN, capsys)
+    with McapReader(Path(man["artefact"]), VNM_TOPICS) as r:
+        ckpt = r.sidecar(CHECKPOINT_SIDECAR)
+        curve = r.read_all("/vnm/train", pb.Scalars)
+        info = r.first("/vnm/info", pb.Scalars)
+        meta = r.metadata()["gsplatvnm.vnm"]
+    assert [c.step for c in curve] == [0, 1, 2] and all(np.isfinite(c.values["loss"]) for c in curve)
+    assert info.values["metres_per_unit"] == pytest.approx(0.125)
+    assert json.loads(meta["provenance"])["train_scenes"] == ["train-0", "train-1"]
+    model = load_checkpoint(ckpt)  # strict key and shape check
+    assert model.config.image_size == (64, 64) and json.loads(meta["model_config"])["encoding_size"] == 128
+    art = next(a for a in _artefacts(cache) if a.stage == "vnm")
+    loaded = load_vnm(art)
+    ref = torch.load(ckpt, weights_only=True)["model"]
+    assert all(torch.equal(v, ref[k]) for k, v in loaded.model.state_dict().items())
+
+    # The trained file, given as `checkpoint`, loads without training data; editing it reruns the stage.
+    given = tmp_path / "mine.pt"
+    given.write_bytes(ckpt.read_bytes())
+    args = ["-p", f"vnm.checkpoint={given}"]
+    assert main(["run", "vnm", *args, "--cache", str(cache)]) == 0
+    first = _show("vnm", cache, args, capsys)
+    obj = torch.load(given, weights_only=True)
+    obj["gsplatvnm"]["metres_per_unit"] = 0.05
+    torch.save(obj, given)
+    assert main(["run", "vnm", *args, "--cache", str(cache)]) == 0
+    second = _show("vnm", cache, args, capsys)
+    assert first["key"] != second["key"], "the checkpoint's sha256 is not part of the cache key"
+    with McapReader(Path(second["artefact"]), VNM_TOPICS) as r:
+        assert r.first("/vnm/info", pb.Scalars).values["metres_per_unit"] == pytest.approx(0.05)
+
+
+def test_vnm_bad_checkpoint_is_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.pt"
+    torch.save({"model": {"nonsense.weight": torch.zeros(3)}}, bad)
+    capsys.readouterr()
+    assert main(["run", "vnm", "-p", f"vnm.checkpoint={bad}", "--cache", str(tmp_path / "c")]) == 2
+    assert "does not match the NoMaD layout" in capsys.readouterr().err
+    assert main(["run", "vnm", "-p", "vnm.checkpoint=/no/such.pt", "--cache", str(tmp_path / "c")]) == 2
+    assert "vnm.checkpoint: file '/no/such.pt' not found" in capsys.readouterr().err
+
+
+def _artefacts(cache: Path) -> list:  # type: ignore[type-arg]
+    from pipeline.core.cache import Cache
+
+    return list(Cache(cache).iter_artefacts())
+
+
+def test_success_radius_and_spl() -> None:
+    assert success_radius_for("large", None) == 1.0 and success_radius_for("small", None) == 0.5
+    assert success_radius_for("large", 0.3) == 0.3
+    assert spl(True, 2.0, 4.0) == 0.5 and spl(True, 2.0, 1.9) == 1.0 and spl(False, 2.0, 2.0) == 0.0
+
+
+def test_episode_without_targets_is_a_recorded_failure(tmp_path: Path) -> None:
+    from pipeline.stages.vnm import LoadedVnm
+    from pipeline.vnm.model import NomadConfig, build_model_seeded
+
+    ep = pb.Episode(index=3, start=pb.Pose2D(x=0.0, y=0.0, yaw=0.0), goal=pb.Pose2D(x=3.0, y=4.0, yaw=0.0),
+                    geodesic_m=5.0, euclidean_m=5.0)
+    vnm = LoadedVnm(build_model_seeded(NomadConfig.small(), 0), 0.125, tmp_path / "unused.pt")
+    none = TargetSequence(np.zeros((0, 1, 1, 3), np.uint8), np.zeros((0, 3)), ok=False,
+                          reason="no path in splat")
+    path = tmp_path / "rollout.mcap"
+    with McapWriter(path) as w:
+        r1 = run_episode(w, ep, none, vnm, None, None, RolloutConfig(), 0.5, "gsplatvnm")  # type: ignore[arg-type]
+        r2 = run_episode(w, pb.Episode(index=4, start=ep.start, goal=ep.goal, geodesic_m=5.0), None, vnm,
+                         None, None, RolloutConfig(), 0.5, "gsplatvnm")  # type: ignore[arg-type]
+    assert not r1.success and r1.steps == 0 and r1.final_distance_m == pytest.approx(5.0)
+    assert r1.reason == "targets: no path in splat" and r2.reason == "targets: no target sequence"
+    with McapReader(path) as r:
+        outs = r.read_all("/rollout/outcome", pb.RolloutOutcome)
+        assert "/rollout/steps" not in r.topics
+    assert [(o.episode, o.success, o.spl, o.reason) for o in outs] == [
+        (3, False, 0.0, "targets: no path in splat"), (4, False, 0.0, "targets: no target sequence")]
+
+
+TINY_ORACLE = ["-p", "env=tiny", "-p", "method=oracle", "-p", "trials=1", "-p", "width=160",
+               "-p", "height=90", "-p", "max_steps=100"]
+
+
+# Honest expectation: the shipped checkpoint's distance head predicts a constant (see datasets/checkpoints/
+# README.md), so it does not reach the goal yet. strict=True: once a better checkpoint ships and this passes,
+# the xfail marker must be removed.
+@pytest.mark.xfail(strict=True, reason="shipped checkpoint: distance head not trained (0/5 on tiny, oracle)")
+def test_rollout_on_tiny_follows_ground_truth_targets_to_the_goal(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    cache = tmp_path / "c"
+    assert main(["run", "rollout", *TINY_ORACLE, "--cache", str(cache)]) == 0
+    man = _show("rollout", cache, TINY_ORACLE, capsys)
+    with McapReader(Path(man["artefact"]), ROLLOUT_TOPICS) as r:
+        (out,) = r.read_all("/rollout/outcome", pb.RolloutOutcome)
+        steps = r.read_all("/rollout/steps", pb.RolloutStep)
+        assert r.counts["/rollout/observation"] == len(steps) == out.steps
+        summary = r.first("/rollout/summary", pb.Scalars).values
+    assert out.method == "oracle" and out.geodesic_m >= 2.0
+    assert out.success, f"did not reach the goal: {out.reason}, {out.final_distance_m:.2f} m away"
+    assert out.final_distance_m <= 0.5 and steps[-1].reached and 0.0 < out.spl <= 1.0
+    assert out.path_length_m >= out.geodesic_m * out.spl - 1e-9
+    assert summary["success_rate"] == 1.0 and summary["success_radius_m"] == 0.5
+    assert steps[-1].closest_node == max(s.closest_node for s in steps), "did not localise at the goal node"

@@ -182,12 +182,14 @@ def _log_splat(st: _State, ent: str, path: Path, max_gaussians: int = 50_000) ->
          static=True)
 
 
-def build_recording(artefacts: list[tuple[str, Path]], save: Path, app_id: str = "gsplatvnm") -> list[str]:
+def build_recording(artefacts: list[tuple[str, Path]], save: Path, app_id: str = "gsplatvnm",
+                    exclude_topics: tuple[str, ...] = ()) -> list[str]:
     """Log MCAP artefacts into a ``.rrd`` file with a blueprint.
 
     Args:
         artefacts: ``(stage name, mcap path)`` in dependency order.
         save: the ``.rrd`` to write.
+        exclude_topics: topics to leave out (e.g. camera images, to keep a sweep's recording small).
 
     Returns:
         The entity paths logged (sorted).
@@ -207,7 +209,8 @@ def build_recording(artefacts: list[tuple[str, Path]], save: Path, app_id: str =
         with McapReader(path) as reader:
             _replay_sidecars(st, reader)
             for topic, schema in sorted(reader.topics.items()):
-                _replay_topic(st, reader, topic, schema)
+                if topic not in exclude_topics:
+                    _replay_topic(st, reader, topic, schema)
         states.append(st)
     images = [e for s in states for e in s.images]
     views2d = [rrb.Spatial2DView(origin=e, name=e.split("/")[-2] if "/" in e else e) for e in images[:3]]

@@ -12,7 +12,8 @@ from __future__ import annotations
 import importlib
 
 STAGE_MODULES: tuple[str, ...] = (
-    "scene", "explore", "episodes", "sfm", "splat", "localize", "plan", "targets", "vnm", "rollout",
+    "scene", "explore", "episodes", "sfm", "splat", "localize", "plan", "targets", "vnm", "rollout", "evaluate",
+    "sweep",
 )
 
 for _m in STAGE_MODULES:

@@ -3,8 +3,14 @@
 Methods:
 
 * ``gsplatvnm``: images rendered in the splat along the ``plan`` stage's path (the paper's method);
+* ``itg``: NoMaD w/ ITG: DB images along a Dijkstra path in an image topological graph whose edges are the
+  VNM's predicted distances below a threshold; start/goal nodes are the DB images with the smallest distance;
+* ``no-itg``: NoMaD w/o ITG: the exploration sequence between those start and goal nodes (forward or reverse);
 * ``oracle``: images rendered by the simulator along the ground-truth shortest path (an upper bound that
   separates VNM tracking from localisation and planning).
+
+Every method also writes ``/targets/localization`` (where it believes start and goal are, scored against the
+truth for PE-SR): the pose search for gsplatvnm, the chosen DB nodes' poses for the ITG baselines.
 """
 
 from __future__ import annotations
@@ -22,22 +28,33 @@ from pipeline.io.mcap_io import McapReader, timestamp
 from pipeline.io.schemas import pb
 from pipeline.stages.common import CameraFields, load_scene, scene_grid
 
-TARGET_TOPICS = {"/targets/plan": "gsplatvnm.Plan", "/targets/images": "foxglove.CompressedImage"}
-METHODS = ("gsplatvnm", "oracle")
+TARGET_TOPICS = {"/targets/plan": "gsplatvnm.Plan", "/targets/images": "foxglove.CompressedImage",
+                 "/targets/localization": "gsplatvnm.PoseEstimate"}
+METHODS = ("gsplatvnm", "itg", "no-itg", "oracle")
 
 
 @dataclass(frozen=True)
 class TargetsConfig(CameraFields):
     """Args:
-    method: gsplatvnm (splat renders along the plan) or oracle (simulator renders along the true shortest path).
-    spacing: distance between consecutive target views (m).
+    method: gsplatvnm (splat renders along the plan) | itg | no-itg (DB images) | oracle (simulator renders
+        along the true shortest path).
+    spacing: distance between consecutive target views (m) for gsplatvnm/oracle.
     robot_radius: robot radius (m) of the oracle's traversability grid.
+    itg_threshold: ITG edge threshold in the distance head's units (steps of 0.5 s; the paper's 5 m is 40 steps
+        of 0.125 m, beyond our head's 20-step label range, so the default is 10 = 1.25 m).
+    itg_knn: candidate neighbours per node above 150 DB images (all pairs below).
+    success_radius, yaw_threshold_deg: PE success of the baselines' start/goal nodes (None: 1.0 m on large,
+        else 0.5 m).
     """
 
-    method: Literal["gsplatvnm", "oracle"] = "gsplatvnm"
+    method: Literal["gsplatvnm", "itg", "no-itg", "oracle"] = "gsplatvnm"
     spacing: float = 0.5
     robot_radius: float = 0.18
     grid_resolution: float = 0.05
+    itg_threshold: float = 10.0
+    itg_knn: int = 16
+    success_radius: float | None = None
+    yaw_threshold_deg: float = 30.0
 
     def __post_init__(self) -> None:
         check_range("targets", "spacing", self.spacing, 0.05, 5.0)
@@ -56,7 +73,9 @@ class TargetSequence:
 def _deps(cfg: TargetsConfig) -> dict[str, Dep]:
     if cfg.method == "oracle":
         return {"scene": Dep("scene"), "episodes": Dep("episodes")}
-    return {"plan": Dep("plan"), "splat": Dep("splat"), "episodes": Dep("episodes")}
+    if cfg.method in ("itg", "no-itg"):
+        return {"explore": Dep("explore"), "episodes": Dep("episodes"), "vnm": Dep("vnm"), "scene": Dep("scene")}
+    return {"plan": Dep("plan"), "splat": Dep("splat"), "episodes": Dep("episodes"), "localize": Dep("localize")}
 
 
 def _t(episode: int, k: int) -> int:
@@ -96,6 +115,8 @@ def targets_stage(ctx: StageContext, cfg: TargetsConfig) -> None:
                                                                    f"episode/{ep.index}/{k}"), _t(ep.index, k))
                 _write_goal(w, ep.index, len(poses), goal_images[ep.index])
                 advance()
+        elif cfg.method in ("itg", "no-itg"):
+            _itg_targets(ctx, cfg, w, episodes, goal_images, advance)
         else:
             from pipeline.stages.localize import splat_camera
             from pipeline.stages.plan import read_plans
@@ -103,6 +124,9 @@ def targets_stage(ctx: StageContext, cfg: TargetsConfig) -> None:
 
             with ctx.open_input("plan") as r:
                 plans = read_plans(r)
+            with ctx.open_input("localize") as r:
+                for t, m in r.messages("/localize/estimates"):
+                    w.write("/targets/localization", m, t)
             with ctx.open_input("splat") as r:
                 model = load_splat(r)
                 cam = splat_camera(r, cfg, width=cfg.width)  # the robot camera's resolution
@@ -121,6 +145,61 @@ def targets_stage(ctx: StageContext, cfg: TargetsConfig) -> None:
                                                                    f"episode/{ep.index}/{k}"), _t(ep.index, k))
                 _write_goal(w, ep.index, len(poses), goal_images[ep.index])
                 advance()
+
+
+def _itg_targets(ctx: StageContext, cfg: TargetsConfig, w, episodes, goal_images, advance) -> None:  # type: ignore
+    """The NoMaD w/ ITG and w/o ITG baselines: DB images between the VNM-located start and goal nodes."""
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    from pipeline.baselines import Itg, ItgConfig, build_itg, encode_graph, itg_targets, locate, no_itg_targets
+    from pipeline.nav.posesearch import pose_error
+    from pipeline.stages.explore import read_explore
+    from pipeline.stages.localize import success_radius
+    from pipeline.stages.vnm import load_vnm
+
+    vnm = load_vnm(ctx.input("vnm"))
+    with ctx.open_input("explore") as r:
+        ex = read_explore(r)
+        db_msgs = [m for _, m in r.messages("/camera/image")]
+    with ctx.open_input("episodes") as r:
+        starts = {int(m.frame_id.split("/")[1]): fx.decode_image(m)
+                  for m in r.read_all("/episodes/start_image", CompressedImage)}
+    icfg = ItgConfig(threshold_units=cfg.itg_threshold, knn=cfg.itg_knn, metres_per_unit=vnm.metres_per_unit)
+    if cfg.method == "itg":
+        itg = build_itg(vnm.model, ex["rgb"], icfg)
+        graph = ctx.path("itg.bin")
+        graph.write_bytes(encode_graph(itg))
+        w.add_sidecar("itg.bin", graph, "application/x-gsplatvnm-itg")
+    else:  # w/o ITG only locates the start and goal nodes: a graph without edges
+        empty = np.zeros(0, dtype=np.int64)
+        itg = Itg(images=ex["rgb"], src=empty, dst=empty, weight=np.zeros(0), cfg=icfg)
+    radius = success_radius(ctx, cfg.success_radius)
+    for ep in episodes:
+        s_node, _ = locate(vnm.model, itg, starts[ep.index], direction="to_node")
+        g_node, _ = locate(vnm.model, itg, fx.decode_image(goal_images[ep.index]), direction="from_node")
+        for role, node, truth in (("start", s_node, ep.start), ("goal", g_node, ep.goal)):
+            x, y, yaw = (float(v) for v in ex["pose_gt"][node])
+            pos, yaw_err = pose_error((x, y, yaw), (truth.x, truth.y, truth.yaw))
+            t = _t(ep.index, 0 if role == "start" else 1)
+            w.write("/targets/localization", pb.PoseEstimate(
+                timestamp=timestamp(t), episode=ep.index, role=role, estimate=pb.Pose2D(x=x, y=y, yaw=yaw),
+                truth=truth, position_error_m=pos, yaw_error_deg=yaw_err,
+                pe_success=bool(pos <= radius and yaw_err <= cfg.yaw_threshold_deg)), t)
+        nodes = (itg_targets(itg, s_node, g_node) if cfg.method == "itg"
+                 else no_itg_targets(len(db_msgs), s_node, g_node))
+        if nodes is None:
+            reason = f"goal node {g_node} unreachable from {s_node} in the ITG"
+            _write_plan(w, ep.index, np.zeros((0, 3)), False, reason, cfg.method)
+            advance()
+            continue
+        nodes = nodes[1:] if len(nodes) > 1 else nodes  # the start node's view is what the robot already sees
+        _write_plan(w, ep.index, ex["pose_gt"][nodes], True, "", cfg.method)
+        for k, n in enumerate(nodes):
+            m = db_msgs[n]
+            t = _t(ep.index, k)
+            w.write("/targets/images", fx.compressed_image(m.data, m.format, t, f"episode/{ep.index}/{k}"), t)
+        _write_goal(w, ep.index, len(nodes), goal_images[ep.index])
+        advance()
 
 
 def _write_plan(w, episode: int, poses: np.ndarray, ok: bool, reason: str, method: str) -> None:  # type: ignore

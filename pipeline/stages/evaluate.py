@@ -1,0 +1,102 @@
+"""``evaluate``: SR, SPL, PE-SR, VF-SR, path length, steps and storage of one (env, DB size, method) cell."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from pipeline.core.stage import Dep, StageContext, stage
+from pipeline.io.mcap_io import McapReader, timestamp
+from pipeline.io.schemas import pb
+
+EVALUATE_TOPICS = {"/evaluate/rows": "gsplatvnm.EvaluationRow", "/evaluate/summary": "gsplatvnm.Scalars"}
+METHOD = Literal["gsplatvnm", "itg", "no-itg", "oracle"]
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """Args:
+    method: gsplatvnm | itg | no-itg | oracle (must match the targets' method: set the global `method`).
+    """
+
+    method: METHOD = "gsplatvnm"
+
+
+def _deps(cfg: EvaluateConfig) -> dict[str, Dep]:
+    deps = {"rollout": Dep("rollout"), "targets": Dep("targets"), "scene": Dep("scene"), "explore": Dep("explore")}
+    if cfg.method == "gsplatvnm":
+        deps["splat"] = Dep("splat")
+    return deps
+
+
+def storage_bytes(ctx: StageContext, method: str) -> int:
+    """Bytes of the map representation the method needs at run time (the paper's Table II)."""
+    if method == "gsplatvnm":
+        with ctx.open_input("splat") as r:
+            return int(r.first("/splat/info", pb.SplatInfo).ply_bytes)
+    if method == "oracle":
+        return 0
+    with ctx.open_input("explore") as r:  # the DB images themselves
+        images = sum(len(m.data) for _, m in r.messages("/camera/image"))
+    if method == "itg":  # plus the graph
+        with ctx.open_input("targets") as r:
+            images += r.sidecar("itg.bin").stat().st_size
+    return images
+
+
+@stage("evaluate", config=EvaluateConfig, deps=_deps, topics=EVALUATE_TOPICS,
+       description="SR, SPL, PE-SR, VF-SR, path length, steps and storage for one env x DB size x method")
+def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
+    with ctx.open_input("scene") as r:
+        env = r.first("/scene/info", pb.SceneInfo).name
+    db_size = int(ctx.input("explore").manifest["components"]["config"]["db_size"])
+    with ctx.open_input("rollout") as r:
+        outcomes = sorted(r.read_all("/rollout/outcome", pb.RolloutOutcome), key=lambda o: o.episode)
+        reached: dict[int, bool] = {}
+        steps = r.read_all("/rollout/steps", pb.RolloutStep) if "/rollout/steps" in r.topics else []
+        for m in steps:  # absent when no episode had targets to follow
+            reached[m.episode] = reached.get(m.episode, False) or m.reached
+    pe: dict[int, bool] = {}
+    with ctx.open_input("targets") as r:  # where the method believed start and goal were
+        for m in r.read_all("/targets/localization", pb.PoseEstimate):
+            pe[m.episode] = pe.get(m.episode, True) and m.pe_success
+    storage = storage_bytes(ctx, cfg.method)
+    rows = []
+    with ctx.writer() as w:
+        for o in outcomes:
+            row = pb.EvaluationRow(
+                timestamp=timestamp(o.episode * 1_000_000_000), env=env, db_size=db_size, method=cfg.method,
+                episode=o.episode, success=o.success, spl=o.spl,
+                pe_success=pe.get(o.episode, cfg.method == "oracle"), vf_success=reached.get(o.episode, False),
+                path_length_m=o.path_length_m, steps=o.steps, sim_time_s=0.5 * o.steps, storage_bytes=storage)
+            rows.append(row)
+            w.write("/evaluate/rows", row, o.episode * 1_000_000_000)
+        w.write("/evaluate/summary", pb.Scalars(timestamp=timestamp(0), values=summarize(rows)), 0)
+    s = summarize(rows)
+    ctx.log(f"{env} DB {db_size} {cfg.method}: SR {s['sr']:.2f} SPL {s['spl']:.2f} PE-SR {s['pe_sr']:.2f} "
+            f"VF-SR {s['vf_sr']:.2f} storage {storage / 1e6:.1f} MB")
+
+
+def summarize(rows: list[pb.EvaluationRow]) -> dict[str, float]:
+    """Means over episodes (SR, SPL, PE-SR, VF-SR, path length, steps) and the storage."""
+    n = len(rows)
+    if n == 0:
+        return {"episodes": 0.0}
+    mean = lambda xs: float(np.mean(xs))  # noqa: E731
+    return {
+        "episodes": float(n),
+        "sr": mean([r.success for r in rows]),
+        "spl": mean([r.spl for r in rows]),
+        "pe_sr": mean([r.pe_success for r in rows]),
+        "vf_sr": mean([r.vf_success for r in rows]),
+        "path_length_m": mean([r.path_length_m for r in rows]),
+        "steps": mean([r.steps for r in rows]),
+        "storage_bytes": float(rows[0].storage_bytes),
+    }
+
+
+def read_rows(reader: McapReader) -> list[pb.EvaluationRow]:
+    return reader.read_all("/evaluate/rows", pb.EvaluationRow)
+

@@ -102,7 +102,9 @@ def _write(ctx: StageContext, rows: list[pb.EvaluationRow], title: str, notes: s
             media = {"md": "text/markdown", "png": "image/png", "csv": "text/csv",
                      "rrd": "application/x-rerun"}[p.suffix[1:]]
             w.add_sidecar(f"report/{p.name}", p, media)
-    with __import__("polars").Config(tbl_rows=100, tbl_cols=12, tbl_hide_dataframe_shape=True):
+    import polars as pl
+
+    with pl.Config(tbl_rows=100, tbl_cols=12, tbl_hide_dataframe_shape=True):
         ctx.log("\n" + str(summary_table(rows_frame(rows))))
 
 

@@ -111,6 +111,7 @@ class LocalizeConfig:
     render_scale: render (and compare) at this fraction of the splat's training resolution.
     robot_radius: collision sphere radius (m) at the camera height.
     confidence_scale: ellipsoid semi-axes = confidence_scale x Gaussian scales.
+    opacity_min: Gaussians below this opacity are ignored by the collision term (as in ``plan``).
     success_radius: PE-SR position radius (m); None = 1.0 on large, else 0.5.
     seed: sampler seed.
     """
@@ -125,7 +126,7 @@ class LocalizeConfig:
     render_scale: float = 1.0
     robot_radius: float = 0.18
     confidence_scale: float = 1.0
-    opacity_min: float = 0.1
+    opacity_min: float = 0.5
     success_radius: float | None = None
     yaw_threshold_deg: float = 30.0
     backend: Literal["auto", "cpu", "torch", "gsplat"] = "auto"

@@ -25,7 +25,8 @@ class PlanConfig:
     resolution: clearance grid cell (m).
     robot_radius: inflation radius (m).
     confidence_scale: ellipsoid semi-axes = confidence_scale x Gaussian scales (SAFER-Splat).
-    opacity_min: Gaussians below this opacity are not obstacles.
+    opacity_min: Gaussians below this opacity are not obstacles (0.5: on small/DB 300 the translucent floaters
+        of a CPU-trained splat closed every doorway at 0.1; at 0.5 all planned poses lay in true free space).
     band_low, band_high: height band (m) of the robot body; Gaussians outside it are ignored (floor, ceiling).
     proximity_weight, proximity_margin: extra A* cost near obstacles.
     spacing: distance between consecutive planned poses = target views (m).
@@ -36,7 +37,7 @@ class PlanConfig:
     resolution: float = 0.05
     robot_radius: float = 0.18
     confidence_scale: float = 1.0
-    opacity_min: float = 0.1
+    opacity_min: float = 0.5
     band_low: float = 0.1
     band_high: float = 1.2
     proximity_weight: float = 2.0

@@ -132,6 +132,14 @@ def ply_bytes(model: GaussianModel) -> bytes:
     return ("\n".join(header) + "\n").encode("ascii") + _model_to_records(model).tobytes()
 
 
+def _write_atomic(path: Path, data: bytes) -> int:
+    """Write ``data`` to ``path`` through a temporary file and a rename; returns the byte count."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+    return len(data)
+
+
 def write_ply(model: GaussianModel, path: str | Path) -> int:
     """Write a model as a standard 3DGS PLY (atomically: temp file + rename).
 
@@ -142,12 +150,7 @@ def write_ply(model: GaussianModel, path: str | Path) -> int:
     Returns:
         Number of bytes written.
     """
-    path = Path(path)
-    data = ply_bytes(model)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-    return len(data)
+    return _write_atomic(Path(path), ply_bytes(model))
 
 
 @dataclass(frozen=True)
@@ -393,12 +396,7 @@ def write_compact(model: GaussianModel, path: str | Path) -> int:
     Returns:
         Number of bytes written.
     """
-    path = Path(path)
-    data = compact_bytes(model)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-    return len(data)
+    return _write_atomic(Path(path), compact_bytes(model))
 
 
 def decode_compact(data: bytes, src: str = "<bytes>") -> GaussianModel:

@@ -43,7 +43,7 @@ class SweepConfig:
     """Args:
     envs: environments.
     db_sizes: DB sizes per env as env:size/size/... (the paper's by default).
-    methods: gsplatvnm | oracle (itg and no-itg: see the closing notes of the baselines issue).
+    methods: any of gsplatvnm, itg, no-itg, oracle.
     trials: episodes per cell.
     max_steps: control steps per episode.
     """

@@ -42,6 +42,11 @@ def timestamp(t_ns: int) -> Timestamp:
     return Timestamp(seconds=t_ns // 1_000_000_000, nanos=t_ns % 1_000_000_000)
 
 
+def timestamp_ns(ts: Timestamp) -> int:
+    """Integer nanoseconds of a ``google.protobuf.Timestamp`` (inverse of :func:`timestamp`)."""
+    return int(ts.seconds) * 1_000_000_000 + int(ts.nanos)
+
+
 def seconds_to_ns(t: float) -> int:
     return int(round(t * 1e9))
 

@@ -6,6 +6,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+from numpy.typing import NDArray
+
 from pipeline.core.hashing import sha256_file
 from pipeline.core.stage import Artefact
 from pipeline.errors import ConfigError, InputError
@@ -37,6 +40,15 @@ class CameraFields:
                                 height_m=self.cam_height, antialias=self.antialias)
         except ValueError as e:
             raise ConfigError(str(e)) from None
+
+
+def resize_rgb(rgb: NDArray[np.uint8], width: int, height: int) -> NDArray[np.uint8]:
+    """(H, W, 3) uint8 image resized to (height, width, 3) by box filtering (returned as is if already that size)."""
+    from PIL import Image
+
+    if rgb.shape[1] == width and rgb.shape[0] == height:
+        return rgb
+    return np.array(Image.fromarray(rgb).resize((width, height), Image.Resampling.BOX))
 
 
 def is_mesh_path(env: str) -> bool:

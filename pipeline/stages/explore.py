@@ -13,7 +13,7 @@ from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.geometry import pose2d_to_matrix
 from pipeline.io import messages as fx
-from pipeline.io.mcap_io import seconds_to_ns, timestamp
+from pipeline.io.mcap_io import seconds_to_ns, timestamp, timestamp_ns
 from pipeline.io.schemas import pb
 from pipeline.stages.common import CameraFields, load_scene, scene_grid
 
@@ -113,7 +113,7 @@ def read_explore(reader, with_images: bool = True):  # type: ignore[no-untyped-d
         "T_world_cam": np.stack([fx.frame_transform_to_matrix(m) for m in tfs]),
         "odom": np.array([[s.odom.x, s.odom.y, s.odom.yaw] for s in states]),
         "pose_gt": np.array([[s.pose_gt.x, s.pose_gt.y, s.pose_gt.yaw] for s in states]),
-        "t_ns": np.array([m.timestamp.seconds * 1_000_000_000 + m.timestamp.nanos for m in tfs], dtype=np.int64),
+        "t_ns": np.array([timestamp_ns(m.timestamp) for m in tfs], dtype=np.int64),
         "K": fx.calibration_to_K(cal),
         "width": int(cal.width),
         "height": int(cal.height),

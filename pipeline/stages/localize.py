@@ -18,8 +18,9 @@ from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.geometry import matrix_to_pose2d
 from pipeline.io import messages as fx
-from pipeline.io.mcap_io import McapReader, timestamp
+from pipeline.io.mcap_io import McapReader, timestamp, timestamp_ns
 from pipeline.io.schemas import pb
+from pipeline.stages.common import resize_rgb
 from pipeline.stages.splat import load_splat, to_metric
 
 LOCALIZE_TOPICS = {"/localize/estimates": "gsplatvnm.PoseEstimate"}
@@ -55,7 +56,7 @@ def splat_cameras(reader: McapReader) -> tuple[NDArray[np.int64], NDArray[np.flo
     from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 
     msgs = reader.read_all("/splat/cameras", PoseInFrame)
-    t = np.array([m.timestamp.seconds * 1_000_000_000 + m.timestamp.nanos for m in msgs], dtype=np.int64)
+    t = np.array([timestamp_ns(m.timestamp) for m in msgs], dtype=np.int64)
     return t, np.stack([fx.pose_to_matrix(m.pose) for m in msgs])
 
 
@@ -149,14 +150,6 @@ def _metric(cfg: LocalizeConfig) -> Any:
     return EfficientNetPerceptual()
 
 
-def _resize(rgb: NDArray[np.uint8], w: int, h: int) -> NDArray[np.uint8]:
-    from PIL import Image
-
-    if rgb.shape[1] == w and rgb.shape[0] == h:
-        return rgb
-    return np.array(Image.fromarray(rgb).resize((w, h), Image.Resampling.BOX))
-
-
 def _external(cfg: LocalizeConfig) -> dict[str, str]:
     from pipeline.core.hashing import sha256_file
 
@@ -199,7 +192,7 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
     radius = success_radius(ctx, cfg.success_radius)
     metric = _metric(cfg)
     idx = {int(t): i for i, t in enumerate(ex["t_ns"])}
-    db_rgb = np.stack([_resize(ex["rgb"][idx[int(t)]], cam.width, cam.height) for t in t_db])
+    db_rgb = np.stack([resize_rgb(ex["rgb"][idx[int(t)]], cam.width, cam.height) for t in t_db])
     db_poses = np.array([matrix_to_pose2d(T) for T in T_db])
     from pipeline.nav.perceptual import EfficientNetPerceptual
 
@@ -214,7 +207,7 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
     t_total = 0.0
     with ctx.writer() as w, ctx.progress(len(queries), "localize") as advance:
         for k, (ep, role) in enumerate(queries):
-            target = _resize(images[role][ep.index], cam.width, cam.height)
+            target = resize_rgb(images[role][ep.index], cam.width, cam.height)
             t0 = time.perf_counter()
             est = search_pose(target, lambda q: cam.render(act, q, cfg.batch_size), collide, db_poses, db_desc,
                               scfg, metric=metric, descriptor_model=desc_model)

@@ -13,7 +13,7 @@ from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.io import messages as fx
-from pipeline.io.mcap_io import timestamp
+from pipeline.io.mcap_io import timestamp, timestamp_ns
 from pipeline.io.schemas import pb
 from pipeline.stages.explore import read_explore
 
@@ -134,7 +134,7 @@ def read_sfm(reader) -> dict:  # type: ignore[no-untyped-def, type-arg]
     from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 
     stats = reader.first("/sfm/stats", pb.SfmStats)
-    poses = {int(m.timestamp.seconds * 1_000_000_000 + m.timestamp.nanos): fx.pose_to_matrix(m.pose)
+    poses = {timestamp_ns(m.timestamp): fx.pose_to_matrix(m.pose)
              for m in reader.read_all("/sfm/poses", PoseInFrame)}
     xyz, rgb = fx.point_cloud_to_numpy(reader.first("/sfm/points", PointCloud))
     sim, gt = np.eye(4), np.eye(4)

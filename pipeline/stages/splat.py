@@ -14,6 +14,7 @@ from pipeline.errors import InputError
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
+from pipeline.stages.common import resize_rgb
 from pipeline.stages.explore import read_explore
 from pipeline.stages.sfm import read_sfm
 
@@ -67,14 +68,11 @@ def to_metric(sim3: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 
 def _resize(rgb: np.ndarray, scale: float) -> tuple[np.ndarray, int, int]:
-    from PIL import Image
-
     n, h, w, _ = rgb.shape
     W, H = max(8, round(w * scale)), max(8, round(h * scale))
     if (W, H) == (w, h):
         return rgb, w, h
-    out = np.stack([np.asarray(Image.fromarray(im).resize((W, H), Image.Resampling.BOX)) for im in rgb])
-    return out, W, H
+    return np.stack([resize_rgb(im, W, H) for im in rgb]), W, H
 
 
 @stage("splat", config=SplatStageConfig, deps=lambda cfg: {"sfm": Dep("sfm"), "explore": Dep("explore")},

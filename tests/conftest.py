@@ -32,6 +32,17 @@ def run_cli(*args: str, cache: Path, check: bool = False, **kw: object) -> subpr
     return proc
 
 
+def show_manifest(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixture[str]) -> dict:  # type: ignore[type-arg]
+    """``pipeline show TARGET ARGS --json`` in-process: the cached target's manifest (must exist)."""
+    import json
+
+    from pipeline.cli import main
+
+    capsys.readouterr()
+    assert main(["show", target, *args, "--json", "--cache", str(cache)]) == 0
+    return json.loads(capsys.readouterr().out)  # type: ignore[no-any-return]
+
+
 @pytest.fixture
 def cache_dir(tmp_path: Path) -> Path:
     return tmp_path / "cache"

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -12,14 +11,13 @@ from pipeline.cli import main
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
 from pipeline.stages.sfm import read_sfm
+from tests.conftest import show_manifest
 
 P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "initial_spin=false"]
 
 
 def _artefact(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixture[str]) -> Path:
-    capsys.readouterr()
-    assert main(["show", target, *args, "--json", "--cache", str(cache)]) == 0
-    return Path(json.loads(capsys.readouterr().out)["artefact"])
+    return Path(show_manifest(target, cache, args, capsys)["artefact"])
 
 
 @pytest.fixture(scope="module")

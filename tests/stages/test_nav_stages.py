@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -14,15 +13,14 @@ from pipeline.geometry import matrix_to_pose2d
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
 from pipeline.stages.targets import read_targets
+from tests.conftest import show_manifest
 
 P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "initial_spin=false", "-p", "depth=true", "-p", "iterations=600",
      "-p", "cap_max=6000", "-p", "trials=2", "-p", "min_geodesic=1.5", "-p", "n_trials=48"]
 
 
 def _artefact(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixture[str]) -> Path:
-    capsys.readouterr()
-    assert main(["show", target, *args, "--json", "--cache", str(cache)]) == 0
-    return Path(json.loads(capsys.readouterr().out)["artefact"])
+    return Path(show_manifest(target, cache, args, capsys)["artefact"])
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +69,9 @@ def test_pose_search_recovers_a_heldout_view(cache: Path, capsys: pytest.Capture
     """
     from pipeline.nav.perceptual import EfficientNetPerceptual
     from pipeline.nav.posesearch import PoseSearchConfig, make_collision_fn, pose_error, search_pose
+    from pipeline.stages.common import resize_rgb
     from pipeline.stages.explore import read_explore
-    from pipeline.stages.localize import _resize, ellipsoids, splat_camera, splat_cameras
+    from pipeline.stages.localize import ellipsoids, splat_camera, splat_cameras
     from pipeline.stages.splat import load_splat
 
     with McapReader(_artefact("splat", cache, P, capsys)) as r:
@@ -91,12 +90,12 @@ def test_pose_search_recovers_a_heldout_view(cache: Path, capsys: pytest.Capture
     assert len(held) == 2
     train = [k for k in range(len(t_db)) if k % 8 != 0]
     metric = EfficientNetPerceptual()
-    db_rgb = np.stack([_resize(ex["rgb"][idx[int(t_db[k])]], cam.width, cam.height) for k in train])
+    db_rgb = np.stack([resize_rgb(ex["rgb"][idx[int(t_db[k])]], cam.width, cam.height) for k in train])
     db_desc = metric.descriptor(db_rgb)
     collide = make_collision_fn(ellipsoids(model, 1.0, 0.1).in_band(0.1, 1.2), cam.rig.height, 0.18)
     act = model.activated()
     for k in held:
-        target = _resize(ex["rgb"][idx[int(t_db[k])]], cam.width, cam.height)
+        target = resize_rgb(ex["rgb"][idx[int(t_db[k])]], cam.width, cam.height)
         est = search_pose(target, lambda q: cam.render(act, q), collide, poses[train], db_desc,
                           PoseSearchConfig(n_trials=300, seed=k), metric=metric)
         pos, yaw = pose_error(est, poses[k])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -14,14 +13,13 @@ from pipeline.diff import diff_files
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
 from pipeline.stages.explore import EXPLORE_TOPICS, read_explore
+from tests.conftest import show_manifest
 
 TINY = ["-p", "env=tiny", "-p", "db_size=12", "-p", "width=64", "-p", "height=36"]
 
 
 def _show(target: str, cache: Path, *args: str, capsys: pytest.CaptureFixture[str]) -> dict:  # type: ignore[type-arg]
-    capsys.readouterr()
-    assert main(["show", target, *args, "--json", "--cache", str(cache)]) == 0
-    return json.loads(capsys.readouterr().out)  # type: ignore[no-any-return]
+    return show_manifest(target, cache, list(args), capsys)
 
 
 def test_explore_tiny_records_requested_frames_every_half_second(tmp_path: Path,

@@ -18,6 +18,7 @@ from pipeline.stages.rollout import ROLLOUT_TOPICS, RolloutConfig, run_episode, 
 from pipeline.stages.targets import TargetSequence
 from pipeline.stages.vnm import CHECKPOINT_SIDECAR, DEFAULT_CHECKPOINT, REPO_ROOT, VNM_TOPICS, load_vnm
 from pipeline.vnm.model import load_checkpoint
+from tests.conftest import show_manifest
 
 TRAIN = ["-p", "vnm.checkpoint=none", "-p", "num_scenes=2", "-p", "traj_len=24", "-p", "data_width=48",
          "-p", "data_height=27", "-p", "vnm.steps=3", "-p", "batch_size=4"]
@@ -25,9 +26,7 @@ SHIPPED = REPO_ROOT / DEFAULT_CHECKPOINT
 
 
 def _show(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixture[str]) -> dict:  # type: ignore[type-arg]
-    capsys.readouterr()
-    assert main(["show", target, *args, "--json", "--cache", str(cache)]) == 0
-    return json.loads(capsys.readouterr().out)  # type: ignore[no-any-return]
+    return show_manifest(target, cache, args, capsys)
 
 
 def test_vnm_trains_only_on_training_scenes() -> None:

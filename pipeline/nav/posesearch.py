@@ -13,6 +13,12 @@ Beyond the paper:
 * **Retrieval seeding**: the ``n_seeds`` DB images whose global descriptors (pooled EfficientNet-Lite0
   features,
   cosine similarity) are closest to the target's are enqueued as the first trials (``study.enqueue_trial``).
+* **Coarse-to-fine sweep** (``grid_spacing`` > 0): the perceptual loss's basin is narrow (about 0.25 m and
+  20 deg in our scenes), so a query that faces a direction no DB image faces is often missed by retrieval
+  seeds and TPE alike. Before TPE, every pose of a lattice over the bounds (``grid_spacing`` apart, cells
+  that collide dropped) times ``grid_yaws`` headings is scored with a cheap, smoother *coarse* loss (a
+  low-resolution render and metric, whose basin is wider); the ``grid_keep`` best distinct basins are
+  refined with the coarse loss (``grid_refine_evals`` each) and enqueued as the first fine trials.
 * **Local refinement**: the last ``refine_fraction`` of the trial budget runs a (1+lambda) evolution strategy
   from
   each of the ``refine_starts`` best distinct basins found so far (Gaussian steps from a seeded
@@ -55,7 +61,7 @@ class PoseSearchConfig:
     """Pose search settings.
 
     Attributes:
-        n_trials: total loss evaluations (renders), seeds and refinement included.
+        n_trials: fine loss evaluations (renders), seeds, sweep winners and refinement included.
         batch_size: trials asked, rendered and scored together.
         seed: seed of the TPE sampler and of the refinement RNG.
         n_seeds: DB images enqueued by retrieval (0 disables seeding).
@@ -72,6 +78,10 @@ class PoseSearchConfig:
         basin_radius: xy radius of the best trial's basin (confidence).
         basin_yaw_deg: yaw half-width of the basin (deg).
         confidence_temperature: loss scale of the confidence.
+        grid_spacing: lattice step of the coarse sweep (world units; 0 = no sweep).
+        grid_yaws: headings per lattice cell (evenly spaced from 0).
+        grid_keep: distinct coarse basins refined and handed to the fine search.
+        grid_refine_evals: coarse evaluations of the local refinement of each kept basin.
     """
 
     n_trials: int = 200
@@ -89,6 +99,10 @@ class PoseSearchConfig:
     basin_radius: float = 0.5
     basin_yaw_deg: float = 30.0
     confidence_temperature: float = 0.05
+    grid_spacing: float = 0.0
+    grid_yaws: int = 12
+    grid_keep: int = 8
+    grid_refine_evals: int = 24
 
     def __post_init__(self) -> None:
         for name in ("n_trials", "batch_size"):
@@ -98,6 +112,11 @@ class PoseSearchConfig:
             raise NavInputError(
                 f"refine_starts and refine_rounds_per_stage must be >= 1, got {self.refine_starts}, "
                 f"{self.refine_rounds_per_stage}"
+            )
+        if self.grid_spacing < 0 or self.grid_yaws < 1 or self.grid_keep < 1 or self.grid_refine_evals < 0:
+            raise NavInputError(
+                "grid_spacing must be >= 0, grid_yaws and grid_keep >= 1 and grid_refine_evals >= 0, got "
+                f"{self.grid_spacing}, {self.grid_yaws}, {self.grid_keep}, {self.grid_refine_evals}"
             )
         for name in ("n_seeds", "n_startup_trials"):
             if getattr(self, name) < 0:
@@ -126,11 +145,13 @@ class PoseEstimate:
         x, y, yaw: best pose (yaw in [-pi, pi)).
         loss: its loss (perceptual distance + collision penalty).
         confidence: in [0, 1] (see module docstring).
-        trials: number of loss evaluations.
+        trials: number of fine loss evaluations.
         runner_up_gap: best loss outside the best basin minus ``loss`` (inf if none).
         seed_indices: DB indices enqueued by retrieval (best match first).
         history_poses: (T, 3) every evaluated pose in trial order.
         history_losses: (T,) their losses.
+        coarse_trials: coarse-loss evaluations of the sweep (0 without one).
+        sweep_poses: (K, 3) the refined coarse basins handed to the fine search, best first.
     """
 
     x: float
@@ -143,6 +164,8 @@ class PoseEstimate:
     seed_indices: tuple[int, ...] = ()
     history_poses: F64 = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
     history_losses: F64 = field(default_factory=lambda: np.zeros(0), repr=False)
+    coarse_trials: int = 0
+    sweep_poses: F64 = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
 
     @property
     def pose(self) -> tuple[float, float, float]:
@@ -170,6 +193,93 @@ def retrieve(target_descriptor: F64, db_descriptors: F64, k: int) -> NDArray[np.
     return order[: min(k, sim.shape[0])]
 
 
+def sweep_lattice(lo: F64, hi: F64, spacing: float, n_yaws: int, collision_fn: CollisionFn | None) -> F64:
+    """The coarse sweep's poses: a square lattice over ``[lo, hi]`` (cell centres, ``spacing`` apart) without
+    the cells where ``collision_fn`` reports a collision, times ``n_yaws`` evenly spaced headings.
+
+    Args:
+        lo, hi: (2,) xy bounds.
+        spacing: lattice step (> 0).
+        n_yaws: headings per cell (>= 1).
+        collision_fn: ``poses (B, 3) -> (B,) bool`` or None (keep every cell).
+
+    Returns:
+        (P * n_yaws, 3) poses, cell-major (row-major over y, then x), yaws ``2 pi k / n_yaws`` wrapped to
+        [-pi, pi).
+
+    Raises:
+        NavInputError: a non-positive spacing or heading count.
+    """
+    if not spacing > 0 or n_yaws < 1:
+        raise NavInputError(f"sweep_lattice: spacing must be > 0 and n_yaws >= 1, got {spacing}, {n_yaws}")
+    axes = []
+    for d in range(2):
+        n = max(1, int(math.floor((hi[d] - lo[d]) / spacing)))
+        off = 0.5 * ((hi[d] - lo[d]) - (n - 1) * spacing)
+        axes.append(lo[d] + off + spacing * np.arange(n))
+    gx, gy = np.meshgrid(axes[0], axes[1])
+    cells = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
+    if collision_fn is not None and len(cells):
+        cells = cells[~np.asarray(collision_fn(cells), dtype=bool).reshape(-1)]
+    yaws = np.asarray(_wrap(2.0 * np.pi * np.arange(n_yaws) / n_yaws), dtype=np.float64)
+    return np.column_stack([np.repeat(cells[:, :2], n_yaws, axis=0), np.tile(yaws, len(cells))])
+
+
+def _coarse_sweep(
+    target: ImageBatch,
+    render_fn: RenderFn,
+    metric: PerceptualDistance,
+    collision_fn: CollisionFn | None,
+    lo: F64,
+    hi: F64,
+    cfg: PoseSearchConfig,
+    rng: np.random.Generator,
+) -> tuple[F64, int]:
+    """Score the lattice with the coarse loss, then refine its ``grid_keep`` best distinct basins.
+
+    Returns:
+        ((K, 3) refined basins, best first; number of coarse evaluations).
+    """
+    grid = sweep_lattice(lo, hi, cfg.grid_spacing, cfg.grid_yaws, collision_fn)
+    if len(grid) == 0:
+        return np.zeros((0, 3)), 0
+    losses = np.concatenate(
+        [
+            _evaluate(grid[k : k + cfg.batch_size], target, render_fn, None, metric, 0.0)
+            for k in range(0, len(grid), cfg.batch_size)
+        ]
+    )
+    yaw_tol = max(math.radians(cfg.basin_yaw_deg), math.pi / cfg.grid_yaws)
+    starts = _distinct_starts(grid, losses, cfg.grid_keep, max(cfg.basin_radius, cfg.grid_spacing), yaw_tol)
+    best_q = grid[starts].copy()
+    best_l = losses[starts].copy()
+    n_eval = len(grid)
+    # (1+lambda) steps on all kept basins at once: lambda = batch_size // K (at least 1) per basin and round
+    per = max(1, cfg.batch_size // len(starts))
+    sigma = np.array([0.5 * cfg.grid_spacing, 0.5 * cfg.grid_spacing, math.pi / cfg.grid_yaws])
+    scale = np.ones(len(starts))
+    left = cfg.grid_refine_evals * len(starts)
+    while left > 0:
+        owner = np.repeat(np.arange(len(starts)), per)[:left]
+        cands = best_q[owner] + rng.normal(size=(len(owner), 3)) * sigma * scale[owner][:, None]
+        cands[:, :2] = np.clip(cands[:, :2], lo, hi)
+        cl = np.concatenate(
+            [
+                _evaluate(cands[k : k + cfg.batch_size], target, render_fn, collision_fn, metric, 1.0)
+                for k in range(0, len(cands), cfg.batch_size)
+            ]
+        )
+        n_eval += len(cands)
+        left -= len(cands)
+        improved = np.zeros(len(starts), dtype=bool)
+        for j, o in enumerate(owner):
+            if cl[j] < best_l[o]:
+                best_l[o], best_q[o], improved[o] = cl[j], cands[j].copy(), True
+        scale = np.where(improved, np.minimum(scale * 1.5, 2.0), scale * 0.6)
+    order = np.argsort(best_l, kind="stable")
+    return best_q[order], n_eval
+
+
 def make_collision_fn(ellipsoids: EllipsoidSet, z: float, radius: float) -> CollisionFn:
     """Collision indicator of a robot sphere of ``radius`` centred at ``(x, y, z)`` for poses (B, 3) -> (B,)
     bool.
@@ -193,6 +303,8 @@ def search_pose(
     cfg: PoseSearchConfig | None = None,
     metric: PerceptualDistance | None = None,
     descriptor_model: EfficientNetPerceptual | None = None,
+    coarse_render_fn: RenderFn | None = None,
+    coarse_metric: PerceptualDistance | None = None,
 ) -> PoseEstimate:
     """Estimate the planar pose of ``target_rgb`` in the splat.
 
@@ -206,6 +318,9 @@ def search_pose(
         metric: perceptual distance (default: EfficientNet-Lite0 LPIPS-style).
         descriptor_model: model giving the target's descriptor (default: ``metric`` if it is an
             :class:`EfficientNetPerceptual`, else a new one).
+        coarse_render_fn: renderer of the coarse sweep (default ``render_fn``; a lower resolution is cheaper).
+        coarse_metric: loss of the coarse sweep (default ``metric``; a low working resolution widens the
+            basin).
 
     Returns:
         The estimate with confidence and trial history.
@@ -249,6 +364,14 @@ def search_pose(
             study.enqueue_trial(_params(db[i], lo, hi))
         poses_hist: list[F64] = []
         loss_hist: list[F64] = []
+        rng = np.random.default_rng(cfg.seed)
+        sweep, n_coarse = np.zeros((0, 3)), 0
+        if cfg.grid_spacing > 0:
+            sweep, n_coarse = _coarse_sweep(
+                target_rgb, coarse_render_fn or render_fn, coarse_metric or metric, collision_fn, lo, hi, cfg, rng
+            )
+            for q in sweep[: max(0, cfg.n_trials - len(seeds))]:
+                study.enqueue_trial(_params(q, lo, hi))
 
         def run_batch(n: int) -> None:
             trials = [study.ask(dists) for _ in range(n)]
@@ -266,7 +389,6 @@ def search_pose(
             n = min(cfg.batch_size, n_tpe - done)
             run_batch(n)
             done += n
-        rng = np.random.default_rng(cfg.seed)
         if n_refine:
             hp0, hl0 = np.concatenate(poses_hist), np.concatenate(loss_hist)
             starts = _distinct_starts(
@@ -319,6 +441,8 @@ def search_pose(
         seed_indices=seeds,
         history_poses=hp,
         history_losses=hl,
+        coarse_trials=n_coarse,
+        sweep_poses=sweep,
     )
 
 

@@ -107,6 +107,12 @@ class LocalizeConfig:
     batch_size: trials rendered together.
     n_seeds: DB images enqueued by retrieval (0 = the paper's pure TPE).
     refine_fraction: share of the trials spent on local refinement (0 = pure TPE).
+    grid_spacing: lattice step (m) of the coarse-to-fine sweep run before TPE (0 = off, the paper's search).
+    grid_yaws: headings per lattice cell.
+    grid_keep: coarse basins refined and handed to the fine search.
+    coarse_scale: render scale of the coarse sweep (fraction of the splat's training resolution).
+    coarse_height, coarse_width: working resolution of the coarse sweep's EfficientNet distance (a low one
+        widens the loss basin).
     metric: efficientnet (offline ImageNet EfficientNet-Lite0, LPIPS-style) | lpips (user weights) | ssim.
     lpips_trunk, lpips_lin: AlexNet trunk and LPIPS linear-head weight files for metric=lpips.
     render_scale: render (and compare) at this fraction of the splat's training resolution.
@@ -121,6 +127,12 @@ class LocalizeConfig:
     batch_size: int = 8
     n_seeds: int = 5
     refine_fraction: float = 0.5
+    grid_spacing: float = 0.5
+    grid_yaws: int = 12
+    grid_keep: int = 8
+    coarse_scale: float = 0.5
+    coarse_height: int = 32
+    coarse_width: int = 64
     metric: Literal["efficientnet", "lpips", "ssim"] = "efficientnet"
     lpips_trunk: str = ""
     lpips_lin: str = ""
@@ -136,6 +148,12 @@ class LocalizeConfig:
     def __post_init__(self) -> None:
         check_range("localize", "n_trials", self.n_trials, 1, 100_000)
         check_range("localize", "render_scale", self.render_scale, 0.1, 2.0)
+        check_range("localize", "coarse_scale", self.coarse_scale, 0.05, 2.0)
+        check_range("localize", "grid_spacing", self.grid_spacing, 0.0, 100.0)
+        check_range("localize", "grid_yaws", self.grid_yaws, 1, 360)
+        check_range("localize", "grid_keep", self.grid_keep, 1, 1000)
+        check_range("localize", "coarse_height", self.coarse_height, 32, 4096)
+        check_range("localize", "coarse_width", self.coarse_width, 32, 4096)
         if self.metric == "lpips" and not (self.lpips_trunk and self.lpips_lin):
             raise ConfigError("localize.metric=lpips needs localize.lpips_trunk and localize.lpips_lin files")
 
@@ -201,7 +219,13 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
     ells = ellipsoids(model, cfg.confidence_scale, cfg.opacity_min)
     collide = make_collision_fn(ells.in_band(0.1, 1.2), cam.rig.height, cfg.robot_radius)
     scfg = PoseSearchConfig(n_trials=cfg.n_trials, batch_size=cfg.batch_size, seed=cfg.seed, n_seeds=cfg.n_seeds,
-                            refine_fraction=cfg.refine_fraction)
+                            refine_fraction=cfg.refine_fraction, grid_spacing=cfg.grid_spacing,
+                            grid_yaws=cfg.grid_yaws, grid_keep=cfg.grid_keep)
+    from pipeline.nav.perceptual import PerceptualConfig
+
+    coarse_metric = EfficientNetPerceptual(PerceptualConfig(size=(cfg.coarse_height, cfg.coarse_width)))
+    with ctx.open_input("splat") as r:
+        coarse_cam = splat_camera(r, cfg, cfg.coarse_scale)
     act = model.activated()
     queries = [(ep, role) for ep in episodes for role in ("start", "goal")]
     t_total = 0.0
@@ -210,7 +234,9 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
             target = resize_rgb(images[role][ep.index], cam.width, cam.height)
             t0 = time.perf_counter()
             est = search_pose(target, lambda q: cam.render(act, q, cfg.batch_size), collide, db_poses, db_desc,
-                              scfg, metric=metric, descriptor_model=desc_model)
+                              scfg, metric=metric, descriptor_model=desc_model,
+                              coarse_render_fn=lambda q: coarse_cam.render(act, q, 2 * cfg.batch_size),
+                              coarse_metric=coarse_metric)
             t_total += time.perf_counter() - t0
             T_world = to_metric(W_from_S, cam.rig.T_world_cam(np.array([[est.x, est.y, est.yaw]]))[0])
             world = matrix_to_pose2d(T_world)

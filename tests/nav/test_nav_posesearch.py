@@ -22,6 +22,7 @@ from pipeline.nav.posesearch import (
     pose_error,
     retrieve,
     search_pose,
+    sweep_lattice,
 )
 
 Render = Callable[[np.ndarray], np.ndarray]
@@ -181,3 +182,49 @@ def test_bad_db_raises(render_poses: Render, lite0: EfficientNetPerceptual) -> N
         )
     with pytest.raises(NavInputError, match="n_trials"):
         PoseSearchConfig(n_trials=0)
+
+
+def test_sweep_lattice_covers_the_bounds_without_colliding_cells() -> None:
+    lo, hi = np.array([-1.0, 0.0]), np.array([1.0, 1.0])
+    full = sweep_lattice(lo, hi, 0.5, 4, None)
+    cells = np.unique(full[:, :2], axis=0)
+    assert len(cells) == 4 * 2 and full.shape == (8 * 4, 3)
+    assert np.all(cells >= lo) and np.all(cells <= hi)
+    xs, ys = np.unique(cells[:, 0]), np.unique(cells[:, 1])
+    np.testing.assert_allclose(np.diff(xs), 0.5) and np.testing.assert_allclose(np.diff(ys), 0.5)
+    # the lattice is centred in the bounds
+    assert xs[0] - lo[0] == pytest.approx(hi[0] - xs[-1]) and ys[0] - lo[1] == pytest.approx(hi[1] - ys[-1])
+    np.testing.assert_allclose(np.sort(np.unique(full[:, 2])), [-np.pi, -np.pi / 2, 0.0, np.pi / 2])
+    # cells reported as colliding (x > 0) are dropped for every heading
+    free = sweep_lattice(lo, hi, 0.5, 4, lambda q: q[:, 0] > 0)
+    assert len(free) == 4 * 4 and np.all(free[:, 0] < 0)
+    with pytest.raises(NavInputError, match="spacing"):
+        sweep_lattice(lo, hi, 0.0, 4, None)
+    with pytest.raises(NavInputError, match="grid_keep"):
+        PoseSearchConfig(grid_spacing=0.5, grid_keep=0)
+
+
+def test_coarse_sweep_finds_a_view_that_no_db_image_faces(render_poses: Render, lite0: EfficientNetPerceptual) -> None:
+    """All DB images face +x from the room's west half; the query stands in the east half facing -y. Retrieval
+    has nothing to offer, the lattice sweep (coarse loss at a lower working resolution) finds the basin."""
+    from pipeline.nav.perceptual import PerceptualConfig
+
+    db_poses = np.array([(x, y, 0.0) for x in (-2.0, -1.5) for y in (-2.0, -1.0, 0.0, 1.0, 2.0)])
+    db_desc = lite0.descriptor(render_poses(db_poses))
+    truth = np.array([1.9, 0.35, -np.pi / 2 + 0.15])
+    target = render_poses(truth[None])[0]
+    cfg = PoseSearchConfig(n_trials=32, seed=0, bounds_margin=0.0, grid_spacing=0.6, grid_yaws=8, grid_keep=4,
+                           grid_refine_evals=8)
+    # the DB bounds would exclude the query: give the search the room's bounds through two extra DB rows
+    bounded = np.vstack([db_poses, [[-2.4, -2.4, 0.0], [2.4, 2.4, 0.0]]])
+    desc = np.vstack([db_desc, db_desc[:2]])
+    coarse = EfficientNetPerceptual(PerceptualConfig(size=(32, 64)))
+    est = search_pose(target, render_poses, None, bounded, desc, cfg, lite0, coarse_metric=coarse)
+    lattice = sweep_lattice(np.array([-2.4, -2.4]), np.array([2.4, 2.4]), 0.6, 8, None)
+    assert est.coarse_trials == len(lattice) + 4 * 8
+    assert est.trials == 32 and est.sweep_poses.shape == (4, 3)
+    pos, yaw = pose_error(est, truth)
+    assert pos <= 0.3 and yaw <= 15.0, f"{pos:.2f} m, {yaw:.1f} deg"
+    # the sweep winners are fine trials right after the retrieval seeds
+    n_seeds = len(est.seed_indices)
+    np.testing.assert_allclose(est.history_poses[n_seeds : n_seeds + 4, :2], est.sweep_poses[:, :2])

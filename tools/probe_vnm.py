@@ -1,0 +1,113 @@
+"""Probe whether a NoMaD checkpoint uses its goal image, on a held-out exploration run.
+
+A navigation policy must act differently for different goals. For samples of a fresh exploration run in an
+env the checkpoint never saw (goal = the frame ``4..12`` steps ahead), this prints the error of the sampled
+waypoints against the true future positions when the model gets
+
+* ``goal``: the true goal image;
+* ``masked``: no goal (goal token masked, the undirected mode);
+* ``wrong goal``: the goal image of another sample;
+
+and the correlation of the distance head with the true temporal distance. A goal-using policy has a clearly
+smaller error with the true goal than masked or with a wrong one (ratio < 1). Example::
+
+    .venv/bin/python tools/probe_vnm.py                              # the shipped checkpoint on `small`
+    .venv/bin/python tools/probe_vnm.py --checkpoint my.pt --env medium --samples 128
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from pipeline.sim.explore import ExploreConfig, explore  # noqa: E402
+from pipeline.sim.occupancy import OccupancyGrid  # noqa: E402
+from pipeline.sim.render import CameraConfig, Renderer  # noqa: E402
+from pipeline.sim.robot import RobotConfig  # noqa: E402
+from pipeline.sim.scenes import build_scene  # noqa: E402
+from pipeline.vnm.dataset import DatasetConfig, NomadDataset, Trajectory  # noqa: E402
+from pipeline.vnm.diffusion import DDPMScheduler, naction_to_waypoints  # noqa: E402
+from pipeline.vnm.model import NoMaD, load_checkpoint  # noqa: E402
+
+SIM_METRES_PER_UNIT = 0.125
+
+
+def _waypoints(model: NoMaD, cond: torch.Tensor, k: int, seed: int) -> torch.Tensor:
+    """(B, k, T, 2) DDPM waypoint samples (units) for contexts (B, D)."""
+    mc = model.config
+    sched = DDPMScheduler(mc.num_diffusion_iters)
+    gen = torch.Generator().manual_seed(seed)
+    x = cond.repeat_interleave(k, 0)
+
+    def eps(s: torch.Tensor, t: int) -> torch.Tensor:
+        out: torch.Tensor = model.noise_pred_net(sample=s, timestep=torch.full((s.shape[0],), t), global_cond=x)
+        return out
+
+    n = sched.sample(eps, (x.shape[0], mc.len_traj_pred, 2), gen)
+    return naction_to_waypoints(n).reshape(cond.shape[0], k, mc.len_traj_pred, 2)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the probe; returns the exit code."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default="datasets/checkpoints/nomad.pt")
+    ap.add_argument("--env", default="small")
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--width", type=int, default=128)
+    ap.add_argument("--height", type=int, default=72)
+    ap.add_argument("--samples", type=int, default=96)
+    ap.add_argument("--draws", type=int, default=4, help="diffusion samples per example")
+    ap.add_argument("--metres-per-unit", type=float, default=SIM_METRES_PER_UNIT)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    try:
+        model = load_checkpoint(args.checkpoint).eval()
+    except Exception as e:  # noqa: BLE001 - a CLI turns any load failure into one line
+        print(f"probe_vnm: {args.checkpoint}: {e}", file=sys.stderr)
+        return 2
+    scene = build_scene(args.env)
+    renderer = Renderer(scene, CameraConfig(width=args.width, height=args.height))
+    robot = RobotConfig()
+    grid = OccupancyGrid.from_scene(scene, robot.radius)
+    frames = list(explore(scene, renderer, robot, grid, ExploreConfig(db_size=args.frames, seed=args.seed)))
+    poses = np.array([f.pose_gt for f in frames], dtype=np.float64)
+    traj = Trajectory(np.stack([f.rgb for f in frames]), poses, SIM_METRES_PER_UNIT)
+    mc = model.config
+    ds = NomadDataset([traj], DatasetConfig(context_size=mc.context_size, len_traj_pred=mc.len_traj_pred,
+                                            image_size=mc.image_size, negative_mining=False))
+    rng = np.random.default_rng(args.seed)
+    batch = ds.batch(rng.choice(len(ds), min(args.samples * 3, len(ds)), replace=False), rng)
+    keep = torch.nonzero((batch.distance >= 4) & (batch.distance <= 12)).squeeze(1)[: args.samples]
+    obs, goal, actions, dist = batch.obs[keep], batch.goal[keep], batch.actions[keep], batch.distance[keep]
+    n = len(keep)
+    wrong = goal[torch.roll(torch.arange(n), max(1, n // 3))]
+    print(f"checkpoint={args.checkpoint} env={args.env} examples={n} (goal 4-12 steps ahead) draws={args.draws}")
+    head = ["condition", "endpoint err m", "mean wp err m", "vs masked", "dist corr", "dist RMSE"]
+    print(" | ".join(f"{h:>14}" for h in head))
+    print("-+-".join("-" * 14 for _ in head))
+    rows = {}
+    with torch.inference_mode():
+        for name, g, m in (("masked", goal, 1), ("goal", goal, 0), ("wrong goal", wrong, 0)):
+            cond = model("vision_encoder", obs_img=obs, goal_img=g, input_goal_mask=torch.full((n,), m))
+            wp = _waypoints(model, cond, args.draws, args.seed)
+            err = (wp - actions[:, None]).norm(dim=-1) * args.metres_per_unit
+            end, mean = float(err[..., -1].mean()), float(err.mean())
+            d = model("dist_pred_net", obsgoal_cond=cond).squeeze(-1).double().numpy()
+            corr = float(np.corrcoef(d, dist.numpy())[0, 1]) if np.std(d) > 0 else 0.0
+            rmse = float(np.sqrt(np.mean((d - dist.numpy()) ** 2)))
+            rows[name] = end
+            print(" | ".join(f"{c:>14}" for c in (name, f"{end:.3f}", f"{mean:.3f}",
+                                                  f"{end / rows['masked']:.3f}", f"{corr:.2f}", f"{rmse:.2f}")))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -126,10 +126,10 @@ TINY_ORACLE = ["-p", "env=tiny", "-p", "method=oracle", "-p", "trials=1", "-p", 
                "-p", "height=90", "-p", "max_steps=100"]
 
 
-# Honest expectation: the shipped checkpoint's distance head predicts a constant (see datasets/checkpoints/
-# README.md), so it does not reach the goal yet. strict=True: once a better checkpoint ships and this passes,
-# the xfail marker must be removed.
-@pytest.mark.xfail(strict=True, reason="shipped checkpoint: distance head not trained (0/5 on tiny, oracle)")
+# Honest expectation: the shipped checkpoint ignores its goal image and its distance head is flat (see
+# datasets/checkpoints/README.md), so it does not reach the goal yet. strict=True: once a better checkpoint
+# ships and this passes, the xfail marker must be removed.
+@pytest.mark.xfail(strict=True, reason="shipped checkpoint ignores its goal (tools/probe_vnm.py; 0/5 on tiny, oracle)")
 def test_rollout_on_tiny_follows_ground_truth_targets_to_the_goal(tmp_path: Path,
                                                                   capsys: pytest.CaptureFixture[str]) -> None:
     cache = tmp_path / "c"

@@ -47,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=-1)
     ap.add_argument("--mapper-threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--worker-timeout", type=float, default=3600.0,
+                    help="wall-clock limit (s) of the pycolmap worker (3000 images need more than the default)")
     ap.add_argument("--no-spin", action="store_true", help="skip the exploration's initial turn in place")
     ap.add_argument("--workdir", type=Path, default=None, help="keep the COLMAP outputs here")
     args = ap.parse_args(argv)
@@ -59,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     grid = OccupancyGrid.from_scene(scene, robot.radius)
     cfg = SfmConfig(camera_model=args.camera_model, pairing=args.pairing, mapper=args.mapper,
                     num_threads=args.threads, mapper_num_threads=args.mapper_threads, seed=args.seed,
-                    gate_mode="warn")
+                    gate_mode="warn", worker_timeout_s=args.worker_timeout)
     print(f"env={args.env} extent={extent:.2f} m  {args.width}x{args.height}  pairing={args.pairing} "
           f"mapper={args.mapper} camera={args.camera_model} threads={args.threads}/{args.mapper_threads} "
           f"cpus={os.cpu_count()}")

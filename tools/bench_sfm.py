@@ -7,6 +7,11 @@ per-image ratios. Examples::
     .venv/bin/python tools/bench_sfm.py                       # quick: 60 images on `small`
     .venv/bin/python tools/bench_sfm.py --sizes 300 1000      # the issue's sizes (minutes each)
     .venv/bin/python tools/bench_sfm.py --env tiny --sizes 40 --mapper global
+    .venv/bin/python tools/bench_sfm.py --sizes 1000 --cache .pipeline   # through the `sfm` stage itself
+
+With ``--cache DIR`` each size runs as the pipeline's own ``explore`` + ``sfm`` stages (the code, config and
+gates that ``pipeline run sfm -p env=E -p db_size=N`` uses, plus any ``-p`` overrides); timings come from the
+artefact manifests and the result stays cached, so a later ``pipeline run splat`` on that DB reuses it.
 """
 
 from __future__ import annotations
@@ -51,8 +56,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="wall-clock limit (s) of the pycolmap worker (3000 images need more than the default)")
     ap.add_argument("--no-spin", action="store_true", help="skip the exploration's initial turn in place")
     ap.add_argument("--workdir", type=Path, default=None, help="keep the COLMAP outputs here")
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="run the pipeline's explore + sfm stages in this cache instead of the library")
+    ap.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE",
+                    help="with --cache: extra pipeline parameters (e.g. sfm.mapper=global)")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if args.cache is not None:
+        return _bench_stage(args)
 
     scene = build_scene(args.env)
     extent = scene_extent(scene)
@@ -111,6 +122,57 @@ def main(argv: list[str] | None = None) -> int:
             print("  gate failures: " + "; ".join(res.gate_failures))
         sys.stdout.flush()
     return 0
+
+
+def _bench_stage(args: argparse.Namespace) -> int:
+    """``--cache`` mode: each size through the pipeline's ``explore`` and ``sfm`` stages."""
+    from pipeline.config import parse_assignments
+    from pipeline.core.cache import Cache
+    from pipeline.core.executors import make_executor
+    from pipeline.core.graph import resolve, topo_order
+    from pipeline.core.runner import Runner
+    from pipeline.io.mcap_io import McapReader
+    from pipeline.stages.sfm import read_sfm
+
+    extent = scene_extent(build_scene(args.env))
+    extra = parse_assignments(args.param)
+    print(f"env={args.env} extent={extent:.2f} m  via the pipeline stages, cache {args.cache}  params {extra} "
+          f"cpus={os.cpu_count()}")
+    head = ["N", "pairing", "mapper", "explore s", "extract s", "match s", "map s", "sfm s", "reg", "points",
+            "reproj px", "ATE mm", "ATE/ext", "rot deg", "scale err", "ms/img ext", "cached"]
+    widths = [max(len(h), 6) for h in head]
+    print(_row(head, widths))
+    print("-+-".join("-" * w for w in widths))
+    cache = Cache(args.cache)
+    rc = 0
+    for n in args.sizes:
+        root = resolve("sfm", {"env": args.env, "db_size": n, **extra})
+        executor = make_executor("local")
+        try:
+            report = Runner(cache, executor).run(root)
+        finally:
+            executor.shutdown()
+        if report.failures:
+            for _name, err, _code in report.failures:
+                print(f"  N={n}: {err}")
+            rc = 1
+            continue
+        arts = {node.name: report.artefacts[id(node)] for node in topo_order(root)}
+        t_ex = arts["explore"].manifest["timings"]
+        t_sfm = arts["sfm"].manifest["timings"]
+        with McapReader(arts["sfm"].mcap, dict(arts["sfm"].manifest.get("topics", {}))) as r:
+            st = read_sfm(r)["stats"]
+        stage = t_sfm["stage"]
+        print(_row([
+            str(n), st.pairing, st.mapper, f"{t_ex['seconds']:.1f}", f"{stage['extract_s']:.1f}",
+            f"{stage['match_s']:.1f}", f"{stage['map_s']:.1f}", f"{t_sfm['seconds']:.1f}",
+            f"{st.registered_fraction:.3f}", str(st.num_points), f"{st.mean_reprojection_error_px:.2f}",
+            f"{1000 * st.ate_m:.1f}", f"{st.ate_m / extent:.5f}", f"{st.rotation_error_deg:.3f}",
+            f"{st.scale_error_rel:.4f}", f"{1000 * stage['extract_s'] / n:.0f}",
+            "yes" if "sfm" in report.hits else "no",
+        ], widths))
+        sys.stdout.flush()
+    return rc
 
 
 if __name__ == "__main__":

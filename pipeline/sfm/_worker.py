@@ -141,6 +141,10 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
         gopts.mapper.bundle_adjustment.refine_focal_length = refine
         gopts.mapper.bundle_adjustment.refine_extra_params = refine
         gopts.mapper.bundle_adjustment.refine_principal_point = False
+        # GLOMAP's BA defaults to a direct sparse Schur solve whatever the size; above ~1000 images
+        # (3000 on `large`) one LM iteration took > 25 min on 2 cores. Let Ceres pick the solver by size
+        # as COLMAP's incremental mapper does (iterative Schur + Schur-Jacobi for big problems).
+        gopts.mapper.bundle_adjustment.ceres.auto_select_solver_type = True
         _set_all(gopts, "random_seed", seed)
         _set_all(gopts, "num_threads", map_threads)
         _set_all(gopts, "use_gpu", False)

@@ -37,6 +37,9 @@ class SfmStageConfig:
     gate_mode: fail (raise) or warn when a quality gate fails.
     min_registered_fraction: gate on the registered fraction.
     seed: COLMAP / RANSAC seed.
+    num_threads: threads of extraction and matching (-1 = all cores).
+    worker_timeout_s: wall-clock limit of the pycolmap worker; 0 = automatic (1 h, or 8 s per image when
+        that is longer: a 3000-image global mapping on 2 cores runs well past an hour).
     """
 
     camera_model: Literal["PINHOLE", "SIMPLE_RADIAL", "OPENCV"] = "PINHOLE"
@@ -47,9 +50,11 @@ class SfmStageConfig:
     min_registered_fraction: float = 0.9
     seed: int = 0
     num_threads: int = -1
+    worker_timeout_s: float = 0.0
 
     def __post_init__(self) -> None:
         check_range("sfm", "max_features", self.max_features, 64, 65536)
+        check_range("sfm", "worker_timeout_s", self.worker_timeout_s, 0.0, 1e6)
         check_range("sfm", "min_registered_fraction", self.min_registered_fraction, 0.0, 1.0)
 
 
@@ -69,7 +74,8 @@ def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
         scfg = SfmConfig(camera_model=cfg.camera_model, pairing=cfg.pairing, mapper=cfg.mapper,
                          max_features=cfg.max_features, gate_mode=cfg.gate_mode,
                          min_registered_fraction=cfg.min_registered_fraction, seed=cfg.seed,
-                         num_threads=cfg.num_threads)
+                         num_threads=cfg.num_threads,
+                         worker_timeout_s=cfg.worker_timeout_s or max(3600.0, 8.0 * len(rgb)))
     except ValueError as e:
         raise ConfigError(f"sfm: {e}") from None
     with ctx.progress(3, "sfm (extract, match, map)") as advance, tempfile.TemporaryDirectory() as tmp:

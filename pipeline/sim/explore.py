@@ -88,8 +88,9 @@ class ExploreFrame:
         pose_gt: ground-truth robot pose (x, y, yaw) when the image was taken.
         odom: wheel-odometry pose (odometry frame, starts at (0, 0, 0)).
         cmd: command (v, w) applied from t to t + dt.
-        mode: ``"spin"``, ``"frontier"`` or ``"revisit"``.
+        mode: ``"spin"``, ``"frontier"`` or ``"revisit"`` (goal drives: ``"wait"``, ``"drive"``, ``"dwell"``).
         collided: the step after this frame hit an obstacle.
+        segment: continuous-motion segment (always 0 in exploration; goal drives number their drives).
     """
 
     index: int
@@ -102,6 +103,7 @@ class ExploreFrame:
     cmd: tuple[float, float]
     mode: str
     collided: bool
+    segment: int = 0
 
 
 class ExplorationMap:

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+import numpy as np
+
 from pipeline.config import check_range
 from pipeline.core.hashing import sha256_file
 from pipeline.core.stage import Artefact, Dep, StageContext, stage
@@ -41,9 +43,12 @@ OFFICIAL_METRES_PER_UNIT = 0.05
 @dataclass(frozen=True)
 class VnmStageConfig:
     """Args:
-    model: small (CPU-trainable, 64x64) or full (published nomad.yaml, 96x96).
-    num_scenes: training scenes train-0 .. train-(num_scenes-1), one exploration run each.
-    traj_len: images per exploration run (0.5 s apart).
+    model: lite (frozen ImageNet Lite0 trunk + trainable heads, 112x64; the CPU default), small (all
+        trainable, 64x64) or full (published nomad.yaml, 96x96).
+    data: goals (goal drives: shortest-path drives from random poses to random goals, where the goal decides
+        the motion) or explore (frontier exploration runs, as the image DBs).
+    num_scenes: training scenes train-0 .. train-(num_scenes-1), one recording each.
+    traj_len: images per recording (0.5 s apart).
     data_width, data_height: resolution of the training images (same 120 deg FOV as the robot's camera).
     steps: optimiser steps.
     batch_size: samples per step.
@@ -59,7 +64,8 @@ class VnmStageConfig:
         bare state dict, 0.125 (sim full speed x 0.5 s) when trained here.
     """
 
-    model: Literal["small", "full"] = "small"
+    model: Literal["lite", "small", "full"] = "lite"
+    data: Literal["goals", "explore"] = "goals"
     num_scenes: int = 6
     traj_len: int = 300
     data_width: int = 128
@@ -117,7 +123,8 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
         return {}
     return {
         f"traj{k}": Dep("explore", {"env": f"train-{k}", "seed": str(k), "db_size": str(cfg.traj_len),
-                                    "width": str(cfg.data_width), "height": str(cfg.data_height)})
+                                    "width": str(cfg.data_width), "height": str(cfg.data_height),
+                                    "mode": "goals" if cfg.data == "goals" else "frontier"})
         for k in range(cfg.num_scenes)
     }
 
@@ -125,7 +132,7 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
 def _model_config(name: str) -> Any:
     from pipeline.vnm.model import NomadConfig
 
-    return NomadConfig.small() if name == "small" else NomadConfig()
+    return {"lite": NomadConfig.lite, "small": NomadConfig.small}.get(name, NomadConfig)()
 
 
 def _load_given(cfg: VnmStageConfig) -> tuple[NoMaD, float, dict[str, Any]]:
@@ -153,12 +160,19 @@ def _trajectories(ctx: StageContext, cfg: VnmStageConfig) -> list[Any]:
     from pipeline.stages.explore import read_explore
     from pipeline.vnm.dataset import Trajectory
 
+    mc = _model_config(cfg.model)
+    min_len = mc.context_size + mc.len_traj_pred + 1  # shorter segments yield no sample
     out = []
     for k in range(cfg.num_scenes):
         with ctx.open_input(f"traj{k}") as r:
             ex = read_explore(r)
-        out.append(Trajectory(images=ex["rgb"], poses=ex["pose_gt"],
-                              metric_waypoint_spacing=SIM_METRIC_WAYPOINT_SPACING, name=f"train-{k}"))
+        seg = ex["segment"]
+        cuts = [0, *(np.flatnonzero(np.diff(seg)) + 1).tolist(), len(seg)]
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):  # one trajectory per continuous segment
+            if b - a > min_len:
+                out.append(Trajectory(images=ex["rgb"][a:b], poses=ex["pose_gt"][a:b],
+                                      metric_waypoint_spacing=SIM_METRIC_WAYPOINT_SPACING,
+                                      name=f"train-{k}" + (f"/{int(seg[a])}" if len(cuts) > 2 else "")))
     return out
 
 
@@ -197,7 +211,9 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
         final = evaluate_loss(model, trajs, tcfg)
         ws = tcfg.data.waypoint_spacing
         mpu = cfg.metres_per_unit or SIM_METRIC_WAYPOINT_SPACING * ws
-        prov: dict[str, Any] = {"source": "trained", "train_scenes": [t.name for t in trajs],
+        names = sorted({t.name.split("/")[0] for t in trajs}, key=lambda n: int(n.split("-")[1]))
+        prov: dict[str, Any] = {"source": "trained", "train_scenes": names, "data": cfg.data,
+                                "train_trajectories": len(trajs),
                                 "train_frames": sum(len(t) for t in trajs)}
         sd = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
         torch.save({"model": sd, "config": model.config.to_dict(),

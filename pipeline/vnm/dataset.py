@@ -14,6 +14,7 @@ our simulator, 4 Hz in the GNM datasets). Sampling follows visualnav-transformer
 from __future__ import annotations
 
 import pickle
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -180,6 +181,24 @@ class NomadDataset:
                 f"{c.context_size * ws + c.len_traj_pred * ws + c.end_slack} frames"
             )
         self.index = index
+        self._features: list[torch.Tensor] | None = None
+
+    def use_features(self, extract: Callable[[torch.Tensor], torch.Tensor], chunk: int = 256) -> None:
+        """Replace the image cache by per-frame features (frozen-encoder training: each frame is encoded once).
+
+        Args:
+            extract: (N, 3, h, w) normalised frames -> (N, C, fh, fw) features (no gradient).
+            chunk: frames per ``extract`` call.
+        """
+        feats = []
+        with torch.no_grad():
+            for imgs in self._images:
+                parts = [extract(normalize_images(imgs[i : i + chunk])) for i in range(0, len(imgs), chunk)]
+                feats.append(torch.cat(parts).to(torch.float16))
+        self._features = feats
+
+    def _frames(self, ti: int) -> torch.Tensor:
+        return self._features[ti] if self._features is not None else self._images[ti]
 
     def __len__(self) -> int:
         """Number of (trajectory, current frame) samples."""
@@ -221,16 +240,17 @@ class NomadDataset:
         ti, curr, max_off = self.index[i]
         traj = self.trajectories[ti]
         ctx = [curr - k * ws for k in range(c.context_size, -1, -1)]
-        obs = self._images[ti][ctx].reshape(-1, *self._images[ti].shape[-2:])
+        frames = self._frames(ti)
+        obs = frames[ctx].reshape(-1, *frames.shape[-2:])
         lo = 0 if c.negative_mining else 1
         off = int(rng.integers(lo, max(max_off, lo) + 1))
         negative = off == 0
         if negative:
             tj, gt = self._negative(ti, rng)
-            goal = self._images[tj][gt]
+            goal = self._frames(tj)[gt]
             dist = float(c.max_dist_cat)
         else:
-            goal = self._images[ti][curr + off * ws]
+            goal = frames[curr + off * ws]
             dist = float(off)
         mask = float(c.min_action_distance < dist < c.max_action_distance and not negative)
         return obs, goal, self._actions(traj, curr), dist, mask, negative
@@ -246,11 +266,17 @@ class NomadDataset:
             The batch.
         """
         items = [self.get(int(i), rng) for i in indices]
-        return Batch(
-            obs=normalize_images(
+        if self._features is not None:
+            obs = torch.stack([it[0] for it in items]).float()
+            goal = torch.stack([it[1] for it in items]).float()
+        else:
+            obs = normalize_images(
                 torch.stack([it[0] for it in items]).reshape(len(items), -1, 3, *items[0][0].shape[-2:])
-            ).flatten(1, 2),
-            goal=normalize_images(torch.stack([it[1] for it in items])),
+            ).flatten(1, 2)
+            goal = normalize_images(torch.stack([it[1] for it in items]))
+        return Batch(
+            obs=obs,
+            goal=goal,
             actions=torch.tensor(np.stack([it[2] for it in items]), dtype=torch.float32),
             distance=torch.tensor([it[3] for it in items], dtype=torch.float32),
             action_mask=torch.tensor([it[4] for it in items], dtype=torch.float32),

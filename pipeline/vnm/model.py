@@ -19,7 +19,10 @@ from torch import nn
 
 from pipeline.vnm.efficientnet import EfficientNet
 from pipeline.vnm.errors import CheckpointError, InputShapeError, VnmConfigError
+from pipeline.vnm.frozen import FrozenLite0Trunk, GoalTokenHead, ObsTokenHead
 from pipeline.vnm.unet1d import ConditionalUnet1D
+
+ENCODERS = ("efficientnet", "lite0-frozen")
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,10 @@ class NomadConfig:
         unet_n_groups: U-Net GroupNorm groups.
         len_traj_pred: predicted waypoints.
         num_diffusion_iters: DDPM steps.
+        encoder: ``"efficientnet"`` (published: two trainable EfficientNets, official key layout) or
+            ``"lite0-frozen"`` (our CPU configuration: a frozen ImageNet EfficientNet-Lite0 trunk, cut after
+            block ``feature_block``, with small trainable token heads; see :class:`FrozenLite0Trunk`).
+        feature_block: last Lite0 block of the frozen trunk (``encoder="lite0-frozen"``).
     """
 
     context_size: int = 3
@@ -65,6 +72,8 @@ class NomadConfig:
     unet_n_groups: int = 8
     len_traj_pred: int = 8
     num_diffusion_iters: int = 10
+    encoder: str = "efficientnet"
+    feature_block: int = 10
 
     def __post_init__(self) -> None:
         """Validate field values.
@@ -86,6 +95,10 @@ class NomadConfig:
             raise VnmConfigError("down_dims must be multiples of unet_n_groups")
         if self.num_diffusion_iters < 1:
             raise VnmConfigError("num_diffusion_iters must be >= 1")
+        if self.encoder not in ENCODERS:
+            raise VnmConfigError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
+        if not 0 <= self.feature_block <= 15:
+            raise VnmConfigError(f"feature_block must be in [0, 15], got {self.feature_block}")
 
     @staticmethod
     def small() -> NomadConfig:
@@ -100,6 +113,25 @@ class NomadConfig:
             down_dims=(32, 64, 128),
             diffusion_step_embed_dim=64,
         )
+
+    @staticmethod
+    def lite() -> NomadConfig:
+        """The frozen-feature CPU configuration: Lite0 trunk (block 10, 112x64 input -> 112x4x7 features),
+        128-d tokens, 4 transformer layers (~1.6M trainable parameters). Features of a frame are computed once
+        and cached in training, so it trains ~10x faster than :meth:`small` on a CPU."""
+        return NomadConfig(
+            encoding_size=128,
+            image_size=(112, 64),
+            enc_num_classes=8,
+            down_dims=(32, 64, 128),
+            diffusion_step_embed_dim=64,
+            encoder="lite0-frozen",
+        )
+
+    @property
+    def frozen_features(self) -> bool:
+        """True for the frozen-trunk encoder (inputs may be images or cached trunk features)."""
+        return self.encoder == "lite0-frozen"
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict (tuples become lists)."""
@@ -153,18 +185,29 @@ class NoMaDViNT(nn.Module):
         self.context_size = cfg.context_size
         self.obs_encoding_size = cfg.encoding_size
         self.goal_encoding_size = cfg.encoding_size
-        enc_kw = dict(
-            width_coefficient=cfg.enc_width_coefficient,
-            depth_coefficient=cfg.enc_depth_coefficient,
-            num_classes=cfg.enc_num_classes,
-            dropout_rate=cfg.enc_dropout,
-            drop_connect_rate=cfg.enc_drop_connect,
-        )
-        self.obs_encoder = EfficientNet(in_channels=3, **enc_kw)  # type: ignore[arg-type]
-        n_feat = self.obs_encoder.out_features
-        self.compress_obs_enc = nn.Linear(n_feat, cfg.encoding_size)
-        self.goal_encoder = EfficientNet(in_channels=6, **enc_kw)  # type: ignore[arg-type]
-        self.compress_goal_enc = nn.Linear(n_feat, cfg.encoding_size)
+        self.frozen = cfg.frozen_features
+        self.trunk: FrozenLite0Trunk | None = None
+        self.feature_shape: tuple[int, int, int] = (3, cfg.image_size[1], cfg.image_size[0])
+        if self.frozen:
+            self.trunk = FrozenLite0Trunk(cfg.image_size, cfg.feature_block)
+            self.feature_shape = self.trunk.feature_shape
+            self.obs_encoder: Any = ObsTokenHead(self.feature_shape, cfg.encoding_size)
+            self.goal_encoder: Any = GoalTokenHead(self.feature_shape, cfg.encoding_size)
+            self.compress_obs_enc: nn.Module = nn.Identity()
+            self.compress_goal_enc: nn.Module = nn.Identity()
+        else:
+            enc_kw = dict(
+                width_coefficient=cfg.enc_width_coefficient,
+                depth_coefficient=cfg.enc_depth_coefficient,
+                num_classes=cfg.enc_num_classes,
+                dropout_rate=cfg.enc_dropout,
+                drop_connect_rate=cfg.enc_drop_connect,
+            )
+            self.obs_encoder = EfficientNet(in_channels=3, **enc_kw)  # type: ignore[arg-type]
+            n_feat = self.obs_encoder.out_features
+            self.compress_obs_enc = nn.Linear(n_feat, cfg.encoding_size)
+            self.goal_encoder = EfficientNet(in_channels=6, **enc_kw)  # type: ignore[arg-type]
+            self.compress_goal_enc = nn.Linear(n_feat, cfg.encoding_size)
         n_tok = cfg.context_size + 2
         self.positional_encoding = PositionalEncoding(cfg.encoding_size, max_seq_len=n_tok)
         self.sa_layer = nn.TransformerEncoderLayer(
@@ -199,19 +242,36 @@ class NoMaDViNT(nn.Module):
         """
         b = obs_img.shape[0]
         n = self.context_size + 1
-        frames = torch.cat(torch.split(obs_img, 3, dim=1), dim=0)  # (n * B, 3, H, W), frame-major
+        per = obs_img.shape[1] // n  # 3 (images) or C (cached trunk features)
+        frames = torch.cat(torch.split(obs_img, per, dim=1), dim=0)  # (n * B, per, H, W), frame-major
         enc = self.encode_frames(frames)
         return enc.reshape(n, b, self.obs_encoding_size).transpose(0, 1)
+
+    def features(self, frames: torch.Tensor) -> torch.Tensor:
+        """Frozen-trunk features of frames; features (C channels) pass through unchanged.
+
+        Args:
+            frames: (N, 3, H, W) normalised frames or (N, C, h, w) features.
+
+        Returns:
+            (N, C, h, w) features; the frames themselves for the published (trainable) encoder.
+        """
+        if self.trunk is None or frames.shape[1] != 3:
+            return frames
+        return self.trunk(frames)
 
     def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
         """Obs-encoder token of individual frames (per-frame, so tokens of past frames can be cached).
 
         Args:
-            frames: (N, 3, H, W) normalised frames.
+            frames: (N, 3, H, W) normalised frames (frozen encoder: or (N, C, h, w) trunk features).
 
         Returns:
             (N, D) tokens, equal to the matching rows of :meth:`encode_obs`.
         """
+        if self.frozen:
+            tok: torch.Tensor = self.obs_encoder(self.features(frames))
+            return tok
         out: torch.Tensor = self.compress_obs_enc(self.obs_encoder.pooled_features(frames))
         return out
 
@@ -225,6 +285,10 @@ class NoMaDViNT(nn.Module):
         Returns:
             (B, 1, D) goal token.
         """
+        if self.frozen:
+            per = goal_img.shape[1]
+            tok: torch.Tensor = self.goal_encoder(self.features(obs_img[:, -per:]), self.features(goal_img))
+            return tok.unsqueeze(1)
         obsgoal = torch.cat([obs_img[:, -3:], goal_img], dim=1)
         return self.compress_goal_enc(self.goal_encoder.pooled_features(obsgoal)).unsqueeze(1)
 
@@ -265,12 +329,15 @@ class NoMaDViNT(nn.Module):
         Raises:
             InputShapeError: wrong channel counts or a missing mask.
         """
-        n_ch = 3 * (self.context_size + 1)
+        per = 3
+        if self.frozen and obs_img.ndim == 4 and obs_img.shape[1] == self.feature_shape[0] * (self.context_size + 1):
+            per = self.feature_shape[0]  # cached trunk features (training)
+        n_ch = per * (self.context_size + 1)
         if obs_img.ndim != 4 or obs_img.shape[1] != n_ch:
             raise InputShapeError(f"obs_img: expected (B, {n_ch}, H, W), got {tuple(obs_img.shape)}")
-        if goal_img.ndim != 4 or goal_img.shape[1] != 3 or goal_img.shape[0] != obs_img.shape[0]:
+        if goal_img.ndim != 4 or goal_img.shape[1] != per or goal_img.shape[0] != obs_img.shape[0]:
             raise InputShapeError(
-                f"goal_img: expected ({obs_img.shape[0]}, 3, H, W), got {tuple(goal_img.shape)}"
+                f"goal_img: expected ({obs_img.shape[0]}, {per}, H, W), got {tuple(goal_img.shape)}"
             )
         if input_goal_mask is None or input_goal_mask.shape != (obs_img.shape[0],):
             raise InputShapeError("input_goal_mask: expected a (B,) tensor (1 = goal masked)")

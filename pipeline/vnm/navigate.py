@@ -176,7 +176,9 @@ class Navigator:
         self.cfg = cfg or NavigatorConfig()
         self.model = model.eval()
         self.mcfg = model.config
-        self.targets = preprocess(t, self.mcfg.image_size, self.cfg.crop_aspect)
+        # Frozen-trunk models: targets and frames are encoded by the trunk once (identity otherwise).
+        with torch.inference_mode():
+            self.targets = model.vision_encoder.features(preprocess(t, self.mcfg.image_size, self.cfg.crop_aspect))
         self.scheduler = DDPMScheduler(self.mcfg.num_diffusion_iters)
         self.mppi = MPPI(self.cfg.mppi)
         self.start_node = start_node
@@ -266,9 +268,10 @@ class Navigator:
         if o.ndim != 3 or o.shape[-1] != 3 or o.dtype != np.uint8:
             raise InputShapeError(f"obs_rgb: expected uint8 (H, W, 3), got {o.dtype} {o.shape}")
         cfg = self.cfg
-        frame = preprocess(o, self.mcfg.image_size, cfg.crop_aspect)[0]
         with torch.inference_mode():
-            token = self.model.vision_encoder.encode_frames(frame[None])
+            ve = self.model.vision_encoder
+            frame = ve.features(preprocess(o, self.mcfg.image_size, cfg.crop_aspect))[0]
+            token = ve.encode_frames(frame[None])
         reps = 1 if self.queue else self.mcfg.context_size + 1
         self.queue.extend([frame] * reps)
         self.tokens.extend([token] * reps)

@@ -220,6 +220,8 @@ def train(
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         model = copy.deepcopy(init) if init is not None else build_model_seeded(cfg.model, cfg.seed)
+        if cfg.model.frozen_features:
+            dataset.use_features(model.vision_encoder.features)
         model.train()
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, cfg))

@@ -35,8 +35,9 @@ def test_vnm_trains_only_on_training_scenes() -> None:
     root = resolve("vnm", params)
     envs = sorted(n.config.env for n in topo_order(root) if n.name == "scene")
     assert envs == ["train-0", "train-1", "train-2"], "a user's env leaked into the training data"
-    explores = sorted((n.config.seed, n.config.db_size) for n in topo_order(root) if n.name == "explore")
-    assert explores == [(0, 300), (1, 300), (2, 300)]
+    explores = sorted((n.config.seed, n.config.db_size, n.config.mode) for n in topo_order(root)
+                      if n.name == "explore")
+    assert explores == [(0, 300, "goals"), (1, 300, "goals"), (2, 300, "goals")]
     loaded = resolve("vnm", {"vnm.checkpoint": str(SHIPPED), "num_scenes": "3"})
     assert loaded.inputs == {}, "loading a checkpoint must not depend on training data"
 
@@ -55,7 +56,10 @@ def test_vnm_stage_writes_a_checkpoint_that_reloads_strictly(tmp_path: Path,
     assert info.values["metres_per_unit"] == pytest.approx(0.125)
     assert json.loads(meta["provenance"])["train_scenes"] == ["train-0", "train-1"]
     model = load_checkpoint(ckpt)  # strict key and shape check
-    assert model.config.image_size == (64, 64) and json.loads(meta["model_config"])["encoding_size"] == 128
+    assert model.config.image_size == (112, 64) and model.config.encoder == "lite0-frozen"
+    assert json.loads(meta["model_config"])["encoding_size"] == 128
+    prov = json.loads(meta["provenance"])
+    assert prov["data"] == "goals" and prov["train_trajectories"] >= 2, "goal drives were not split per drive"
     art = next(a for a in _artefacts(cache) if a.stage == "vnm")
     loaded = load_vnm(art)
     ref = torch.load(ckpt, weights_only=True)["model"]

@@ -126,3 +126,23 @@ def test_preprocess_shapes_and_crop() -> None:
     assert not torch.allclose(
         preprocess(img, (32, 24)), preprocess(np.zeros((90, 160, 3), np.uint8), (32, 24))
     )
+
+
+def test_cached_features_give_the_same_samples_as_images() -> None:
+    trajs = [straight(30, np.pi / 2, "a", 0), straight(30, 0.0, "b", 100)]
+    cfg = DatasetConfig(image_size=(16, 16))
+    plain, cached = NomadDataset(trajs, cfg), NomadDataset(trajs, cfg)
+
+    def extract(x: torch.Tensor) -> torch.Tensor:  # a deterministic per-frame "trunk": 2 channels, 4x4
+        return torch.nn.functional.avg_pool2d(x, 4)[:, :2]
+
+    cached.use_features(extract)
+    idx = np.arange(0, len(plain), 3)
+    a, b = plain.batch(idx, np.random.default_rng(5)), cached.batch(idx, np.random.default_rng(5))
+    n = cfg.context_size + 1
+    assert b.obs.shape == (len(idx), 2 * n, 4, 4) and b.goal.shape == (len(idx), 2, 4, 4)
+    frames = torch.cat(torch.split(a.obs, 3, dim=1), dim=0)
+    expect = extract(frames).reshape(n, len(idx), 2, 4, 4).transpose(0, 1).flatten(1, 2)
+    assert torch.allclose(b.obs, expect, atol=1e-2)  # float16 cache
+    assert torch.allclose(b.goal, extract(a.goal), atol=1e-2)
+    assert torch.equal(a.actions, b.actions) and torch.equal(a.distance, b.distance)

@@ -230,3 +230,34 @@ def test_pickled_module_checkpoint_needs_opt_in(tiny_config, tmp_path: Path) -> 
     loaded = load_checkpoint(path, cfg=tiny_config, allow_pickle=True)
     sd0, sd1 = model.state_dict(), loaded.state_dict()
     assert all(torch.equal(sd0[k], sd1[k]) for k in sd0)
+
+
+def test_lite_config_accepts_images_or_cached_features(tmp_path: Path) -> None:
+    cfg = NomadConfig.lite()
+    m = build_model_seeded(cfg, 0).eval()
+    ve = m.vision_encoder
+    c, fh, fw = ve.feature_shape
+    assert (c, fh, fw) == (112, 4, 7) and ve.trunk is not None
+    assert not any(k.startswith("vision_encoder.trunk") for k in m.state_dict()), "frozen trunk in the state dict"
+    assert count_parameters(m) < 3_000_000
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(2, 3 * (cfg.context_size + 1), 64, 112, generator=g)
+    goal = torch.randn(2, 3, 64, 112, generator=g)
+    mask = torch.zeros(2, dtype=torch.long)
+    with torch.no_grad():
+        from_images = m("vision_encoder", obs_img=obs, goal_img=goal, input_goal_mask=mask)
+        frames = torch.cat(torch.split(obs, 3, dim=1), dim=0)
+        f = ve.features(frames).reshape(cfg.context_size + 1, 2, c, fh, fw).transpose(0, 1).flatten(1, 2)
+        from_feats = m("vision_encoder", obs_img=f, goal_img=ve.features(goal), input_goal_mask=mask)
+        other = m("vision_encoder", obs_img=obs, goal_img=torch.roll(goal, 1, 0), input_goal_mask=mask)
+    assert torch.allclose(from_images, from_feats, atol=1e-5)
+    assert not torch.allclose(from_images, other, atol=1e-3), "the goal does not reach the context"
+    with pytest.raises(InputShapeError, match="goal_img"):
+        m("vision_encoder", obs_img=f, goal_img=goal, input_goal_mask=mask)  # features + an image
+    path = tmp_path / "lite.pt"
+    save_checkpoint(m, path)
+    back = load_checkpoint(path)  # strict, trunk rebuilt from the shipped Lite0 weights
+    assert back.config == cfg
+    with torch.no_grad():
+        again = back.eval()("vision_encoder", obs_img=obs, goal_img=goal, input_goal_mask=mask)
+    assert torch.equal(again, from_images)

@@ -68,20 +68,22 @@ class SceneInfo(_message.Message):
     def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., name: _Optional[str] = ..., seed: _Optional[int] = ..., area_m2: _Optional[float] = ..., rooms: _Optional[_Iterable[_Union[Room, _Mapping]]] = ..., bounds: _Optional[_Union[Bounds, _Mapping]] = ..., num_triangles: _Optional[int] = ..., extra_json: _Optional[str] = ...) -> None: ...
 
 class RobotState(_message.Message):
-    __slots__ = ("timestamp", "step", "pose_gt", "odom", "v", "w")
+    __slots__ = ("timestamp", "step", "pose_gt", "odom", "v", "w", "segment")
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     STEP_FIELD_NUMBER: _ClassVar[int]
     POSE_GT_FIELD_NUMBER: _ClassVar[int]
     ODOM_FIELD_NUMBER: _ClassVar[int]
     V_FIELD_NUMBER: _ClassVar[int]
     W_FIELD_NUMBER: _ClassVar[int]
+    SEGMENT_FIELD_NUMBER: _ClassVar[int]
     timestamp: _timestamp_pb2.Timestamp
     step: int
     pose_gt: Pose2D
     odom: Pose2D
     v: float
     w: float
-    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., step: _Optional[int] = ..., pose_gt: _Optional[_Union[Pose2D, _Mapping]] = ..., odom: _Optional[_Union[Pose2D, _Mapping]] = ..., v: _Optional[float] = ..., w: _Optional[float] = ...) -> None: ...
+    segment: int
+    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., step: _Optional[int] = ..., pose_gt: _Optional[_Union[Pose2D, _Mapping]] = ..., odom: _Optional[_Union[Pose2D, _Mapping]] = ..., v: _Optional[float] = ..., w: _Optional[float] = ..., segment: _Optional[int] = ...) -> None: ...
 
 class Episode(_message.Message):
     __slots__ = ("timestamp", "index", "start", "goal", "geodesic_m", "euclidean_m")

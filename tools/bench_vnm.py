@@ -9,7 +9,9 @@ Prints one table: per configuration, the median time of a full ``Navigator.step`
 localisation over 2 radius + 1 targets, DDPM sampling of 8 waypoint sets, MPPI), its parts, the ratio to
 the 100 ms goal, and training samples/s. Each time is given as wall clock and as CPU time / threads (what
 the step would take on otherwise idle cores; the wall clock is inflated when other jobs share the cores).
-Synthetic images; weights are random (speed does not depend on them).
+Synthetic images; weights are random (speed does not depend on them). For ``lite`` the frozen trunk's features
+are computed once per training frame before the first step (not in samples/s) and once per target and per
+camera frame in the navigator (in the control step).
 """
 
 from __future__ import annotations
@@ -101,6 +103,7 @@ def main() -> None:
         "full (nomad.yaml, 96x96)": NomadConfig(),
         "small (64x64)": NomadConfig.small(),
         "small @ 96x96": replace(NomadConfig.small(), image_size=(96, 96)),
+        "lite (frozen Lite0, 112x64)": NomadConfig.lite(),
     }
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(

@@ -13,6 +13,7 @@ smaller error with the true goal than masked or with a wrong one (ratio < 1). Ex
 
     .venv/bin/python tools/probe_vnm.py                              # the shipped checkpoint on `small`
     .venv/bin/python tools/probe_vnm.py --checkpoint my.pt --env medium --samples 128
+    .venv/bin/python tools/probe_vnm.py --mode goals          # held-out goal drives instead of exploration
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from pipeline.sim.drives import DriveConfig, goal_drives  # noqa: E402
 from pipeline.sim.explore import ExploreConfig, explore  # noqa: E402
 from pipeline.sim.occupancy import OccupancyGrid  # noqa: E402
 from pipeline.sim.render import CameraConfig, Renderer  # noqa: E402
@@ -66,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--draws", type=int, default=4, help="diffusion samples per example")
     ap.add_argument("--metres-per-unit", type=float, default=SIM_METRES_PER_UNIT)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--mode", choices=("frontier", "goals"), default="frontier",
+                    help="held-out data: a frontier-exploration run or goal drives (pipeline.sim.drives)")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
@@ -77,11 +81,18 @@ def main(argv: list[str] | None = None) -> int:
     renderer = Renderer(scene, CameraConfig(width=args.width, height=args.height))
     robot = RobotConfig()
     grid = OccupancyGrid.from_scene(scene, robot.radius)
-    frames = list(explore(scene, renderer, robot, grid, ExploreConfig(db_size=args.frames, seed=args.seed)))
-    poses = np.array([f.pose_gt for f in frames], dtype=np.float64)
-    traj = Trajectory(np.stack([f.rgb for f in frames]), poses, SIM_METRES_PER_UNIT)
+    if args.mode == "goals":
+        frames = list(goal_drives(scene, renderer, robot, grid, DriveConfig(num_frames=args.frames, seed=args.seed)))
+    else:
+        frames = list(explore(scene, renderer, robot, grid, ExploreConfig(db_size=args.frames, seed=args.seed)))
+    trajs = []
+    for s in sorted({f.segment for f in frames}):
+        fs = [f for f in frames if f.segment == s]
+        if len(fs) > model.config.context_size + model.config.len_traj_pred + 1:
+            poses = np.array([f.pose_gt for f in fs], dtype=np.float64)
+            trajs.append(Trajectory(np.stack([f.rgb for f in fs]), poses, SIM_METRES_PER_UNIT))
     mc = model.config
-    ds = NomadDataset([traj], DatasetConfig(context_size=mc.context_size, len_traj_pred=mc.len_traj_pred,
+    ds = NomadDataset(trajs, DatasetConfig(context_size=mc.context_size, len_traj_pred=mc.len_traj_pred,
                                             image_size=mc.image_size, negative_mining=False))
     rng = np.random.default_rng(args.seed)
     batch = ds.batch(rng.choice(len(ds), min(args.samples * 3, len(ds)), replace=False), rng)
@@ -89,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     obs, goal, actions, dist = batch.obs[keep], batch.goal[keep], batch.actions[keep], batch.distance[keep]
     n = len(keep)
     wrong = goal[torch.roll(torch.arange(n), max(1, n // 3))]
-    print(f"checkpoint={args.checkpoint} env={args.env} examples={n} (goal 4-12 steps ahead) draws={args.draws}")
+    print(f"checkpoint={args.checkpoint} env={args.env} data={args.mode} examples={n} (goal 4-12 steps ahead) "
+          f"draws={args.draws}")
     head = ["condition", "endpoint err m", "mean wp err m", "vs masked", "dist corr", "dist RMSE"]
     print(" | ".join(f"{h:>14}" for h in head))
     print("-+-".join("-" * 14 for _ in head))

@@ -3,7 +3,7 @@
 Frontier exploration moves smoothly, so in its frames the next motion is predictable from the past frames alone
 and a policy trained on them learns to ignore its goal image (``tools/probe_vnm.py``). Here every drive starts
 standing still at a random heading, waits ``wait_frames`` steps (the VNM's context then shows one view only),
-turns towards a goal 1.5 - 6 m away along the shortest path and stops there: the first motion of a drive is
+turns towards a goal 1.5 - 6 m away along the shortest path (on a tight arc, never in place) and stops there: the first motion of a drive is
 decided by the goal alone, which is the situation of a navigation episode's first steps. Drives are
 independent segments (the robot is placed at the next start), numbered in :attr:`ExploreFrame.segment` order.
 """
@@ -41,6 +41,11 @@ class DriveConfig:
     goal_tolerance: arrival radius (m).
     wall_cost: extra path cost near walls (keeps the drive away from them, as in exploration).
     min_clearance: extra clearance (m) of start and goal positions beyond the robot radius.
+    turn_speed: forward speed (m/s) while turning towards the path (heading error > 1 rad). NoMaD's
+        waypoints are positions only: a turn in place labels them all zero, which tells the policy nothing
+        about the goal's direction; a slow arc (radius turn_speed / w_max, 0.16 m) does.
+    arc_room_m: clearance beyond the robot radius needed to turn on an arc rather than in place (m).
+    max_bumps: a drive ends after this many collided steps (stuck against a wall).
     """
 
     num_frames: int = 400
@@ -54,6 +59,9 @@ class DriveConfig:
     goal_tolerance: float = 0.12
     wall_cost: float = 4.0
     min_clearance: float = 0.1
+    turn_speed: float = 0.08
+    arc_room_m: float = 0.35
+    max_bumps: int = 4
 
     def __post_init__(self) -> None:
         if self.num_frames < 1:
@@ -139,6 +147,7 @@ def goal_drives(
         robot = RobotSim(grid, robot_cfg, start, noise)
         goal = (float(path[-1, 0]), float(path[-1, 1]))
         wait, dwell, k = cfg.wait_frames, cfg.dwell_frames, 0
+        bumped, bumps = False, 0
         while idx < cfg.num_frames and k < cfg.max_drive_frames:
             x, y, yaw = robot.pose
             remaining = math.hypot(goal[0] - x, goal[1] - y)
@@ -158,15 +167,25 @@ def goal_drives(
                 err = float(wrap_angle(math.atan2(gy - y, gx - x) - yaw))
                 w = float(np.clip(1.5 * err, -robot_cfg.w_max, robot_cfg.w_max))
                 v = robot_cfg.v_max * max(0.0, math.cos(err)) ** 2 if abs(err) < 1.0 else 0.0
+                if abs(err) < 1.0:
+                    bumped = False
+                ci, cj = grid.world_to_cell(x, y)
+                roomy = float(grid.clearance[int(ci), int(cj)]) >= robot_cfg.radius + cfg.arc_room_m
+                if roomy and not bumped:  # near walls or after a collision: turn in place
+                    v = max(v, cfg.turn_speed)
                 v, mode = min(v, remaining / robot_cfg.dt), "drive"
             T = renderer.camera_pose(x, y, yaw)
             r = renderer.render(T)
             odom_now = robot.odom
             step = robot.step(v, w)
+            bumped = bumped or step.collided
+            bumps += int(step.collided)
             yield ExploreFrame(idx, idx * robot_cfg.dt, r.rgb, r.depth, T, (x, y, yaw),
                                odom_now, step.cmd, mode, step.collided, segment)  # type: ignore[arg-type]
             idx += 1
             k += 1
             if on_progress is not None:
                 on_progress(idx, cfg.num_frames)
+            if bumps > cfg.max_bumps:  # stuck: end this drive rather than record frames against a wall
+                break
         segment += 1

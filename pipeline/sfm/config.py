@@ -39,7 +39,9 @@ class SfmConfig:
         min_registered_fraction: gate, registered images / input images.
         max_odom_rmse_frac: gate, RMSE of registered camera centres vs odometry after the Sim(3), as a
             fraction of the odometry trajectory's extent (bounding-box diagonal).
-        min_odom_inlier_fraction: gate, fraction of registered images within ``align_inlier_m`` of odometry.
+        min_odom_inlier_fraction: gate, fraction of registered images within ``align_inlier_m`` of odometry;
+            when odometry drift makes that fraction low, the fraction consistent with odometry locally
+            (:func:`pipeline.sfm.align.local_odometry_outliers`) is checked instead.
         max_heading_residual_deg: gate, median |SfM heading - odometry heading| after the Sim(3).
         gate_mode: ``"fail"`` raises :class:`~pipeline.sfm.errors.SfmGateError`; ``"warn"`` warns and
             records the failures in the result.

@@ -292,10 +292,20 @@ def check_gates(
             f"(> max_odom_rmse_frac {cfg.max_odom_rmse_frac})"
         )
     if alignment.inlier_fraction < cfg.min_odom_inlier_fraction:
-        failures.append(
-            f"odometry inconsistency: only {alignment.inlier_fraction:.2f} of registered images within "
-            f"{cfg.align_inlier_m} m of odometry (< min_odom_inlier_fraction {cfg.min_odom_inlier_fraction})"
-        )
+        # Wheel odometry drifts: over a long run (3000 frames on `large`) a correct reconstruction leaves most
+        # images farther than align_inlier_m from the globally aligned odometry. Then the gate asks for local
+        # agreement instead (offsets consistent with the temporal neighbours', see local_odometry_outliers).
+        T = np.stack([model.poses[names[i]] for i in reg])
+        bad = local_odometry_outliers(T, np.asarray(odom, dtype=np.float64)[reg], alignment.sim,
+                                      cfg.cam_height_m, cfg.cam_forward_m, cfg.outlier_window,
+                                      cfg.outlier_offset_m, cfg.outlier_heading_deg)
+        local = 1.0 - float(np.mean(bad))
+        if local < cfg.min_odom_inlier_fraction:
+            failures.append(
+                f"odometry inconsistency: only {alignment.inlier_fraction:.2f} of registered images within "
+                f"{cfg.align_inlier_m} m of odometry and {local:.2f} consistent with it locally "
+                f"(< min_odom_inlier_fraction {cfg.min_odom_inlier_fraction})"
+            )
     if alignment.heading_residual_deg > cfg.max_heading_residual_deg:
         failures.append(
             f"odometry inconsistency: median heading residual {alignment.heading_residual_deg:.1f} deg "

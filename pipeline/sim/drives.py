@@ -3,9 +3,10 @@
 Frontier exploration moves smoothly, so in its frames the next motion is predictable from the past frames alone
 and a policy trained on them learns to ignore its goal image (``tools/probe_vnm.py``). Here every drive starts
 standing still at a random heading, waits ``wait_frames`` steps (the VNM's context then shows one view only),
-turns towards a goal 1.5 - 6 m away along the shortest path (on a tight arc, never in place) and stops there: the first motion of a drive is
-decided by the goal alone, which is the situation of a navigation episode's first steps. Drives are
-independent segments (the robot is placed at the next start), numbered in :attr:`ExploreFrame.segment` order.
+turns towards a goal 1.5 - 6 m away along the shortest path (on a tight arc where there is room) and stops
+there: the first motion of a drive is decided by the goal alone, which is the situation of a navigation
+episode's first steps. Drives are independent segments (the robot is placed at the next start), numbered in
+:attr:`ExploreFrame.segment` order.
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ from pipeline.sfm import (
     sequential_pairs,
     umeyama,
 )
+from pipeline.sfm.run import SfmCamera, SfmModel, check_gates
 from pipeline.sfm.sim3 import rotation_angle_deg
 
 
@@ -199,3 +200,46 @@ def test_local_outliers_flag_misregistered_images_not_drift() -> None:
     mask = local_odometry_outliers(T_bad, odom, sim, 0.4, 0.0, 5, 0.3, 10.0)
     assert np.flatnonzero(mask).tolist() == [17, 40]
     assert not local_odometry_outliers(T, odom, sim, 0.4, 0.0, 5, 0.3, 10.0).any()
+
+
+def _drifting_run(n: int, drift_rad_per_step: float) -> tuple[np.ndarray, np.ndarray]:
+    """A long lawn-mower drive (truth) and wheel odometry whose heading drifts (integrated from the truth's
+    per-step motion with a constant heading bias)."""
+    yaw = np.where((np.arange(n) // 60) % 2 == 0, 0.0, math.pi) + 0.3 * np.sin(np.arange(n) / 9.0)
+    step = 0.12
+    xy = np.cumsum(np.stack([step * np.cos(yaw), step * np.sin(yaw) + 0.02], axis=1), axis=0)
+    truth = np.concatenate([xy, yaw[:, None]], axis=1)
+    odom = np.zeros_like(truth)
+    for i in range(1, n):
+        d = truth[i, :2] - truth[i - 1, :2]
+        b = odom[i - 1, 2] - truth[i - 1, 2] + drift_rad_per_step  # accumulated heading error
+        c, s = math.cos(b), math.sin(b)
+        odom[i, :2] = odom[i - 1, :2] + np.array([c * d[0] - s * d[1], s * d[0] + c * d[1]])
+        odom[i, 2] = truth[i, 2] + b
+    return truth, odom
+
+
+def test_odometry_gate_tolerates_drift_but_not_a_wrong_reconstruction() -> None:
+    truth, odom = _drifting_run(1500, 4e-4)
+    names = [f"{i:05d}" for i in range(len(truth))]
+    poses = {nm: camera_pose(x, y, yaw, 0.4) for nm, (x, y, yaw) in zip(names, truth, strict=True)}
+    cam = SfmCamera("PINHOLE", 64, 48, (50.0, 50.0, 32.0, 24.0), np.eye(3))
+    empty = np.zeros((0, 3))
+    model = SfmModel(poses, empty, np.zeros((0, 3), np.uint8), np.zeros(0, np.int64), np.zeros(0), cam)
+    cfg = SfmConfig()
+    al, failures = check_gates(model, names, odom, cfg)
+    assert al is not None and al.inlier_fraction < cfg.min_odom_inlier_fraction, "odometry did not drift"
+    assert failures == [], failures  # the poses are exact: drift alone must not fail the stage
+    # 60 % of the images mis-registered 1 m away in random directions (what failed PnP looks like): the global
+    # test fails anyway with drifting odometry, and the local one must fail too.
+    rng = np.random.default_rng(0)
+    bad = dict(poses)
+    for i in range(len(names)):
+        if i % 5 < 3:
+            T = bad[names[i]].copy()
+            a = rng.uniform(0, 2 * math.pi)
+            T[:3, 3] += np.array([math.cos(a), math.sin(a), 0.0])
+            bad[names[i]] = T
+    model_bad = SfmModel(bad, empty, np.zeros((0, 3), np.uint8), np.zeros(0, np.int64), np.zeros(0), cam)
+    _, failures = check_gates(model_bad, names, odom, cfg)
+    assert any("consistent with it locally" in f for f in failures), failures

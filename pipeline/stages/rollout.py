@@ -55,6 +55,7 @@ class RolloutConfig(CameraFields):
     selection: which sample is tracked: first (VNT) or medoid.
     controller: mppi or pd (VNT's PD rule).
     nav_radius: localisation window half-width (nodes).
+    nav_back_radius: nodes behind the last closest node in that window (-1: nav_radius, as in NoMaD).
     close_threshold: advance the subgoal when the closest node's predicted distance is below this.
     reach_threshold, reach_patience: goal-reached rule (predicted distance to the last node, ticks).
     lost_threshold, lost_patience: tracking-lost rule (then a global re-localisation).
@@ -74,6 +75,7 @@ class RolloutConfig(CameraFields):
     selection: Literal["first", "medoid"] = "first"
     controller: Literal["mppi", "pd"] = "mppi"
     nav_radius: int = 4
+    nav_back_radius: int = -1
     close_threshold: float = 3.0
     reach_threshold: float = 3.0
     reach_patience: int = 2
@@ -92,6 +94,7 @@ class RolloutConfig(CameraFields):
         check_range("rollout", "robot_radius", self.robot_radius, 0.01, 1.0)
         check_range("rollout", "diffusion_samples", self.diffusion_samples, 1, 256)
         check_range("rollout", "nav_radius", self.nav_radius, 0, 10_000)
+        check_range("rollout", "nav_back_radius", self.nav_back_radius, -1, 10_000)
         check_range("rollout", "reach_patience", self.reach_patience, 1, 10_000)
         check_range("rollout", "lost_patience", self.lost_patience, 1, 10_000)
         check_range("rollout", "mppi_samples", self.mppi_samples, 2, 1_000_000)
@@ -137,7 +140,8 @@ def _navigator_config(cfg: RolloutConfig, vnm: LoadedVnm, episode: int) -> Any:
 
     ep_seed = cfg.seed * 1_000_003 + episode * 10_007
     return NavigatorConfig(
-        radius=cfg.nav_radius, close_threshold=cfg.close_threshold, num_samples=cfg.diffusion_samples,
+        radius=cfg.nav_radius, back_radius=None if cfg.nav_back_radius < 0 else cfg.nav_back_radius,
+        close_threshold=cfg.close_threshold, num_samples=cfg.diffusion_samples,
         selection=cfg.selection, metres_per_unit=vnm.metres_per_unit, waypoint_dt=0.5,
         controller=cfg.controller, reach_threshold=cfg.reach_threshold, reach_patience=cfg.reach_patience,
         lost_threshold=cfg.lost_threshold, lost_patience=cfg.lost_patience, crop_aspect=cfg.crop_aspect,

@@ -60,6 +60,8 @@ class VnmStageConfig:
     seed: seed of the initialisation, sampling and noise (exploration run k uses seed k).
     checkpoint: a NoMaD checkpoint to load instead of training (ours or an official nomad.pth; relative
         paths are looked up in the working directory, then the repository root); empty or "none": train.
+    init: when training, start from this checkpoint (fine-tuning; its model config must be ``model``'s);
+        empty: from a seeded random initialisation.
     metres_per_unit: metres per waypoint unit; None: from the checkpoint file (ours), 0.05 for an official
         bare state dict, 0.125 (sim full speed x 0.5 s) when trained here.
     """
@@ -78,6 +80,7 @@ class VnmStageConfig:
     mask_distance_loss: bool = False
     seed: int = 0
     checkpoint: str = DEFAULT_CHECKPOINT
+    init: str = ""
     metres_per_unit: float | None = None
 
     def __post_init__(self) -> None:
@@ -100,8 +103,12 @@ class VnmStageConfig:
         return self.checkpoint.strip().lower() in TRAIN_WORDS
 
 
-def resolve_checkpoint(checkpoint: str) -> Path:
+def resolve_checkpoint(checkpoint: str, field: str = "vnm.checkpoint") -> Path:
     """The checkpoint file a config names: absolute, else relative to the working directory, else to the repo.
+
+    Args:
+        checkpoint: the configured path.
+        field: the config field, for the error message.
 
     Raises:
         ConfigError: no such file.
@@ -111,11 +118,13 @@ def resolve_checkpoint(checkpoint: str) -> Path:
         if cand.is_file():
             return cand.resolve()
     hint = " (train one with -p vnm.checkpoint=none)" if checkpoint == DEFAULT_CHECKPOINT else ""
-    raise ConfigError(f"vnm.checkpoint: file {checkpoint!r} not found{hint}")
+    raise ConfigError(f"{field}: file {checkpoint!r} not found{hint}")
 
 
 def _external(cfg: VnmStageConfig) -> dict[str, str]:
-    return {} if cfg.trains else {"checkpoint": sha256_file(resolve_checkpoint(cfg.checkpoint))}
+    if not cfg.trains:
+        return {"checkpoint": sha256_file(resolve_checkpoint(cfg.checkpoint))}
+    return {"init": sha256_file(resolve_checkpoint(cfg.init, "vnm.init"))} if cfg.init.strip() else {}
 
 
 def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
@@ -206,13 +215,25 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
                         f"{sum(r.diffusion_loss for r in recent) / every:.4f}")
                 recent.clear()
 
+        init = None
+        if cfg.init.strip():
+            from pipeline.vnm.errors import CheckpointError
+            from pipeline.vnm.model import load_checkpoint
+
+            try:
+                init = load_checkpoint(resolve_checkpoint(cfg.init, "vnm.init"))
+            except CheckpointError as e:
+                raise InputError(f"vnm.init: {e}") from None
+            if init.config != tcfg.model:
+                raise ConfigError(f"vnm.init: {cfg.init} is not a '{cfg.model}' model (set vnm.model to match)")
         with ctx.progress(cfg.steps, f"vnm training ({cfg.model})") as advance:
-            model, curve = train(trajs, tcfg, on_step=on_step)
+            model, curve = train(trajs, tcfg, on_step=on_step, init=init)
         final = evaluate_loss(model, trajs, tcfg)
         ws = tcfg.data.waypoint_spacing
         mpu = cfg.metres_per_unit or SIM_METRIC_WAYPOINT_SPACING * ws
         names = sorted({t.name.split("/")[0] for t in trajs}, key=lambda n: int(n.split("-")[1]))
         prov: dict[str, Any] = {"source": "trained", "train_scenes": names, "data": cfg.data,
+                                "init": Path(cfg.init).name if cfg.init.strip() else "",
                                 "train_trajectories": len(trajs),
                                 "train_frames": sum(len(t) for t in trajs)}
         sd = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}

@@ -4,7 +4,8 @@ Each :meth:`Navigator.step` (one control tick):
 
 1. push the observation into the context queue (the first frame fills the whole queue);
 2. localise: predicted temporal distance from the observation to every target in a window around the last
-   closest node (``radius`` nodes either side; all nodes after tracking was lost); closest = argmin;
+   closest node (``radius`` nodes ahead and ``back_radius`` behind, ``radius`` by default as in NoMaD; all
+   nodes after tracking was lost); closest = argmin;
 3. subgoal = closest node, or the next node once the closest is within ``close_threshold`` (VNT rule; set
    it to ``inf`` to always aim at the next node);
 4. sample ``num_samples`` waypoint sets for the subgoal by DDPM, decode to metres in the robot frame and
@@ -39,6 +40,8 @@ class NavigatorConfig:
 
     Attributes:
         radius: localisation window half-width (nodes).
+        back_radius: nodes behind the last closest node in the window; None: ``radius`` (NoMaD). A small
+            value stops a noisy distance head from sending the robot back to the start of the sequence.
         close_threshold: advance the subgoal to the next node when the closest node's distance is below this.
         num_samples: diffusion samples per tick.
         selection: "first" (VNT) or "medoid" (sample with the least summed distance to the others).
@@ -59,6 +62,7 @@ class NavigatorConfig:
     """
 
     radius: int = 4
+    back_radius: int | None = None
     close_threshold: float = 3.0
     num_samples: int = 8
     selection: str = "first"
@@ -91,6 +95,8 @@ class NavigatorConfig:
             raise VnmConfigError(
                 "NavigatorConfig.radius >= 0, num_samples >= 1 and batch_nodes >= 1 required"
             )
+        if self.back_radius is not None and self.back_radius < 0:
+            raise VnmConfigError(f"NavigatorConfig.back_radius must be >= 0, got {self.back_radius}")
         if self.reach_patience < 1 or self.lost_patience < 1:
             raise VnmConfigError("NavigatorConfig.reach_patience and lost_patience must be >= 1")
 
@@ -282,7 +288,8 @@ class Navigator:
             start, end = 0, n
             self.relocalize_next = False
         else:
-            start, end = max(self.closest - cfg.radius, 0), min(self.closest + cfg.radius + 1, n)
+            back = cfg.radius if cfg.back_radius is None else cfg.back_radius
+            start, end = max(self.closest - back, 0), min(self.closest + cfg.radius + 1, n)
         conds, dists_t = self._distances(obs, start, end)
         dists = dists_t.double().numpy()
         min_idx = int(np.argmin(dists))

@@ -68,6 +68,13 @@ def test_vnm_stage_writes_a_checkpoint_that_reloads_strictly(tmp_path: Path,
     # The trained file, given as `checkpoint`, loads without training data; editing it reruns the stage.
     given = tmp_path / "mine.pt"
     given.write_bytes(ckpt.read_bytes())
+    # ... and as `init`, training continues from it (fine-tuning); a model of another config is refused.
+    tune = [*TRAIN, "-p", f"vnm.init={given}"]
+    assert main(["run", "vnm", *tune, "--cache", str(cache)]) == 0
+    with McapReader(Path(_show("vnm", cache, tune, capsys)["artefact"]), VNM_TOPICS) as r:
+        assert json.loads(r.metadata()["gsplatvnm.vnm"]["provenance"])["init"] == "mine.pt"
+    assert main(["run", "vnm", *tune, "-p", "vnm.model=small", "--cache", str(cache)]) == 2
+    assert "vnm.init" in capsys.readouterr().err
     args = ["-p", f"vnm.checkpoint={given}"]
     assert main(["run", "vnm", *args, "--cache", str(cache)]) == 0
     first = _show("vnm", cache, args, capsys)

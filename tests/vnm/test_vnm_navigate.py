@@ -38,6 +38,11 @@ def test_step_shapes_and_window(model: NoMaD, tiny_trajectories) -> None:  # typ
     assert not out.relocalized and len(nav.queue) == 4
     nav.step(tiny_trajectories[0].images[15])
     assert len(nav.queue) == 4
+    back = Navigator(model, targets, NavigatorConfig(radius=2, back_radius=0, num_samples=1), start_node=5)
+    out = back.step(tiny_trajectories[0].images[14])
+    assert out.window_start == 5 and out.distances.shape == (3,) and out.closest_node >= 5
+    with pytest.raises(VnmConfigError, match="back_radius"):
+        NavigatorConfig(back_radius=-1)
 
 
 def test_distances_match_the_official_forward(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]

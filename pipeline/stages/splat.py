@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -75,6 +75,14 @@ def _resize(rgb: np.ndarray, scale: float) -> tuple[np.ndarray, int, int]:
     return np.stack([resize_rgb(im, W, H) for im in rgb]), W, H
 
 
+def _perceptual_fn() -> Any:
+    """Held-out perceptual distance: EfficientNet-Lite0, LPIPS-style (the localisation loss), 0 = identical."""
+    from pipeline.nav.perceptual import EfficientNetPerceptual
+
+    metric = EfficientNetPerceptual()
+    return lambda pred, gt: float(metric.distance(gt, pred[None])[0])
+
+
 @stage("splat", config=SplatStageConfig, deps=lambda cfg: {"sfm": Dep("sfm"), "explore": Dep("explore")},
        topics=SPLAT_TOPICS, code=("pipeline.splat",), libs=("numpy", "torch", "numba"),
        description="3D Gaussian Splatting from SfM (metric frame), standard 3DGS PLY sidecar, held-out metrics")
@@ -110,7 +118,7 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
                        refine_stop_iter=int(cfg.iterations * 0.8))
     with ctx.progress(cfg.iterations, "splat training") as advance:
         res = train(images, viewmats, Ks, xyz.astype(np.float32), sf["rgb"], tcfg,
-                    on_step=lambda *a, **k: advance())
+                    on_step=lambda *a, **k: advance(), perceptual=_perceptual_fn())
     ply = ctx.path("splat.ply")
     write_ply(res.model, ply)
     gsc = ctx.path("splat.gsc")
@@ -149,7 +157,8 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
                                            "heldout": {k: v for k, v in res.eval.items()
                                                        if isinstance(v, (int, float, str))}})
     ctx.log(f"{res.model.num_gaussians} Gaussians, held-out PSNR {info.heldout_psnr:.2f} dB SSIM "
-            f"{info.heldout_ssim:.3f}, {res.elapsed_s:.0f} s, PLY {rep.ply_bytes / 1e6:.1f} MB")
+            f"{info.heldout_ssim:.3f} perceptual {res.eval.get('perceptual', float('nan')):.3f}, "
+            f"{res.elapsed_s:.0f} s, PLY {rep.ply_bytes / 1e6:.1f} MB")
 
 
 def load_splat(reader):  # type: ignore[no-untyped-def]

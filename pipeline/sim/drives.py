@@ -19,8 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.errors import ConfigError
-from pipeline.geometry import wrap_angle
-from pipeline.sim.explore import ExploreFrame
+from pipeline.sim.explore import ExploreFrame, pursuit_command
 from pipeline.sim.occupancy import OccupancyGrid
 from pipeline.sim.render import Renderer
 from pipeline.sim.robot import RobotConfig, RobotSim
@@ -161,13 +160,7 @@ def goal_drives(
                 dwell -= 1
                 v, w, mode = 0.0, 0.0, "dwell"
             else:
-                d = np.hypot(path[:, 0] - x, path[:, 1] - y)
-                k0 = int(np.argmin(d))
-                ahead = np.nonzero(d[k0:] >= cfg.lookahead)[0]
-                gx, gy = path[k0 + int(ahead[0])] if len(ahead) else path[-1]
-                err = float(wrap_angle(math.atan2(gy - y, gx - x) - yaw))
-                w = float(np.clip(1.5 * err, -robot_cfg.w_max, robot_cfg.w_max))
-                v = robot_cfg.v_max * max(0.0, math.cos(err)) ** 2 if abs(err) < 1.0 else 0.0
+                v, w, err = pursuit_command(path, (x, y, yaw), cfg.lookahead, robot_cfg)
                 if abs(err) < 1.0:
                     bumped = False
                 ci, cj = grid.world_to_cell(x, y)

@@ -210,6 +210,33 @@ class ExplorationMap:
         return good[lab]
 
 
+def pursuit_command(
+    path: F64, pose: tuple[float, float, float], lookahead: float, robot_cfg: RobotConfig
+) -> tuple[float, float, float]:
+    """Pure pursuit along a polyline: aim at the first path point ``lookahead`` beyond the nearest one.
+
+    Args:
+        path: (N, 2) world xy, N >= 1.
+        pose: robot pose (x, y, yaw).
+        lookahead: look-ahead distance (m).
+        robot_cfg: the robot's limits.
+
+    Returns:
+        ``(v, w, err)``: forward speed (cos^2 of the heading error, 0 beyond 1 rad: turn in place first), turn
+        rate (1.5 x error, clipped) and the heading error (rad). The caller limits v near the path's end.
+    """
+    x, y, yaw = pose
+    d = np.hypot(path[:, 0] - x, path[:, 1] - y)
+    k0 = int(np.argmin(d))
+    ahead = np.nonzero(d[k0:] >= lookahead)[0]
+    kk = k0 + int(ahead[0]) if len(ahead) else len(path) - 1
+    gx, gy = path[kk]
+    err = float(wrap_angle(math.atan2(gy - y, gx - x) - yaw))
+    w = float(np.clip(1.5 * err, -robot_cfg.w_max, robot_cfg.w_max))
+    v = robot_cfg.v_max * max(0.0, math.cos(err)) ** 2 if abs(err) < 1.0 else 0.0
+    return v, w, err
+
+
 def _forbidden_mask(scene: Scene, grid: OccupancyGrid, dilate_m: float) -> NDArray[np.bool_]:
     polys = [np.asarray(r["polygon"], dtype=np.float64) for r in scene.metadata().get("no_explore", [])]
     mask = rasterize_polygons(polys, grid.shape, grid.origin, grid.resolution)
@@ -357,14 +384,7 @@ def explore(
             since_plan += 1
             v, w = 0.0, robot_cfg.w_max
             if len(path):
-                d = np.hypot(path[:, 0] - x, path[:, 1] - y)
-                k0 = int(np.argmin(d))
-                ahead = np.nonzero(d[k0:] >= cfg.lookahead)[0]
-                kk = k0 + int(ahead[0]) if len(ahead) else len(path) - 1
-                gx, gy = path[kk]
-                err = float(wrap_angle(math.atan2(gy - y, gx - x) - yaw))
-                w = float(np.clip(1.5 * err, -robot_cfg.w_max, robot_cfg.w_max))
-                v = robot_cfg.v_max * max(0.0, math.cos(err)) ** 2 if abs(err) < 1.0 else 0.0
+                v, w, _ = pursuit_command(path, (x, y, yaw), cfg.lookahead, robot_cfg)
                 remaining = math.hypot(path[-1, 0] - x, path[-1, 1] - y)
                 v = min(v, remaining / robot_cfg.dt)
                 if remaining < best_dist - 0.05:

@@ -196,6 +196,7 @@ class NomadDataset:
                 parts = [extract(normalize_images(imgs[i : i + chunk])) for i in range(0, len(imgs), chunk)]
                 feats.append(torch.cat(parts).to(torch.float16))
         self._features = feats
+        self._images = []  # replaced: the uint8 frames are not needed any more
 
     def _frames(self, ti: int) -> torch.Tensor:
         return self._features[ti] if self._features is not None else self._images[ti]

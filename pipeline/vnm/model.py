@@ -193,8 +193,6 @@ class NoMaDViNT(nn.Module):
             self.feature_shape = self.trunk.feature_shape
             self.obs_encoder: Any = ObsTokenHead(self.feature_shape, cfg.encoding_size)
             self.goal_encoder: Any = GoalTokenHead(self.feature_shape, cfg.encoding_size)
-            self.compress_obs_enc: nn.Module = nn.Identity()
-            self.compress_goal_enc: nn.Module = nn.Identity()
         else:
             enc_kw = dict(
                 width_coefficient=cfg.enc_width_coefficient,

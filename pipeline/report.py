@@ -3,12 +3,14 @@ Table I, storage like Table II), built with polars and matplotlib from evaluatio
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import polars as pl
 
 from pipeline.io.schemas import pb
 
+PAPER_GRID = {"small": (300, 500, 1000), "medium": (500, 800, 1000), "large": (300, 1000, 2000, 3000)}
 PAPER = {  # GSplatVNM paper, Table I (SR / PE-SR / VF-SR), for reference in the report
     ("gsplatvnm", "small"): (0.55, 0.39, 0.38), ("gsplatvnm", "medium"): (0.40, 0.47, 0.33),
     ("gsplatvnm", "large"): (0.59, 0.62, 0.37), ("itg", "small"): (0.42, None, None),
@@ -24,6 +26,77 @@ def rows_frame(rows: list[pb.EvaluationRow]) -> pl.DataFrame:
         schema={"env": pl.Utf8, "db_size": pl.Int64, "method": pl.Utf8, "episode": pl.Int64, "success": pl.Boolean,
                 "spl": pl.Float64, "pe_success": pl.Boolean, "vf_success": pl.Boolean, "path_length_m": pl.Float64,
                 "steps": pl.Int64, "storage_bytes": pl.Int64})
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95 % for ``z = 1.96``); ``(0, 1)`` when ``n == 0``.
+
+    Args:
+        successes: number of successes, ``0 <= successes <= n``.
+        n: number of trials.
+        z: the normal quantile of the two-sided level.
+
+    Returns:
+        ``(low, high)`` in [0, 1].
+    """
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _with_interval(table: pl.DataFrame) -> pl.DataFrame:
+    ci = [wilson_interval(round(sr * n), n) for sr, n in zip(table["SR"], table["n"], strict=True)]
+    return table.insert_column(table.columns.index("SR") + 1,
+                               pl.Series("SR 95% CI", [f"{lo:.2f}-{hi:.2f}" for lo, hi in ci]))
+
+
+def paired_table(df: pl.DataFrame, reference: str = "gsplatvnm") -> pl.DataFrame:
+    """Per env, DB size and other method: episodes that only ``reference``, only the other, both or neither solved.
+
+    The methods of one cell run the same episodes, so these counts compare them episode by episode.
+    """
+    ref = df.filter(pl.col("method") == reference).select("env", "db_size", "episode",
+                                                          pl.col("success").alias("ref"))
+    other = df.filter(pl.col("method") != reference).select("env", "db_size", "method", "episode", "success")
+    joined = other.join(ref, on=["env", "db_size", "episode"], how="inner")
+    return (joined.group_by(["env", "db_size", "method"], maintain_order=True)
+            .agg(pl.len().alias("n"), (pl.col("ref") & ~pl.col("success")).sum().alias(f"only {reference}"),
+                 (~pl.col("ref") & pl.col("success")).sum().alias("only method"),
+                 (pl.col("ref") & pl.col("success")).sum().alias("both"),
+                 (~pl.col("ref") & ~pl.col("success")).sum().alias("neither"))
+            .sort(["env", "db_size", "method"]))
+
+
+def missing_cells(df: pl.DataFrame) -> list[str]:
+    """The (env, DB size) cells of the paper's grid that ``df`` has no rows for, as ``env/size``."""
+    have = set(df.select("env", "db_size").unique().rows())
+    return [f"{e}/{d}" for e, sizes in PAPER_GRID.items() for d in sizes if (e, d) not in have]
+
+
+def _sr_plot(table: pl.DataFrame, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    envs = table["env"].unique(maintain_order=True).to_list()
+    fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(4.5 * max(1, len(envs)), 3.4), squeeze=False)
+    for ax, env in zip(axes[0], envs, strict=False):
+        sub = table.filter(pl.col("env") == env)
+        for method in sub["method"].unique(maintain_order=True).to_list():
+            m = sub.filter(pl.col("method") == method).sort("db_size")
+            sizes, sr, n = m["db_size"].to_list(), m["SR"].to_list(), m["n"].to_list()
+            ci = [wilson_interval(round(s * k), k) for s, k in zip(sr, n, strict=True)]
+            err = [[s - lo for s, (lo, _) in zip(sr, ci, strict=True)],
+                   [hi - s for s, (_, hi) in zip(sr, ci, strict=True)]]
+            ax.errorbar(sizes, sr, yerr=err, marker="o", capsize=3, label=method)
+        ax.set_title(f"SR vs DB size, {env} (95% Wilson)")
+        ax.set_xlabel("DB images")
+        ax.set_ylim(-0.05, 1.05)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def summary_table(df: pl.DataFrame) -> pl.DataFrame:
@@ -44,7 +117,7 @@ def _md(df: pl.DataFrame) -> str:
 
 
 def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes: str = "") -> list[Path]:
-    """Write ``report.md``, ``spl.png`` and ``rows.csv`` into ``out_dir``; returns the paths."""
+    """Write ``report.md``, ``spl.png``, ``sr.png`` and ``rows.csv`` into ``out_dir``; returns the paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -71,13 +144,26 @@ def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes:
     fig.savefig(png, dpi=110)
     plt.close(fig)
     paths.append(png)
+    sr_png = out_dir / "sr.png"
+    _sr_plot(table, sr_png)
+    paths.append(sr_png)
+    missing = missing_cells(df)
+    coverage = (["All cells of the paper's grid (env x DB size) are in this report."] if not missing else
+                [f"Cells of the paper's grid not in this report: {', '.join(missing)}."])
+    paired = paired_table(df)
     storage = (table.select(["env", "db_size", "method", "storage_MB"]).sort(["env", "method", "db_size"]))
     paper = [f"| {m} | {e} | {v[0]} | {v[1] if v[1] is not None else '-'} | {v[2] if v[2] is not None else '-'} |"
              for (m, e), v in PAPER.items()]
-    md = [f"# {title}", "", notes, "", "## Success rates (like the paper's Table I)", "", _md(table), "",
+    md = [f"# {title}", "", notes, "", "## Success rates (like the paper's Table I)", "",
+          _md(_with_interval(table)), "",
           "SR: reached within the success radius of the goal. SPL: success weighted by path length (geodesic "
           "shortest path from the simulator). PE-SR: start and goal poses both within the success radius and "
-          "30 deg (checked automatically against ground truth). VF-SR: NoMaD reached the final target node.", "",
+          "30 deg (checked automatically against ground truth). VF-SR: NoMaD reached the final target node. "
+          "SR 95% CI: Wilson score interval over the cell's episodes.", "", *coverage, "",
+          "![SR](sr.png)", "",
+          "## Episode by episode against gsplatvnm", "",
+          "Every method of a cell runs the same episodes (same start, goal and goal image).", "",
+          _md(paired) if paired.height else "(no gsplatvnm rows to pair with)", "",
           "## SPL distributions (like the paper's Fig. 3)", "", "![SPL](spl.png)", "",
           "## Storage (like the paper's Table II)", "", _md(storage), "",
           "## The paper's numbers, for reference", "", "| method | env | SR | PE-SR | VF-SR |", "|---|---|---|---|---|",

@@ -46,6 +46,8 @@ class SweepConfig:
     methods: any of gsplatvnm, itg, no-itg, oracle.
     trials: episodes per cell.
     max_steps: control steps per episode.
+    global_mapper_above: DBs with more images than this are mapped with the global mapper (GLOMAP; COLMAP's
+        incremental mapper takes hours on 2000-3000 images); 0 keeps the sfm stage's own setting everywhere.
     """
 
     envs: tuple[str, ...] = ("small", "medium", "large")
@@ -53,9 +55,12 @@ class SweepConfig:
     methods: tuple[str, ...] = METHODS
     trials: int = 20
     max_steps: int = 500
+    global_mapper_above: int = 1500
 
     def __post_init__(self) -> None:
         parse_db_sizes(self.db_sizes, self.envs, "sweep")
+        if self.global_mapper_above < 0:
+            raise ConfigError(f"sweep.global_mapper_above: {self.global_mapper_above} is negative")
         for m in self.methods:
             if m not in METHODS:
                 raise ConfigError(f"sweep.methods: unknown method {m!r}; known: {', '.join(METHODS)}")
@@ -70,6 +75,8 @@ def cells(cfg: SweepConfig, extra: dict[str, str] | None = None) -> dict[str, De
             for m in cfg.methods:
                 params = {"env": env, "db_size": str(db), "method": m, "trials": str(cfg.trials),
                           "max_steps": str(cfg.max_steps), **(extra or {})}
+                if 0 < cfg.global_mapper_above < db:
+                    params["sfm.mapper"] = "global"
                 deps[f"{env}-{db}-{m}"] = Dep("evaluate", params)
                 if env == cfg.envs[0] and db == sizes[env][0]:
                     deps[f"rollout:{env}-{db}-{m}"] = Dep("rollout", params)

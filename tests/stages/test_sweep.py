@@ -38,3 +38,48 @@ def test_sweep_writes_rows_summary_and_report(tmp_path: Path, capsys: pytest.Cap
     assert main(["run", "sweep", *P, "-n", "--cache", str(cache)]) == 0
     out = capsys.readouterr().out
     assert all(line.startswith("cached") for line in out.splitlines() if line.strip())
+
+
+def test_wilson_interval_matches_known_values() -> None:
+    from pipeline.report import wilson_interval
+
+    lo, hi = wilson_interval(5, 10)
+    assert abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and abs(hi - 0.2775) < 1e-3
+    lo, hi = wilson_interval(10, 10)
+    assert abs(lo - 0.7225) < 1e-3 and hi == 1.0
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def _row(env: str, db: int, method: str, episode: int, success: bool) -> pb.EvaluationRow:
+    return pb.EvaluationRow(env=env, db_size=db, method=method, episode=episode, success=success,
+                            spl=0.5 * success, pe_success=True, vf_success=success, path_length_m=3.0, steps=10)
+
+
+def test_report_pairs_methods_episode_by_episode_and_lists_missing_cells(tmp_path: Path) -> None:
+    from pipeline.report import missing_cells, paired_table, rows_frame, write_report
+
+    outcomes = {"gsplatvnm": [True, True, False, False], "itg": [True, False, True, False]}
+    rows = [_row("small", 300, m, i, s) for m, ss in outcomes.items() for i, s in enumerate(ss)]
+    df = rows_frame(rows)
+    paired = paired_table(df).row(0, named=True)
+    assert (paired["method"], paired["n"], paired["only gsplatvnm"], paired["only method"], paired["both"],
+            paired["neither"]) == ("itg", 4, 1, 1, 1, 1)
+    missing = missing_cells(df)
+    assert "small/300" not in missing and "small/500" in missing and "large/3000" in missing and len(missing) == 9
+    paths = write_report(rows, tmp_path, "t")
+    md = (tmp_path / "report.md").read_text()
+    assert {p.name for p in paths} == {"rows.csv", "spl.png", "sr.png", "report.md"}
+    assert "| small | 300 | gsplatvnm | 4 | 0.50 | 0.15-0.85 |" in md
+    assert "not in this report: small/500" in md
+
+
+def test_sweep_maps_large_dbs_with_the_global_mapper() -> None:
+    from pipeline.stages.sweep import SweepConfig, cells
+
+    deps = cells(SweepConfig(methods=("oracle",)))
+    assert deps["large-3000-oracle"].params["sfm.mapper"] == "global"
+    assert deps["large-2000-oracle"].params["sfm.mapper"] == "global"
+    assert "sfm.mapper" not in deps["large-1000-oracle"].params
+    assert all("sfm.mapper" not in d.params for d in cells(SweepConfig(global_mapper_above=0)).values())

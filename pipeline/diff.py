@@ -1,9 +1,10 @@
 """Dataset diff of two MCAP artefacts, built on polars.
 
-Compares, per topic: schema name and schema hash, message counts, and message contents by index in log-time
-order: numeric fields with ``|b - a| <= atol + rtol * |a|``, strings/bools/enums exactly, poses as metres and
-degrees, images by PSNR (identical bytes short-circuit), depth and point clouds numerically, other bytes by hash.
-Also metadata records (reported) and sidecar hashes (a difference counts). See :func:`diff_files`.
+Compares, per topic: schema name and fingerprint (:func:`schema_fingerprint`), message counts, and message
+contents by index in log-time order: numeric fields with ``|b - a| <= atol + rtol * |a|``, strings/bools/enums
+exactly, poses as metres and degrees, images by PSNR (identical bytes short-circuit), depth and point clouds
+numerically, other bytes by hash. Also metadata records (reported) and sidecar hashes (a difference counts).
+See :func:`diff_files`.
 """
 
 from __future__ import annotations
@@ -177,15 +178,63 @@ def _compare_bytes(a: Message, b: Message, fname: str, idx: int, path: str, out:
     out.exact.append((idx, f"{path}:sha256", hashlib.sha256(da).hexdigest()[:16], hashlib.sha256(db).hexdigest()[:16]))
 
 
+def schema_fingerprint(name: str, encoding: str, data: bytes) -> str:
+    """A hash of what a schema says about its own message type.
+
+    For a protobuf schema (a FileDescriptorSet, as MCAP stores it) that is the named message's descriptor and the
+    descriptors of every message and enum type its fields use, transitively: adding or editing an unrelated
+    message in a shared ``.proto`` file does not change it. Other encodings hash the schema bytes.
+
+    Args:
+        name: the schema name (a fully qualified protobuf message name).
+        encoding: the schema encoding (``"protobuf"``, ``"jsonschema"``, ...).
+        data: the schema bytes.
+
+    Returns:
+        Hex sha256.
+    """
+    if encoding == "protobuf":
+        from google.protobuf import descriptor_pb2, descriptor_pool
+
+        try:
+            fds = descriptor_pb2.FileDescriptorSet.FromString(data)
+            pool = descriptor_pool.DescriptorPool()
+            for f in fds.file:
+                pool.Add(f)
+            root = pool.FindMessageTypeByName(name)
+        except Exception:  # not a descriptor set we can read: fall back to the bytes
+            return hashlib.sha256(data).hexdigest()
+        parts: dict[str, bytes] = {}
+        todo: list[Any] = [root]
+        while todo:
+            d = todo.pop()
+            if d.full_name in parts:
+                continue
+            if hasattr(d, "fields"):
+                proto: Any = descriptor_pb2.DescriptorProto()
+                todo.extend(f.message_type for f in d.fields if f.message_type is not None)
+                todo.extend(f.enum_type for f in d.fields if f.enum_type is not None)
+            else:
+                proto = descriptor_pb2.EnumDescriptorProto()
+            d.CopyToProto(proto)
+            parts[d.full_name] = proto.SerializeToString(deterministic=True)
+        h = hashlib.sha256()
+        for full_name in sorted(parts):
+            h.update(full_name.encode() + b"\0" + parts[full_name] + b"\n")
+        return h.hexdigest()
+    return hashlib.sha256(data).hexdigest()
+
+
 def _schemas(reader: McapReader) -> dict[str, tuple[str, str, str, int]]:
-    """``{topic: (schema name, schema sha256, message encoding, count)}``."""
+    """``{topic: (schema name, schema fingerprint, message encoding, count)}``."""
     summary = reader.summary
     out = {}
     stats = summary.statistics
     for cid, ch in summary.channels.items():
         s = summary.schemas.get(ch.schema_id)
         n = int(stats.channel_message_counts.get(cid, 0)) if stats else 0
-        out[ch.topic] = (s.name if s else "", hashlib.sha256(s.data).hexdigest() if s else "", ch.message_encoding, n)
+        out[ch.topic] = (s.name if s else "", schema_fingerprint(s.name, s.encoding, s.data) if s else "",
+                         ch.message_encoding, n)
     return out
 
 

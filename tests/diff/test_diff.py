@@ -116,3 +116,26 @@ def test_json_output_and_bad_file(tmp_path: Path, capsys: pytest.CaptureFixture[
     bad.write_bytes(a.read_bytes()[:300])
     assert main(["diff", str(a), str(bad), "--cache", str(tmp_path / "x")]) == 2
     assert "truncated" in capsys.readouterr().err
+
+
+def test_schema_fingerprint_ignores_unrelated_messages_of_a_shared_proto() -> None:
+    from google.protobuf import descriptor_pb2
+
+    from pipeline.diff import schema_fingerprint
+    from pipeline.io.schemas import file_descriptor_set
+
+    data = file_descriptor_set(pb.EvaluationRow.DESCRIPTOR)
+    fds = descriptor_pb2.FileDescriptorSet.FromString(data)
+    own = next(f for f in fds.file if f.package == "gsplatvnm")
+    base = {n: schema_fingerprint(n, "protobuf", data) for n in ("gsplatvnm.EvaluationRow", "gsplatvnm.SceneInfo")}
+    # Another message of the same file gains a field: neither EvaluationRow nor anything it uses changed.
+    other = next(m for m in own.message_type if m.name == "SceneInfo")
+    other.field.add(name="extra_field", number=999, type=descriptor_pb2.FieldDescriptorProto.TYPE_DOUBLE,
+                    label=descriptor_pb2.FieldDescriptorProto.LABEL_OPTIONAL)
+    edited = fds.SerializeToString()
+    assert edited != data
+    assert schema_fingerprint("gsplatvnm.EvaluationRow", "protobuf", edited) == base["gsplatvnm.EvaluationRow"]
+    assert schema_fingerprint("gsplatvnm.SceneInfo", "protobuf", edited) != base["gsplatvnm.SceneInfo"]
+    # Non-protobuf schemas (and unreadable ones) hash their bytes.
+    assert schema_fingerprint("x", "jsonschema", b"{}") != schema_fingerprint("x", "jsonschema", b"{ }")
+    assert len(schema_fingerprint("gsplatvnm.Nope", "protobuf", b"\xff\x00")) == 64

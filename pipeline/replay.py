@@ -31,6 +31,10 @@ from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapReader
 
 YAW_ARROW = 0.3
+TRAIL_EVERY = 10  # a growing trail is re-logged every this many poses (and when it ends): O(n^2 / 10) points
+# One colour per artefact of a recording (paths of different methods side by side), tab10-like.
+PALETTE = [(255, 200, 0), (31, 119, 180), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+           (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
 
 
 @dataclass
@@ -40,6 +44,30 @@ class _State:
     images: list[str] = field(default_factory=list)
     trails: dict[str, list[tuple[float, float, float]]] = field(default_factory=lambda: defaultdict(list))
     entities: set[str] = field(default_factory=set)
+    color: tuple[int, int, int] = PALETTE[0]
+    closed: set[str] = field(default_factory=set)
+
+
+def _trail(st: _State, ent: str, point: tuple[float, float, float], color: Any = None) -> None:
+    """Append ``point`` to the trail at ``ent`` and re-log it every :data:`TRAIL_EVERY` points."""
+    import rerun as rr
+
+    trail = st.trails[ent]
+    trail.append(point)
+    if len(trail) % TRAIL_EVERY == 1 or TRAIL_EVERY == 1:
+        _log(st, ent, rr.LineStrips3D([trail], colors=color))
+
+
+def _close_trails(st: _State, prefix: str = "", color: Any = None) -> None:
+    """Log the complete trails (under ``prefix``) whose last points were not logged yet."""
+    import rerun as rr
+
+    for ent, trail in st.trails.items():
+        if not ent.startswith(prefix) or ent in st.closed:
+            continue
+        st.closed.add(ent)
+        if len(trail) % TRAIL_EVERY != 1 and TRAIL_EVERY != 1:
+            _log(st, ent, rr.LineStrips3D([trail], colors=color))
 
 
 def _ent(*parts: str) -> str:
@@ -73,8 +101,7 @@ def _replay_topic(st: _State, reader: McapReader, topic: str, schema: str) -> No
             T = fx.frame_transform_to_matrix(msg)
             ent = _ent(base, msg.child_frame_id)
             _log(st, ent, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-            st.trails[ent].append(tuple(T[:3, 3]))
-            _log(st, _ent(base, "trajectory", msg.child_frame_id), rr.LineStrips3D([st.trails[ent]]))
+            _trail(st, _ent(base, "trajectory", msg.child_frame_id), tuple(T[:3, 3]))
         elif schema == "foxglove.CompressedImage":
             ent = _ent(base, msg.frame_id or topic, "image")
             if ent not in st.images:
@@ -106,8 +133,12 @@ def _replay_topic(st: _State, reader: McapReader, topic: str, schema: str) -> No
         elif schema in ("gsplatvnm.RobotState", "gsplatvnm.RolloutStep"):
             p = msg.pose_gt
             ent = _ent(base, topic)
-            st.trails[ent].append((p.x, p.y, 0.05))
-            _log(st, _ent(ent, "path"), rr.LineStrips3D([st.trails[ent]], colors=[255, 200, 0]))
+            # One path per episode (rollouts) or continuous segment (goal drives): they are not connected.
+            part = msg.episode if schema == "gsplatvnm.RolloutStep" else msg.segment
+            path_ent = _ent(ent, "path", str(part))
+            if path_ent not in st.trails:
+                _close_trails(st, _ent(ent, "path") + "/", st.color)
+            _trail(st, path_ent, (p.x, p.y, 0.05), st.color)
             o, v = _pose2d_arrow(p.x, p.y, p.yaw)
             _log(st, _ent(ent, "robot"), rr.Arrows3D(origins=[o], vectors=[v], colors=[255, 120, 0]))
             _log(st, _ent("metrics", st.stage, topic, "v"), rr.Scalars(msg.v))
@@ -132,6 +163,10 @@ def _replay_topic(st: _State, reader: McapReader, topic: str, schema: str) -> No
             if pts:
                 _log(st, _ent(base, topic, str(msg.episode)), rr.LineStrips3D([pts], colors=[255, 0, 255]),
                      static=True)
+    if schema == "foxglove.FrameTransform":
+        _close_trails(st, _ent(base, "trajectory") + "/")
+    elif schema in ("gsplatvnm.RobotState", "gsplatvnm.RolloutStep"):
+        _close_trails(st, _ent(base, topic, "path") + "/", st.color)
     if pose_pts:
         _log(st, _ent(base, topic), rr.Arrows3D(origins=pose_pts, vectors=pose_dirs, colors=[80, 160, 255]),
              static=True)
@@ -204,8 +239,8 @@ def build_recording(artefacts: list[tuple[str, Path]], save: Path, app_id: str =
     rec.save(str(save))
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     states: list[_State] = []
-    for stage, path in artefacts:
-        st = _State(rec=rec, stage=stage)
+    for i, (stage, path) in enumerate(artefacts):
+        st = _State(rec=rec, stage=stage, color=PALETTE[i % len(PALETTE)])
         with McapReader(path) as reader:
             _replay_sidecars(st, reader)
             for topic, schema in sorted(reader.topics.items()):

@@ -67,7 +67,7 @@ class SweepConfig:
 
 
 def cells(cfg: SweepConfig, extra: dict[str, str] | None = None) -> dict[str, Dep]:
-    """One ``evaluate`` input per cell, plus the rollouts of the first env and DB size (for the recording)."""
+    """One ``evaluate`` input per cell, plus the scene and rollouts of the first env and DB size (the recording)."""
     sizes = parse_db_sizes(cfg.db_sizes, cfg.envs, "sweep")
     deps = {}
     for env in cfg.envs:
@@ -80,12 +80,13 @@ def cells(cfg: SweepConfig, extra: dict[str, str] | None = None) -> dict[str, De
                 deps[f"{env}-{db}-{m}"] = Dep("evaluate", params)
                 if env == cfg.envs[0] and db == sizes[env][0]:
                     deps[f"rollout:{env}-{db}-{m}"] = Dep("rollout", params)
+                    deps[f"scene:{env}"] = Dep("scene", params)
     return deps
 
 
 def _collect(ctx: StageContext) -> list[pb.EvaluationRow]:
     rows: list[pb.EvaluationRow] = []
-    for name in sorted(n for n in ctx.inputs if not n.startswith("rollout:")):
+    for name in sorted(n for n in ctx.inputs if ":" not in n):  # the evaluate cells
         with ctx.open_input(name) as r:
             rows.extend(r.read_all("/evaluate/rows", pb.EvaluationRow))
     return rows
@@ -98,7 +99,9 @@ def _write(ctx: StageContext, rows: list[pb.EvaluationRow], title: str, notes: s
     report_dir = ctx.path("report/x").parent
     paths = write_report(rows, report_dir, title, notes)
     rollouts = [(name.split(":", 1)[1], ctx.input(name).mcap) for name in sorted(ctx.inputs)
-                if name.startswith("rollout:")]
+                if name.startswith("scene:")]  # the map first, then one colour per method
+    rollouts += [(name.split(":", 1)[1], ctx.input(name).mcap) for name in sorted(ctx.inputs)
+                 if name.startswith("rollout:")]
     rrd = report_dir / "trajectories.rrd"
     build_recording(rollouts, rrd, exclude_topics=("/rollout/observation", "/rollout/subgoal"))
     paths.append(rrd)

@@ -10,7 +10,7 @@ import numpy as np
 from pipeline.cli import main
 from pipeline.geometry import camera_pose, intrinsics_from_fov
 from pipeline.io import messages as fx
-from pipeline.io.mcap_io import McapWriter, timestamp
+from pipeline.io.mcap_io import McapReader, McapWriter, timestamp
 from pipeline.io.schemas import pb
 from pipeline.replay import rerun_exe
 
@@ -44,6 +44,42 @@ def test_replay_rrd_verifies_and_has_entities(tmp_path: Path) -> None:
     printed = subprocess.run([rerun_exe(), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=120)
     assert printed.returncode == 0
     for entity in ("/world/explore/camera", "/world/explore/camera/image", "/world/explore/trajectory/camera",
-                   "/world/explore/robot/path", "/metrics/explore/train/curve/loss", "/world/explore/sfm/points",
+                   "/world/explore/robot/path/0", "/metrics/explore/train/curve/loss", "/world/explore/sfm/points",
                    "/world/explore/episodes/0", "/world/explore/plan/0"):
         assert f" - {entity} - " in printed.stdout, f"{entity} missing from the recording"
+
+
+class _Recorder:
+    """Collects what a replay logs (a RecordingStream with only the calls _replay_topic makes)."""
+
+    def __init__(self) -> None:
+        self.logged: list[tuple[str, object]] = []
+
+    def set_time(self, *args: object, **kwargs: object) -> None:
+        pass
+
+    def log(self, path: str, obj: object, static: bool = False) -> None:
+        self.logged.append((path, obj))
+
+
+def test_rollout_paths_are_one_strip_per_episode_complete_and_decimated(tmp_path: Path) -> None:
+    from pipeline.replay import TRAIL_EVERY, _replay_topic, _State
+
+    path = tmp_path / "rollout.mcap"
+    steps = {0: 23, 1: 7}
+    with McapWriter(path, {"stage": "rollout"}) as w:
+        t = 0
+        for ep, n in steps.items():
+            for i in range(n):
+                w.write("/rollout/steps", pb.RolloutStep(timestamp=timestamp(t), episode=ep, step=i,
+                                                         pose_gt=pb.Pose2D(x=0.1 * i, y=float(ep))), t)
+                t += 1
+    rec = _Recorder()
+    with McapReader(path) as r:
+        _replay_topic(_State(rec=rec, stage="m"), r, "/rollout/steps", "gsplatvnm.RolloutStep")
+    for ep, n in steps.items():
+        strips = [obj.strips.as_arrow_array().to_pylist()[0]  # type: ignore[attr-defined]
+                  for p, obj in rec.logged if p == f"world/m/rollout/steps/path/{ep}"]
+        assert len(strips[-1]) == n, "the last strip logged is the whole episode"
+        assert all(abs(y - ep) < 1e-9 for _, y, _ in strips[-1]), "episodes are not joined"
+        assert len(strips) <= n // TRAIL_EVERY + 2

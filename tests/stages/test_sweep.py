@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -28,6 +29,14 @@ def test_sweep_writes_rows_summary_and_report(tmp_path: Path, capsys: pytest.Cap
         report = r.sidecar("report/report.md").read_text()
         assert r.sidecar("report/spl.png").stat().st_size > 1000
         csv = r.sidecar("report/rows.csv").read_text().splitlines()
+        rrd = r.sidecar("report/trajectories.rrd")
+    from pipeline.replay import rerun_exe
+
+    printed = subprocess.run([rerun_exe(), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=120)
+    assert printed.returncode == 0, printed.stderr
+    for entity in ("/world/tiny/mesh.ply", "/world/tiny-40-oracle/rollout/steps/path/0",
+                   "/world/tiny-40-oracle/rollout/steps/path/1"):
+        assert f" - {entity} - " in printed.stdout, f"{entity} missing from the sweep's recording"
     assert [(x.env, x.db_size, x.method, x.episode) for x in rows] == [("tiny", 40, "oracle", 0),
                                                                         ("tiny", 40, "oracle", 1)]
     assert all(x.steps <= 6 and x.pe_success and 0.0 <= x.spl <= 1.0 for x in rows)

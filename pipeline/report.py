@@ -22,10 +22,37 @@ def rows_frame(rows: list[pb.EvaluationRow]) -> pl.DataFrame:
     return pl.DataFrame(
         [{"env": r.env, "db_size": r.db_size, "method": r.method, "episode": r.episode, "success": r.success,
           "spl": r.spl, "pe_success": r.pe_success, "vf_success": r.vf_success, "path_length_m": r.path_length_m,
-          "steps": r.steps, "storage_bytes": r.storage_bytes} for r in rows],
+          "steps": r.steps, "storage_bytes": r.storage_bytes, "final_distance_m": r.final_distance_m,
+          "outcome": outcome_class(r.success, r.reason)} for r in rows],
         schema={"env": pl.Utf8, "db_size": pl.Int64, "method": pl.Utf8, "episode": pl.Int64, "success": pl.Boolean,
                 "spl": pl.Float64, "pe_success": pl.Boolean, "vf_success": pl.Boolean, "path_length_m": pl.Float64,
-                "steps": pl.Int64, "storage_bytes": pl.Int64})
+                "steps": pl.Int64, "storage_bytes": pl.Int64, "final_distance_m": pl.Float64,
+                "outcome": pl.Utf8})
+
+
+OUTCOMES = ("reached, stopped", "reached at max_steps", "stopped early", "max_steps", "no targets")
+
+
+def outcome_class(success: bool, reason: str) -> str:
+    """How an episode ended, from the rollout's reason: one of :data:`OUTCOMES` (``""`` when unknown).
+
+    ``stopped early``: the navigator's stop rule fired outside the success radius (a false arrival).
+    """
+    if not reason:
+        return ""
+    if reason.startswith("targets:"):
+        return "no targets"
+    if reason.startswith("navigator"):
+        return "reached, stopped" if success else "stopped early"
+    return "reached at max_steps" if success else "max_steps"
+
+
+def outcome_table(df: pl.DataFrame) -> pl.DataFrame:
+    """Per env, DB size and method: how many episodes ended each way, and the median final distance (m)."""
+    return (df.group_by(["env", "db_size", "method"], maintain_order=True)
+            .agg(pl.len().alias("n"), *[(pl.col("outcome") == o).sum().alias(o) for o in OUTCOMES],
+                 pl.col("final_distance_m").median().alias("median final m"))
+            .sort(["env", "db_size", "method"]))
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -161,6 +188,10 @@ def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes:
           "30 deg (checked automatically against ground truth). VF-SR: NoMaD reached the final target node. "
           "SR 95% CI: Wilson score interval over the cell's episodes.", "", *coverage, "",
           "![SR](sr.png)", "",
+          "## How episodes ended", "",
+          "`stopped early`: NoMaD's stop rule fired outside the success radius (a false arrival); `max_steps`: "
+          "still driving at the step limit; `no targets`: the method had nothing to follow (e.g. no plan).", "",
+          _md(outcome_table(df)), "",
           "## Episode by episode against gsplatvnm", "",
           "Every method of a cell runs the same episodes (same start, goal and goal image).", "",
           _md(paired) if paired.height else "(no gsplatvnm rows to pair with)", "",

@@ -70,7 +70,8 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
                 timestamp=timestamp(o.episode * 1_000_000_000), env=env, db_size=db_size, method=cfg.method,
                 episode=o.episode, success=o.success, spl=o.spl,
                 pe_success=pe.get(o.episode, cfg.method == "oracle"), vf_success=reached.get(o.episode, False),
-                path_length_m=o.path_length_m, steps=o.steps, sim_time_s=0.5 * o.steps, storage_bytes=storage)
+                path_length_m=o.path_length_m, steps=o.steps, sim_time_s=0.5 * o.steps, storage_bytes=storage,
+                final_distance_m=o.final_distance_m, reason=o.reason)
             rows.append(row)
             w.write("/evaluate/rows", row, o.episode * 1_000_000_000)
         w.write("/evaluate/summary", pb.Scalars(timestamp=timestamp(0), values=summarize(rows)), 0)

@@ -62,12 +62,17 @@ def test_wilson_interval_matches_known_values() -> None:
 
 
 def _row(env: str, db: int, method: str, episode: int, success: bool) -> pb.EvaluationRow:
+    reason = "navigator: goal reached" if success else ("max_steps (10) without reaching" if episode % 2 else
+                                                        "navigator stopped 2.00 m from the goal (radius 0.5 m)")
     return pb.EvaluationRow(env=env, db_size=db, method=method, episode=episode, success=success,
-                            spl=0.5 * success, pe_success=True, vf_success=success, path_length_m=3.0, steps=10)
+                            spl=0.5 * success, pe_success=True, vf_success=success, path_length_m=3.0, steps=10,
+                            final_distance_m=0.2 if success else 2.0, reason=reason)
 
 
 def test_report_pairs_methods_episode_by_episode_and_lists_missing_cells(tmp_path: Path) -> None:
-    from pipeline.report import missing_cells, paired_table, rows_frame, write_report
+    import polars as pl
+
+    from pipeline.report import missing_cells, outcome_table, paired_table, rows_frame, write_report
 
     outcomes = {"gsplatvnm": [True, True, False, False], "itg": [True, False, True, False]}
     rows = [_row("small", 300, m, i, s) for m, ss in outcomes.items() for i, s in enumerate(ss)]
@@ -82,6 +87,9 @@ def test_report_pairs_methods_episode_by_episode_and_lists_missing_cells(tmp_pat
     assert {p.name for p in paths} == {"rows.csv", "spl.png", "sr.png", "report.md"}
     assert "| small | 300 | gsplatvnm | 4 | 0.50 | 0.15-0.85 |" in md
     assert "not in this report: small/500" in md
+    ends = outcome_table(df).filter(pl.col("method") == "gsplatvnm").row(0, named=True)
+    assert (ends["reached, stopped"], ends["stopped early"], ends["max_steps"], ends["median final m"]) == (
+        2, 1, 1, pytest.approx(1.1))
 
 
 def test_sweep_maps_large_dbs_with_the_global_mapper() -> None:

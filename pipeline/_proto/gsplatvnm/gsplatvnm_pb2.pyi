@@ -295,7 +295,7 @@ class RolloutOutcome(_message.Message):
     def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., episode: _Optional[int] = ..., method: _Optional[str] = ..., success: _Optional[bool] = ..., steps: _Optional[int] = ..., path_length_m: _Optional[float] = ..., geodesic_m: _Optional[float] = ..., final_distance_m: _Optional[float] = ..., spl: _Optional[float] = ..., reason: _Optional[str] = ..., sim_time_s: _Optional[float] = ...) -> None: ...
 
 class EvaluationRow(_message.Message):
-    __slots__ = ("timestamp", "env", "db_size", "method", "episode", "success", "spl", "pe_success", "vf_success", "path_length_m", "steps", "sim_time_s", "storage_bytes")
+    __slots__ = ("timestamp", "env", "db_size", "method", "episode", "success", "spl", "pe_success", "vf_success", "path_length_m", "steps", "sim_time_s", "storage_bytes", "final_distance_m", "reason")
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     ENV_FIELD_NUMBER: _ClassVar[int]
     DB_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -309,6 +309,8 @@ class EvaluationRow(_message.Message):
     STEPS_FIELD_NUMBER: _ClassVar[int]
     SIM_TIME_S_FIELD_NUMBER: _ClassVar[int]
     STORAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    FINAL_DISTANCE_M_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
     timestamp: _timestamp_pb2.Timestamp
     env: str
     db_size: int
@@ -322,4 +324,6 @@ class EvaluationRow(_message.Message):
     steps: int
     sim_time_s: float
     storage_bytes: int
-    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., env: _Optional[str] = ..., db_size: _Optional[int] = ..., method: _Optional[str] = ..., episode: _Optional[int] = ..., success: _Optional[bool] = ..., spl: _Optional[float] = ..., pe_success: _Optional[bool] = ..., vf_success: _Optional[bool] = ..., path_length_m: _Optional[float] = ..., steps: _Optional[int] = ..., sim_time_s: _Optional[float] = ..., storage_bytes: _Optional[int] = ...) -> None: ...
+    final_distance_m: float
+    reason: str
+    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., env: _Optional[str] = ..., db_size: _Optional[int] = ..., method: _Optional[str] = ..., episode: _Optional[int] = ..., success: _Optional[bool] = ..., spl: _Optional[float] = ..., pe_success: _Optional[bool] = ..., vf_success: _Optional[bool] = ..., path_length_m: _Optional[float] = ..., steps: _Optional[int] = ..., sim_time_s: _Optional[float] = ..., storage_bytes: _Optional[int] = ..., final_distance_m: _Optional[float] = ..., reason: _Optional[str] = ...) -> None: ...

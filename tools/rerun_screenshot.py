@@ -14,7 +14,9 @@ render (a blank screenshot).
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -71,7 +73,8 @@ def screenshot(rrd: Path, out: Path, wait_s: float = 25.0, size: tuple[int, int]
         raise FileNotFoundError(f"{chromium} not found (apt-get install chromium)")
     web, grpc = _free_port(), _free_port()
     proc = subprocess.Popen([rerun, str(rrd), "--serve-web", "--web-viewer-port", str(web), "--port", str(grpc),
-                             "--bind", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             "--bind", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)  # the rerun script starts the native viewer as a child
     try:
         if not (_wait_port(web, 30) and _wait_port(grpc, 30)):
             raise RuntimeError("the rerun web viewer did not start serving within 30 s")
@@ -85,11 +88,11 @@ def screenshot(rrd: Path, out: Path, wait_s: float = 25.0, size: tuple[int, int]
             page.screenshot(path=str(out))
             browser.close()
     finally:
-        proc.terminate()
+        os.killpg(proc.pid, signal.SIGTERM)
         try:
             proc.wait(10)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
     import numpy as np
     from PIL import Image
 

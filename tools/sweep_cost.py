@@ -1,0 +1,162 @@
+"""Estimate what a sweep costs from the stage timings recorded in a cache (before launching a long one).
+
+Usage::
+
+    python tools/sweep_cost.py --cache .pipeline [-p sweep.trials=20 ...] [--workers 2 16]
+
+Reads every manifest in the cache, derives unit costs from the measured runs (SfM seconds by mapper and DB size,
+splat seconds per training step, localisation seconds per query, target seconds per episode by method, rollout
+seconds per episode by method), then prices each stage the sweep would still run (``pipeline run sweep -n``'s
+list) and prints a table in worker-hours with the wall time for each worker count. Unit costs are those of the
+machine and load the timings came from (two stages sharing two cores here). Stages with no measurement of their
+kind are listed as unpriced.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections import defaultdict
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _manifests(cache: Path) -> dict[str, dict[str, Any]]:
+    out = {}
+    for f in cache.glob("objects/*/*/manifest.json"):
+        try:
+            m = json.loads(f.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        out[m["key"]] = m
+    return out
+
+
+def _field(ms: Mapping[str, dict[str, Any]], m: dict[str, Any], name: str) -> Any:
+    """A config field of the manifest's stage, else of its inputs (depth first)."""
+    cfg = m["components"]["config"]
+    if name in cfg:
+        return cfg[name]
+    for ref in m.get("inputs", {}).values():
+        key = ref.get("key") if isinstance(ref, dict) else ref
+        if key in ms:
+            v = _field(ms, ms[key], name)
+            if v is not None:
+                return v
+    return None
+
+
+def unit_costs(ms: Mapping[str, dict[str, Any]]) -> dict[str, Any]:
+    """Measured unit costs: ``sfm[(mapper)] = [(db_size, s)]``, and mean seconds per step/query/episode."""
+    sfm: dict[str, list[tuple[int, float]]] = defaultdict(list)
+    per: dict[str, list[float]] = defaultdict(list)
+    for m in ms.values():
+        s, stage = float(m["timings"]["seconds"]), m["stage"]
+        if stage == "sfm":
+            sfm[_field(ms, m, "mapper")].append((int(_field(ms, m, "db_size")), s))
+        elif stage == "splat":
+            per["splat step"].append(s / int(_field(ms, m, "iterations")))
+        elif stage == "localize":
+            per["localize query"].append(s / (2 * int(_field(ms, m, "trials"))))
+        elif stage in ("targets", "rollout"):
+            per[f"{stage} episode {_field(ms, m, 'method')}"].append(s / int(_field(ms, m, "trials")))
+    return {"sfm": dict(sfm), **{k: sum(v) / len(v) for k, v in per.items()}}
+
+
+def sfm_seconds(points: list[tuple[int, float]], n: int) -> float:
+    """Power-law fit ``s = a n^b`` through the measured (DB size, seconds) points (linear in n with one point)."""
+    pts = sorted({(d, s) for d, s in points if d > 0 and s > 0})
+    if len(pts) == 1 or len({d for d, _ in pts}) == 1:
+        return pts[0][1] * n / pts[0][0]
+    xs, ys = [math.log(d) for d, _ in pts], [math.log(s) for _, s in pts]
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    b = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sum((x - mx) ** 2 for x in xs)
+    return math.exp(my + b * (math.log(n) - mx))
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pipeline.core.cache import Cache
+    from pipeline.core.graph import resolve
+    from pipeline.core.runner import Runner
+    from pipeline.core.stage import load_stages
+    from pipeline.errors import PipelineError
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache", type=Path, required=True)
+    ap.add_argument("-p", "--param", action="append", default=[], help="KEY=VALUE, as for pipeline run")
+    ap.add_argument("--target", default="sweep")
+    ap.add_argument("--workers", type=int, nargs="+", default=[2, 16])
+    a = ap.parse_args(argv)
+    load_stages()
+    try:
+        params = dict(p.split("=", 1) for p in a.param)
+        root = resolve(a.target, params)
+    except (PipelineError, ValueError) as e:
+        print(f"sweep_cost: {e}", file=sys.stderr)
+        return 2
+    ms = _manifests(a.cache)
+    units = unit_costs(ms)
+    totals: dict[str, float] = defaultdict(float)
+    counts: dict[str, int] = defaultdict(int)
+    unpriced: dict[str, int] = defaultdict(int)
+    cached = 0
+    for item in Runner(Cache(a.cache), None, verbose=False).plan(root):
+        node, cfg, stage = item.node, item.node.config, item.node.name
+        if item.action == "cached":
+            cached += 1
+            continue
+        trials = int(_node_field(node, "trials") or 0)
+        label, seconds = stage, None
+        if stage == "sfm":
+            label = f"sfm ({cfg.mapper})"
+            pts = units["sfm"].get(cfg.mapper)
+            if pts:
+                seconds = sfm_seconds(pts, int(_node_field(node, "db_size")))
+        elif stage == "splat":
+            seconds = units["splat step"] * cfg.iterations if "splat step" in units else None
+        elif stage == "localize":
+            seconds = units["localize query"] * 2 * trials if "localize query" in units else None
+        elif stage in ("targets", "rollout"):
+            method = _node_field(node, "method")
+            label = f"{stage} ({method})"
+            k = f"{stage} episode {method}"
+            seconds = units[k] * trials if k in units else None
+        else:
+            continue  # scene, explore, episodes, plan, evaluate, vnm (shipped checkpoint): seconds to minutes
+        if seconds is None:
+            unpriced[label] += 1
+        else:
+            totals[label] += seconds
+            counts[label] += 1
+    print(f"{'stage':<24} {'nodes':>5} {'worker-h':>9}")
+    for k in sorted(totals):
+        print(f"{k:<24} {counts[k]:>5} {totals[k] / 3600:>9.2f}")
+    total = sum(totals.values()) / 3600
+    print(f"{'total':<24} {sum(counts.values()):>5} {total:>9.2f}")
+    for w in a.workers:
+        print(f"wall with {w:>2} workers (perfect packing): {total / w:.1f} h")
+    for k, n in sorted(unpriced.items()):
+        print(f"unpriced (no measurement of this kind): {k} x{n}")
+    print(f"already cached: {cached} nodes")
+    return 0
+
+
+def _node_field(node: Any, name: str) -> Any:
+    cfg = node.config
+    if hasattr(cfg, name):
+        return getattr(cfg, name)
+    for child in getattr(node, "inputs", {}).values():
+        v = _node_field(child, name)
+        if v is not None:
+            return v
+    return None
+
+
+if __name__ == "__main__":
+    sys.exit(main())

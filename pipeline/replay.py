@@ -172,10 +172,12 @@ def _replay_topic(st: _State, reader: McapReader, topic: str, schema: str) -> No
              static=True)
 
 
-def _replay_sidecars(st: _State, reader: McapReader) -> None:
+def _replay_sidecars(st: _State, reader: McapReader, exclude: tuple[str, ...] = ()) -> None:
     import rerun as rr
 
     for name, rec in sorted(reader.sidecars().items()):
+        if name in exclude:
+            continue
         path = reader.path.parent / rec["path"]
         if not path.is_file():
             continue
@@ -218,13 +220,14 @@ def _log_splat(st: _State, ent: str, path: Path, max_gaussians: int = 50_000) ->
 
 
 def build_recording(artefacts: list[tuple[str, Path]], save: Path, app_id: str = "gsplatvnm",
-                    exclude_topics: tuple[str, ...] = ()) -> list[str]:
+                    exclude_topics: tuple[str, ...] = (), exclude_sidecars: tuple[str, ...] = ()) -> list[str]:
     """Log MCAP artefacts into a ``.rrd`` file with a blueprint.
 
     Args:
         artefacts: ``(stage name, mcap path)`` in dependency order.
         save: the ``.rrd`` to write.
         exclude_topics: topics to leave out (e.g. camera images, to keep a sweep's recording small).
+        exclude_sidecars: sidecar names to leave out (e.g. a scene mesh whose ceiling hides paths seen from above).
 
     Returns:
         The entity paths logged (sorted).
@@ -242,7 +245,7 @@ def build_recording(artefacts: list[tuple[str, Path]], save: Path, app_id: str =
     for i, (stage, path) in enumerate(artefacts):
         st = _State(rec=rec, stage=stage, color=PALETTE[i % len(PALETTE)])
         with McapReader(path) as reader:
-            _replay_sidecars(st, reader)
+            _replay_sidecars(st, reader, exclude_sidecars)
             for topic, schema in sorted(reader.topics.items()):
                 if topic not in exclude_topics:
                     _replay_topic(st, reader, topic, schema)

@@ -103,7 +103,9 @@ def _write(ctx: StageContext, rows: list[pb.EvaluationRow], title: str, notes: s
     rollouts += [(name.split(":", 1)[1], ctx.input(name).mcap) for name in sorted(ctx.inputs)
                  if name.startswith("rollout:")]
     rrd = report_dir / "trajectories.rrd"
-    build_recording(rollouts, rrd, exclude_topics=("/rollout/observation", "/rollout/subgoal"))
+    # The scene's occupancy map goes in, its mesh does not: seen from above, the ceiling hides the paths.
+    build_recording(rollouts, rrd, exclude_topics=("/rollout/observation", "/rollout/subgoal"),
+                    exclude_sidecars=("mesh.ply",))
     paths.append(rrd)
     with ctx.writer() as w:
         for i, row in enumerate(rows):

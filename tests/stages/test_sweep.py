@@ -34,7 +34,9 @@ def test_sweep_writes_rows_summary_and_report(tmp_path: Path, capsys: pytest.Cap
 
     printed = subprocess.run([rerun_exe(), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=120)
     assert printed.returncode == 0, printed.stderr
-    for entity in ("/world/tiny/mesh.ply", "/world/tiny-40-oracle/rollout/steps/path/0",
+    assert " - /world/tiny/mesh.ply - " not in printed.stdout, "the mesh's ceiling would hide the paths"
+    assert " - /maps/tiny/" in printed.stdout, "the scene's occupancy map is in the recording"
+    for entity in ("/world/tiny-40-oracle/rollout/steps/path/0",
                    "/world/tiny-40-oracle/rollout/steps/path/1"):
         assert f" - {entity} - " in printed.stdout, f"{entity} missing from the sweep's recording"
     assert [(x.env, x.db_size, x.method, x.episode) for x in rows] == [("tiny", 40, "oracle", 0),

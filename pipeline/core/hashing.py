@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import importlib
 import importlib.metadata
@@ -46,20 +47,148 @@ def digest_of_files(files: dict[str, dict[str, int | str]]) -> str:
     return h.hexdigest()
 
 
-@cache
-def source_hash(module: str) -> str:
-    """Hash of the Python source of a module, or of every ``.py`` file of a package (recursively)."""
-    spec = importlib.util.find_spec(module)
-    if spec is None or spec.origin is None:
-        raise ModuleNotFoundError(module)
+# The runner itself: how artefacts are produced and cached, not what they contain.
+CLOSURE_EXCLUDE = ("pipeline.core", "pipeline.cli", "pipeline.__main__")
+
+
+def _module_file(name: str) -> tuple[Path, bool] | None:
+    """``(source file, is package)`` of an importable module with Python source, else None."""
+    try:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError):  # a parent is not a package, or the name is not a module
+        return None
+    if spec is None or spec.origin is None or not spec.origin.endswith(".py"):
+        return None
     origin = Path(spec.origin)
-    files = sorted(origin.parent.rglob("*.py")) if origin.name == "__init__.py" else [origin]
-    h = hashlib.sha256()
-    for p in files:
-        h.update(p.relative_to(origin.parent).as_posix().encode())
-        h.update(b"\0")
-        h.update(p.read_bytes())
-    return h.hexdigest()
+    return origin, origin.name == "__init__.py"
+
+
+@cache
+def _parse(path: Path) -> ast.Module:
+    return ast.parse(path.read_bytes(), filename=str(path))
+
+
+def _absolute(node: ast.ImportFrom, package: str) -> str:
+    if not node.level:
+        return node.module or ""
+    parts = package.split(".")
+    parts = parts[: len(parts) - (node.level - 1)]
+    return ".".join(parts + ([node.module] if node.module else []))
+
+
+def _names_in(nodes: list[ast.AST]) -> set[str]:
+    return {n.id for node in nodes for n in ast.walk(node) if isinstance(n, ast.Name)}
+
+
+def _import_bindings(node: ast.Import | ast.ImportFrom, package: str) -> list[tuple[str, str, frozenset[str] | None]]:
+    """``(bound name, module, names or None)`` per alias of an import statement."""
+    if isinstance(node, ast.Import):
+        return [(a.asname or a.name.split(".")[0], a.name, None) for a in node.names]
+    base = _absolute(node, package)
+    return [(a.asname or a.name, base, None if a.name == "*" else frozenset([a.name])) for a in node.names]
+
+
+def _used_imports(path: Path, module: str, is_package: bool,
+                  names: frozenset[str] | None) -> list[tuple[str, frozenset[str] | None]]:
+    """``(module, names or None)`` for the imports a user of ``names`` from ``module`` can execute.
+
+    ``names`` None (the whole module is used): every import, inside functions too. Otherwise the used code is the
+    top-level functions and classes in ``names`` plus the top-level definitions they mention, transitively, and
+    the statements that run on import; an import counts when that code mentions the name it binds, or when it
+    sits inside a used definition. A name that is not a top-level function or class (a constant, a re-export)
+    makes the whole module count.
+    """
+    package = module if is_package else module.rpartition(".")[0]
+    tree = _parse(path)
+    defs = {n.name: n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))}
+    every = [(mod, used) for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))
+             for _, mod, used in _import_bindings(node, package)]
+    if names is None or any(n not in defs for n in names):
+        return every
+    todo, used_defs = list(names), set()
+    while todo:
+        name = todo.pop()
+        if name not in used_defs:
+            used_defs.add(name)
+            todo.extend(n for n in _names_in([defs[name]]) if n in defs and n not in used_defs)
+    refs = _names_in([defs[n] for n in used_defs])
+    top_imports: list[ast.Import | ast.ImportFrom] = []
+    for node in tree.body:
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            top_imports.append(node)
+        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            if node.name not in used_defs:
+                refs |= _names_in(list(node.decorator_list))
+        elif isinstance(node, ast.ClassDef):
+            if node.name not in used_defs:
+                refs |= _names_in([*node.decorator_list, *node.bases, *node.keywords])
+        else:  # if/try blocks, assignments, calls: run on import
+            top_imports.extend(n for n in ast.walk(node) if isinstance(n, (ast.Import, ast.ImportFrom)))
+            refs |= _names_in([node])
+    out = [(mod, used) for node in top_imports for bound, mod, used in _import_bindings(node, package)
+           if bound in refs]
+    out += [(mod, used) for name in sorted(used_defs) for node in ast.walk(defs[name])
+            if isinstance(node, (ast.Import, ast.ImportFrom)) for _, mod, used in _import_bindings(node, package)]
+    return out
+
+
+@cache
+def code_closure(roots: tuple[str, ...]) -> dict[str, str]:
+    """Source hashes of ``roots`` and of the modules they use, transitively, within their own top-level packages
+    and ``pipeline``: a stage's key changes when any helper it can execute changes.
+
+    A root counts whole (a package: all of its modules). A module reached through ``from m import f`` counts
+    with what runs on import plus the imports inside ``f`` and the top-level definitions ``f`` mentions; each
+    module counted contributes the hash of its whole file. Dynamic imports are not seen: declare such modules
+    in the stage's ``code``. The runner (:data:`CLOSURE_EXCLUDE`) is left out: it decides how artefacts are
+    stored, not what they contain.
+
+    Args:
+        roots: dotted module or package names (a stage's own module and its declared ``code``).
+
+    Returns:
+        ``{module name: sha256 of its source}``, sorted by name.
+
+    Raises:
+        ModuleNotFoundError: a root is not importable.
+    """
+    tops = {"pipeline"} | {r.split(".")[0] for r in roots}
+    todo: list[tuple[str, frozenset[str] | None]] = []
+    for root in roots:
+        found = _module_file(root)
+        if found is None:
+            raise ModuleNotFoundError(root)
+        origin, is_package = found
+        todo.append((root, None))
+        if is_package:
+            for p in sorted(origin.parent.rglob("*.py")):
+                rel = p.relative_to(origin.parent).with_suffix("").parts
+                rel = rel[:-1] if rel[-1] == "__init__" else rel
+                todo.append((".".join((root, *rel)), None))
+    hashes: dict[str, str] = {}
+    demanded: dict[str, frozenset[str] | None] = {}
+    while todo:
+        name, names = todo.pop()
+        if name.split(".")[0] not in tops or any(name == ex or name.startswith(ex + ".") for ex in CLOSURE_EXCLUDE):
+            continue
+        found = _module_file(name)
+        if found is None:
+            continue
+        origin, is_package = found
+        if name in demanded:
+            old = demanded[name]
+            if old is None or (names is not None and names <= old):
+                continue
+            names = None if names is None else names | old
+        demanded[name] = names
+        hashes[name] = sha256_file(origin)
+        parts = name.split(".")
+        todo.extend((".".join(parts[:i]), frozenset()) for i in range(1, len(parts)))  # their __init__ runs first
+        for mod, used in _used_imports(origin, name, is_package, names):
+            subs = frozenset() if used is None else frozenset(n for n in used if _module_file(f"{mod}.{n}"))
+            todo.extend((f"{mod}.{n}", None) for n in subs)
+            todo.append((mod, None if used is None else used - subs))
+    return dict(sorted(hashes.items()))
 
 
 # Distributions that provide the same import under different names.

@@ -23,12 +23,12 @@ from pipeline import __version__
 from pipeline.config import build_config, canonical_json, config_to_dict
 from pipeline.core.cache import Cache
 from pipeline.core.graph import Node, downstream, topo_order
-from pipeline.core.hashing import digest_of_files, library_version, source_hash, tree_files
+from pipeline.core.hashing import code_closure, digest_of_files, library_version, tree_files
 from pipeline.core.progress import log
 from pipeline.core.stage import Artefact, StageContext, StageSpec, get_stage, load_stages
 from pipeline.errors import InputError, PipelineError, StageFailed
 
-KEY_FORMAT = "1"
+KEY_FORMAT = "2"  # 2: "code" is the closure of imported modules, one hash per module
 
 
 def key_components(spec: StageSpec, cfg: Any, inputs: Mapping[str, Artefact]) -> dict[str, Any]:
@@ -37,7 +37,7 @@ def key_components(spec: StageSpec, cfg: Any, inputs: Mapping[str, Artefact]) ->
         "format": KEY_FORMAT,
         "stage": spec.name,
         "version": spec.version,
-        "code": {m: source_hash(m) for m in sorted(set(spec.code))},
+        "code": code_closure(tuple(sorted(set(spec.code)))),
         "config": config_to_dict(cfg),
         "inputs": {name: inputs[name].digest for name in sorted(inputs)},
         "libs": {lib: library_version(lib) for lib in sorted(set(spec.libs))},

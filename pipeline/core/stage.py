@@ -43,7 +43,8 @@ class StageSpec:
         config: frozen dataclass type of its config.
         deps: inputs as a function of the config: ``{input name: Dep}``.
         version: bumped by hand when results change for reasons the source hash cannot see.
-        code: modules/packages whose source is part of the cache key (the stage's own module always is).
+        code: modules/packages whose source is part of the cache key (the stage's own module always is), with
+            every module they import, transitively (:func:`pipeline.core.hashing.code_closure`).
         libs: distributions whose versions are part of the cache key.
         topics: ``{topic: schema}`` the main artefact must contain (checked after the run and when read).
         description: one line for ``pipeline ls``/``--help``.

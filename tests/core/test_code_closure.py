@@ -1,0 +1,99 @@
+"""The code part of a cache key: the closure of the modules a stage can execute, one hash per module."""
+
+from __future__ import annotations
+
+import sys
+import textwrap
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from pipeline.core.hashing import code_closure
+
+FILES = {
+    "__init__.py": "from cc_pkg.reexport import shout  # a re-export nobody here uses\n",
+    "reexport.py": "def shout():\n    return 'x'\n",
+    "stage.py": """
+        from cc_pkg.helpers import used
+        from . import rel
+
+
+        def run():
+            from cc_pkg import lazy
+            return used() + rel.VALUE + lazy.VALUE
+        """,
+    "helpers.py": """
+        import json  # outside the package: never followed
+
+
+        def used():
+            return _inner()
+
+
+        def _inner():
+            from cc_pkg import deep
+            return deep.VALUE
+
+
+        def unused():
+            from cc_pkg import other
+            return other.VALUE
+        """,
+    "rel.py": "VALUE = 1\n",
+    "lazy.py": "VALUE = 2\n",
+    "deep.py": "VALUE = 3\n",
+    "other.py": "VALUE = 4\n",
+}
+
+
+@pytest.fixture
+def pkg(tmp_path: Path) -> Iterator[Path]:
+    root = tmp_path / "cc_pkg"
+    root.mkdir()
+    for name, text in FILES.items():
+        (root / name).write_text(textwrap.dedent(text))
+    sys.path.insert(0, str(tmp_path))
+    code_closure.cache_clear()
+    yield root
+    sys.path.remove(str(tmp_path))
+    for name in [m for m in sys.modules if m.startswith("cc_pkg")]:
+        del sys.modules[name]
+    code_closure.cache_clear()
+
+
+def test_closure_follows_what_the_stage_can_execute(pkg: Path) -> None:
+    mods = set(code_closure(("cc_pkg.stage",)))
+    assert mods == {"cc_pkg", "cc_pkg.stage", "cc_pkg.helpers", "cc_pkg.rel", "cc_pkg.lazy", "cc_pkg.deep"}
+    assert "cc_pkg.other" not in mods  # only reachable from a function the stage never imports
+    assert "cc_pkg.reexport" not in mods  # the package __init__ runs, but its re-export is not used
+
+
+def test_editing_a_helper_changes_the_hash_and_an_unused_module_does_not(pkg: Path) -> None:
+    before = code_closure(("cc_pkg.stage",))
+    (pkg / "other.py").write_text("VALUE = 40\n")
+    code_closure.cache_clear()
+    assert code_closure(("cc_pkg.stage",)) == before
+    (pkg / "deep.py").write_text("VALUE = 30\n")
+    code_closure.cache_clear()
+    after = code_closure(("cc_pkg.stage",))
+    assert after["cc_pkg.deep"] != before["cc_pkg.deep"]
+    assert {k: v for k, v in after.items() if k != "cc_pkg.deep"} == {
+        k: v for k, v in before.items() if k != "cc_pkg.deep"}
+
+
+def test_a_package_root_counts_whole_and_a_missing_root_is_an_error(pkg: Path) -> None:
+    assert "cc_pkg.other" in code_closure(("cc_pkg",))
+    with pytest.raises(ModuleNotFoundError):
+        code_closure(("cc_pkg.nope",))
+
+
+def test_pipeline_stages_include_the_helpers_they_import() -> None:
+    from pipeline.core.stage import get_stage, load_stages
+
+    load_stages()
+    targets = code_closure(tuple(sorted(set(get_stage("targets").code))))
+    assert "pipeline.baselines.itg" in targets  # the ITG baseline is not in the stage's declared code
+    assert not any(m.startswith("pipeline.core") for m in targets)
+    sfm = code_closure(tuple(sorted(set(get_stage("sfm").code))))
+    assert "pipeline.sim.drives" not in sfm  # sfm reads explore's artefact, it never drives the robot

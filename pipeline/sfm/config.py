@@ -31,8 +31,9 @@ class SfmConfig:
         pair_max_neighbors: most proximity pairs per image (nearest first).
         pair_lookahead_m: look-at distance of the proximity test (0 = positions only).
         mapper: ``"incremental"`` (COLMAP) or ``"global"`` (GLOMAP).
-        num_threads: threads of feature extraction and matching (-1 = all cores); these stages give
-            identical results for any thread count.
+        num_threads: threads of feature extraction and matching (-1 = all cores). Usually identical for any
+            thread count, but not always: one CI run triangulated one point more with 2 threads than the
+            single-threaded golden copy. 1 (with ``mapper_num_threads`` 1) for bit-identical repeats.
         mapper_num_threads: threads of the mapper (-1 = all cores). 1 guarantees repeatable poses
             (same config + seed -> identical output); 2 threads gave identical output on 60 images too
             (COLMAP multi-threads bundle adjustment only above 50k residuals), unverified on big DBs.

@@ -51,6 +51,7 @@ def digest_of_files(files: dict[str, dict[str, int | str]]) -> str:
 CLOSURE_EXCLUDE = ("pipeline.core", "pipeline.cli", "pipeline.__main__")
 
 
+@cache
 def _module_file(name: str) -> tuple[Path, bool] | None:
     """``(source file, is package)`` of an importable module with Python source, else None."""
     try:
@@ -88,8 +89,9 @@ def _import_bindings(node: ast.Import | ast.ImportFrom, package: str) -> list[tu
     return [(a.asname or a.name, base, None if a.name == "*" else frozenset([a.name])) for a in node.names]
 
 
+@cache
 def _used_imports(path: Path, module: str, is_package: bool,
-                  names: frozenset[str] | None) -> list[tuple[str, frozenset[str] | None]]:
+                  names: frozenset[str] | None) -> tuple[tuple[str, frozenset[str] | None], ...]:
     """``(module, names or None)`` for the imports a user of ``names`` from ``module`` can execute.
 
     ``names`` None (the whole module is used): every import, inside functions too. Otherwise the used code is the
@@ -104,7 +106,7 @@ def _used_imports(path: Path, module: str, is_package: bool,
     every = [(mod, used) for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))
              for _, mod, used in _import_bindings(node, package)]
     if names is None or any(n not in defs for n in names):
-        return every
+        return tuple(every)
     todo, used_defs = list(names), set()
     while todo:
         name = todo.pop()
@@ -129,7 +131,7 @@ def _used_imports(path: Path, module: str, is_package: bool,
            if bound in refs]
     out += [(mod, used) for name in sorted(used_defs) for node in ast.walk(defs[name])
             if isinstance(node, (ast.Import, ast.ImportFrom)) for _, mod, used in _import_bindings(node, package)]
-    return out
+    return tuple(out)
 
 
 @cache

@@ -9,7 +9,14 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.core import hashing
 from pipeline.core.hashing import code_closure
+
+
+def _forget() -> None:
+    """Drop the memoised closures, module lookups and parses (the fixture package changes between tests)."""
+    for fn in (hashing.code_closure, hashing._module_file, hashing._parse, hashing._used_imports):
+        fn.cache_clear()
 
 FILES = {
     "__init__.py": "from cc_pkg.reexport import shout  # a re-export nobody here uses\n",
@@ -54,12 +61,12 @@ def pkg(tmp_path: Path) -> Iterator[Path]:
     for name, text in FILES.items():
         (root / name).write_text(textwrap.dedent(text))
     sys.path.insert(0, str(tmp_path))
-    code_closure.cache_clear()
+    _forget()
     yield root
     sys.path.remove(str(tmp_path))
     for name in [m for m in sys.modules if m.startswith("cc_pkg")]:
         del sys.modules[name]
-    code_closure.cache_clear()
+    _forget()
 
 
 def test_closure_follows_what_the_stage_can_execute(pkg: Path) -> None:
@@ -72,10 +79,10 @@ def test_closure_follows_what_the_stage_can_execute(pkg: Path) -> None:
 def test_editing_a_helper_changes_the_hash_and_an_unused_module_does_not(pkg: Path) -> None:
     before = code_closure(("cc_pkg.stage",))
     (pkg / "other.py").write_text("VALUE = 40\n")
-    code_closure.cache_clear()
+    _forget()
     assert code_closure(("cc_pkg.stage",)) == before
     (pkg / "deep.py").write_text("VALUE = 30\n")
-    code_closure.cache_clear()
+    _forget()
     after = code_closure(("cc_pkg.stage",))
     assert after["cc_pkg.deep"] != before["cc_pkg.deep"]
     assert {k: v for k, v in after.items() if k != "cc_pkg.deep"} == {

@@ -45,7 +45,7 @@ class _State:
     trails: dict[str, list[tuple[float, float, float]]] = field(default_factory=lambda: defaultdict(list))
     entities: set[str] = field(default_factory=set)
     color: tuple[int, int, int] = PALETTE[0]
-    closed: set[str] = field(default_factory=set)
+    logged: dict[str, int] = field(default_factory=dict)  # trail entity -> points in its last logged strip
 
 
 def _trail(st: _State, ent: str, point: tuple[float, float, float], color: Any = None) -> None:
@@ -54,8 +54,9 @@ def _trail(st: _State, ent: str, point: tuple[float, float, float], color: Any =
 
     trail = st.trails[ent]
     trail.append(point)
-    if len(trail) % TRAIL_EVERY == 1 or TRAIL_EVERY == 1:
+    if len(trail) - st.logged.get(ent, 0) >= TRAIL_EVERY or len(trail) == 1:
         _log(st, ent, rr.LineStrips3D([trail], colors=color))
+        st.logged[ent] = len(trail)
 
 
 def _close_trails(st: _State, prefix: str = "", color: Any = None) -> None:
@@ -63,11 +64,9 @@ def _close_trails(st: _State, prefix: str = "", color: Any = None) -> None:
     import rerun as rr
 
     for ent, trail in st.trails.items():
-        if not ent.startswith(prefix) or ent in st.closed:
-            continue
-        st.closed.add(ent)
-        if len(trail) % TRAIL_EVERY != 1 and TRAIL_EVERY != 1:
+        if ent.startswith(prefix) and st.logged.get(ent) != len(trail):
             _log(st, ent, rr.LineStrips3D([trail], colors=color))
+            st.logged[ent] = len(trail)
 
 
 def _ent(*parts: str) -> str:

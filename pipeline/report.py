@@ -74,8 +74,13 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def _sr_intervals(table: pl.DataFrame) -> list[tuple[float, float]]:
+    """The Wilson interval of each row of a summary table (successes recovered from its SR and n)."""
+    return [wilson_interval(round(sr * n), n) for sr, n in zip(table["SR"], table["n"], strict=True)]
+
+
 def _with_interval(table: pl.DataFrame) -> pl.DataFrame:
-    ci = [wilson_interval(round(sr * n), n) for sr, n in zip(table["SR"], table["n"], strict=True)]
+    ci = _sr_intervals(table)
     return table.insert_column(table.columns.index("SR") + 1,
                                pl.Series("SR 95% CI", [f"{lo:.2f}-{hi:.2f}" for lo, hi in ci]))
 
@@ -112,8 +117,7 @@ def _sr_plot(table: pl.DataFrame, path: Path) -> None:
         sub = table.filter(pl.col("env") == env)
         for method in sub["method"].unique(maintain_order=True).to_list():
             m = sub.filter(pl.col("method") == method).sort("db_size")
-            sizes, sr, n = m["db_size"].to_list(), m["SR"].to_list(), m["n"].to_list()
-            ci = [wilson_interval(round(s * k), k) for s, k in zip(sr, n, strict=True)]
+            sizes, sr, ci = m["db_size"].to_list(), m["SR"].to_list(), _sr_intervals(m)
             err = [[s - lo for s, (lo, _) in zip(sr, ci, strict=True)],
                    [hi - s for s, (_, hi) in zip(sr, ci, strict=True)]]
             ax.errorbar(sizes, sr, yerr=err, marker="o", capsize=3, label=method)

@@ -103,10 +103,9 @@ def _used_imports(path: Path, module: str, is_package: bool,
     package = module if is_package else module.rpartition(".")[0]
     tree = _parse(path)
     defs = {n.name: n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))}
-    every = [(mod, used) for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))
-             for _, mod, used in _import_bindings(node, package)]
     if names is None or any(n not in defs for n in names):
-        return tuple(every)
+        return tuple((mod, used) for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))
+                     for _, mod, used in _import_bindings(node, package))
     todo, used_defs = list(names), set()
     while todo:
         name = todo.pop()

@@ -23,35 +23,40 @@ def rows_frame(rows: list[pb.EvaluationRow]) -> pl.DataFrame:
         [{"env": r.env, "db_size": r.db_size, "method": r.method, "episode": r.episode, "success": r.success,
           "spl": r.spl, "pe_success": r.pe_success, "vf_success": r.vf_success, "path_length_m": r.path_length_m,
           "steps": r.steps, "storage_bytes": r.storage_bytes, "final_distance_m": r.final_distance_m,
-          "outcome": outcome_class(r.success, r.reason)} for r in rows],
+          "min_distance_m": r.min_distance_m, "outcome": outcome_class(r.success, r.reason)} for r in rows],
         schema={"env": pl.Utf8, "db_size": pl.Int64, "method": pl.Utf8, "episode": pl.Int64, "success": pl.Boolean,
                 "spl": pl.Float64, "pe_success": pl.Boolean, "vf_success": pl.Boolean, "path_length_m": pl.Float64,
                 "steps": pl.Int64, "storage_bytes": pl.Int64, "final_distance_m": pl.Float64,
-                "outcome": pl.Utf8})
+                "min_distance_m": pl.Float64, "outcome": pl.Utf8})
 
 
-OUTCOMES = ("reached, stopped", "reached at max_steps", "stopped early", "max_steps", "no targets")
+OUTCOMES = ("reached", "reached, stopped", "reached at max_steps", "stopped early", "max_steps", "no targets")
 
 
 def outcome_class(success: bool, reason: str) -> str:
     """How an episode ended, from the rollout's reason: one of :data:`OUTCOMES` (``""`` when unknown).
 
-    ``stopped early``: the navigator's stop rule fired outside the success radius (a false arrival).
+    ``reached``: the robot entered the success radius (``success_rule=reach``); ``stopped early``: the
+    navigator's stop rule fired outside the success radius (a false arrival).
     """
     if not reason:
         return ""
     if reason.startswith("targets:"):
         return "no targets"
+    if reason.startswith("reached"):
+        return "reached"
     if reason.startswith("navigator"):
         return "reached, stopped" if success else "stopped early"
     return "reached at max_steps" if success else "max_steps"
 
 
 def outcome_table(df: pl.DataFrame) -> pl.DataFrame:
-    """Per env, DB size and method: how many episodes ended each way, and the median final distance (m)."""
+    """Per env, DB size and method: how many episodes ended each way, and the median final and closest
+    distances to the goal (m)."""
     return (df.group_by(["env", "db_size", "method"], maintain_order=True)
             .agg(pl.len().alias("n"), *[(pl.col("outcome") == o).sum().alias(o) for o in OUTCOMES],
-                 pl.col("final_distance_m").median().alias("median final m"))
+                 pl.col("final_distance_m").median().alias("median final m"),
+                 pl.col("min_distance_m").median().alias("median closest m"))
             .sort(["env", "db_size", "method"]))
 
 
@@ -187,14 +192,18 @@ def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes:
              for (m, e), v in PAPER.items()]
     md = [f"# {title}", "", notes, "", "## Success rates (like the paper's Table I)", "",
           _md(_with_interval(table)), "",
-          "SR: reached within the success radius of the goal. SPL: success weighted by path length (geodesic "
+          "SR: reached within the success radius of the goal within the step limit (rollout.success_rule: "
+          "`reach`, the paper's rule, ends the episode on entering the radius; `stop` asks the robot to stop "
+          "inside it). SPL: success weighted by path length (geodesic "
           "shortest path from the simulator). PE-SR: start and goal poses both within the success radius and "
-          "30 deg (checked automatically against ground truth). VF-SR: NoMaD reached the final target node. "
+          "30 deg (checked automatically against ground truth). VF-SR: NoMaD reached the final target node "
+          "(its stop rule fired, or the robot reached the goal, which is the final node). "
           "SR 95% CI: Wilson score interval over the cell's episodes.", "", *coverage, "",
           "![SR](sr.png)", "",
           "## How episodes ended", "",
-          "`stopped early`: NoMaD's stop rule fired outside the success radius (a false arrival); `max_steps`: "
-          "still driving at the step limit; `no targets`: the method had nothing to follow (e.g. no plan).", "",
+          "`reached`: entered the success radius; `stopped early`: NoMaD's stop rule fired outside the success "
+          "radius (a false arrival); `max_steps`: still driving at the step limit; `no targets`: the method had "
+          "nothing to follow (e.g. no plan).", "",
           _md(outcome_table(df)), "",
           "## Episode by episode against gsplatvnm", "",
           "Every method of a cell runs the same episodes (same start, goal and goal image).", "",

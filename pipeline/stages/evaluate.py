@@ -1,4 +1,8 @@
-"""``evaluate``: SR, SPL, PE-SR, VF-SR, path length, steps and storage of one (env, DB size, method) cell."""
+"""``evaluate``: SR, SPL, PE-SR, VF-SR, path length, steps and storage of one (env, DB size, method) cell.
+
+VF-SR (the paper's target-following success: NoMaD reached the final node of its target sequence, which is the
+goal image) counts an episode when the navigator's goal-reached rule fired or the robot reached the goal region.
+"""
 
 from __future__ import annotations
 
@@ -69,9 +73,10 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
             row = pb.EvaluationRow(
                 timestamp=timestamp(o.episode * 1_000_000_000), env=env, db_size=db_size, method=cfg.method,
                 episode=o.episode, success=o.success, spl=o.spl,
-                pe_success=pe.get(o.episode, cfg.method == "oracle"), vf_success=reached.get(o.episode, False),
+                pe_success=pe.get(o.episode, cfg.method == "oracle"),
+                vf_success=reached.get(o.episode, False) or o.success,
                 path_length_m=o.path_length_m, steps=o.steps, sim_time_s=0.5 * o.steps, storage_bytes=storage,
-                final_distance_m=o.final_distance_m, reason=o.reason)
+                final_distance_m=o.final_distance_m, reason=o.reason, min_distance_m=o.min_distance_m)
             rows.append(row)
             w.write("/evaluate/rows", row, o.episode * 1_000_000_000)
         w.write("/evaluate/summary", pb.Scalars(timestamp=timestamp(0), values=summarize(rows)), 0)

@@ -2,9 +2,14 @@
 
 Per episode: the robot starts at the episode's start pose; every 0.5 s step renders the observation at the
 true pose, runs :class:`pipeline.vnm.navigate.Navigator` (closest-node localisation, DDPM waypoints, MPPI) and
-applies (v, w) with :class:`pipeline.sim.robot.RobotSim`, until the navigator's goal-reached rule fires or
-``max_steps``. Success = the final position within the success radius of the goal (ground truth); SPL =
+applies (v, w) with :class:`pipeline.sim.robot.RobotSim`, until the robot is within the success radius of the
+goal (``success_rule=reach``, the paper's "reaches the goal within a specified distance within 500 steps": the
+simulator ends the episode), the navigator's goal-reached rule fires (the robot stops) or ``max_steps``.
+With ``success_rule=stop`` the episode runs until the navigator stops or ``max_steps`` and succeeds when the final
+position is within the radius (a stricter, Habitat-style rule: the robot must also know it arrived). SPL =
 success x geodesic / max(geodesic, path length). An episode without usable targets is a recorded failure.
+The navigation loop runs torch single-threaded: its tensors are tiny and a second thread makes each control step
+about 4x slower on the 2-core CPU (``tools/bench_vnm.py --threads 1`` vs ``2``).
 
 Output ``rollout.mcap``: ``/rollout/steps`` (RolloutStep per step), ``/rollout/outcome`` (RolloutOutcome per
 episode), ``/rollout/observation`` and ``/rollout/subgoal`` (jpeg, frame ids ``episode/<i>`` and
@@ -47,14 +52,18 @@ DEFAULT_RADIUS = 0.5
 class RolloutConfig(CameraFields):
     """Args:
     max_steps: control steps (0.5 s each) before an episode is abandoned (paper: 500).
-    success_radius: success if the final position is within this distance of the goal (m); None: 1.0 m on
-        env `large`, else 0.5 m.
+    success_radius: success radius around the goal (m); None: 1.0 m on env `large`, else 0.5 m.
+    success_rule: reach (success as soon as the robot is within the radius; the episode ends there) or stop
+        (success if the position where the navigator stopped, or the last one, is within the radius).
     robot_radius: robot radius (m) of the traversability grid the robot moves on.
     odom_noise_v, odom_noise_w: multiplicative wheel-odometry noise.
     diffusion_samples: waypoint sets sampled per step.
     selection: which sample is tracked: first (VNT) or medoid.
     controller: mppi or pd (VNT's PD rule).
-    nav_radius: localisation window half-width (nodes).
+    nav_radius: localisation window half-width (nodes). 1 (NoMaD: 4): the robot moves at most 0.125 m per
+        step and targets are 0.5 m apart, so the closest node cannot really move more than one node per step;
+        a wider window lets a noisy distance head jump ahead (and stop early) or back to the start. Oracle
+        targets, success_rule=reach: 7/10 vs 5/10 on tiny and on small (datasets/checkpoints/README.md).
     nav_back_radius: nodes behind the last closest node in that window (-1: nav_radius, as in NoMaD).
     close_threshold: advance the subgoal when the closest node's predicted distance is below this.
     reach_threshold, reach_patience: goal-reached rule (predicted distance to the last node, ticks).
@@ -67,6 +76,7 @@ class RolloutConfig(CameraFields):
 
     max_steps: int = 500
     success_radius: float | None = None
+    success_rule: Literal["reach", "stop"] = "reach"
     robot_radius: float = 0.18
     grid_resolution: float = 0.05
     odom_noise_v: float = 0.02
@@ -74,7 +84,7 @@ class RolloutConfig(CameraFields):
     diffusion_samples: int = 8
     selection: Literal["first", "medoid"] = "first"
     controller: Literal["mppi", "pd"] = "mppi"
-    nav_radius: int = 4
+    nav_radius: int = 1
     nav_back_radius: int = -1
     close_threshold: float = 3.0
     reach_threshold: float = 3.0
@@ -128,6 +138,7 @@ class EpisodeResult:
     path_length_m: float
     geodesic_m: float
     final_distance_m: float
+    min_distance_m: float
     spl: float
     reason: str
     seconds: float  # wall clock (not written to the artefact)
@@ -188,22 +199,22 @@ def run_episode(
     t_base = i * block
     t0 = time.perf_counter()
 
-    def outcome(success: bool, steps: int, length: float, final: float, reason: str,
+    def outcome(success: bool, steps: int, length: float, final: float, closest: float, reason: str,
                 ctl_ms: float) -> EpisodeResult:
-        res = EpisodeResult(i, success, steps, length, float(episode.geodesic_m), final,
+        res = EpisodeResult(i, success, steps, length, float(episode.geodesic_m), final, closest,
                             spl(success, float(episode.geodesic_m), length), reason, time.perf_counter() - t0,
                             ctl_ms)
         t = seconds_to_ns(t_base)
         w.write("/rollout/outcome", pb.RolloutOutcome(
             timestamp=timestamp(t), episode=i, method=method, success=res.success, steps=res.steps,
             path_length_m=res.path_length_m, geodesic_m=res.geodesic_m, final_distance_m=res.final_distance_m,
-            spl=res.spl, reason=res.reason, sim_time_s=0.5 * res.steps), t)
+            min_distance_m=res.min_distance_m, spl=res.spl, reason=res.reason, sim_time_s=0.5 * res.steps), t)
         return res
 
     start_dist = float(np.hypot(*(np.array(start[:2]) - goal)))
     if targets is None or not targets.ok:
         why = "no target sequence" if targets is None else (targets.reason or "empty target sequence")
-        return outcome(False, 0, 0.0, start_dist, f"targets: {why}", 0.0)
+        return outcome(False, 0, 0.0, start_dist, start_dist, f"targets: {why}", 0.0)
     nav = Navigator(vnm.model, targets.images, _navigator_config(cfg, vnm, i))
     robot = RobotSim(grid, RobotConfig(radius=cfg.robot_radius, odom_noise_v=cfg.odom_noise_v,
                                        odom_noise_w=cfg.odom_noise_w),
@@ -212,7 +223,13 @@ def run_episode(
     ctl = 0.0
     reason = f"max_steps ({cfg.max_steps}) without reaching"
     steps = 0
+    dist = start_dist
+    closest = dist
+    reach = cfg.success_rule == "reach"
     for k in range(cfg.max_steps):
+        if reach and dist <= radius:
+            reason = f"reached: within {radius} m of the goal"
+            break
         pose = robot.pose
         odom = robot.odom
         obs = renderer.render_pose(*pose).rgb
@@ -238,11 +255,15 @@ def run_episode(
             reason = "navigator: goal reached"
             break
         length += robot.step(out.v, out.w).moved
-    final = float(np.hypot(*(np.array(robot.pose[:2]) - goal)))
-    success = final <= radius
+        dist = float(np.hypot(*(np.array(robot.pose[:2]) - goal)))
+        closest = min(closest, dist)
+    else:
+        if reach and dist <= radius:  # entered the region on the last step
+            reason = f"reached: within {radius} m of the goal"
+    success = dist <= radius
     if not success and reason.startswith("navigator"):
-        reason = f"navigator stopped {final:.2f} m from the goal (radius {radius} m)"
-    return outcome(success, steps, length, final, reason, 1000.0 * ctl / max(1, steps))
+        reason = f"navigator stopped {dist:.2f} m from the goal (radius {radius} m)"
+    return outcome(success, steps, length, dist, closest, reason, 1000.0 * ctl / max(1, steps))
 
 
 def _deps(cfg: RolloutConfig) -> dict[str, Dep]:
@@ -256,6 +277,7 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
     from pipeline.sim.render import Renderer
     from pipeline.stages.targets import read_targets
     from pipeline.stages.vnm import load_vnm
+    from pipeline.vnm.threads import single_thread
 
     scene = load_scene(ctx.input("scene"))
     with ctx.input("scene").open() as r:
@@ -270,7 +292,7 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
     renderer = Renderer(scene, cfg.camera())
     radius = success_radius_for(env_name, cfg.success_radius)
     results: list[EpisodeResult] = []
-    with ctx.writer() as w, ctx.progress(len(episodes), f"rollout ({method or 'targets'})") as advance:
+    with single_thread(), ctx.writer() as w, ctx.progress(len(episodes), f"rollout ({method or 'targets'})") as advance:
         w.write("/camera/calibration",
                 fx.camera_calibration(renderer.K, cfg.width, cfg.height, 0, "camera"), 0)
         for ep in episodes:
@@ -289,6 +311,7 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
         control_ms = float(np.mean([r.control_ms for r in ran])) if ran else 0.0
         w.write("/rollout/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=summary), 0)
         w.add_metadata(ROLLOUT_METADATA, {"env": env_name, "method": method, "success_radius_m": radius,
+                                          "success_rule": cfg.success_rule,
                                           "metres_per_unit": vnm.metres_per_unit, **summary})
     ctx.log(f"{env_name}/{method}: SR {summary['success_rate']:.2f}, SPL {summary['spl']:.2f} over "
             f"{len(results)} episodes, control step (VNM + MPPI) {control_ms:.0f} ms")

@@ -192,6 +192,7 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
     import torch
 
     from pipeline.vnm.model import count_parameters
+    from pipeline.vnm.threads import single_thread
     from pipeline.vnm.train import TrainConfig, TrainStep, evaluate_loss, train
 
     t0 = time.time()
@@ -226,7 +227,9 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
                 raise InputError(f"vnm.init: {e}") from None
             if init.config != tcfg.model:
                 raise ConfigError(f"vnm.init: {cfg.init} is not a '{cfg.model}' model (set vnm.model to match)")
-        with ctx.progress(cfg.steps, f"vnm training ({cfg.model})") as advance:
+        # One torch thread: the batches are small and a second thread makes a step ~3x slower on 2 cores
+        # (tools/bench_vnm.py, train samples/s).
+        with single_thread(), ctx.progress(cfg.steps, f"vnm training ({cfg.model})") as advance:
             model, curve = train(trajs, tcfg, on_step=on_step, init=init)
         final = evaluate_loss(model, trajs, tcfg)
         ws = tcfg.data.waypoint_spacing

@@ -64,11 +64,13 @@ def test_wilson_interval_matches_known_values() -> None:
 
 
 def _row(env: str, db: int, method: str, episode: int, success: bool) -> pb.EvaluationRow:
-    reason = "navigator: goal reached" if success else ("max_steps (10) without reaching" if episode % 2 else
-                                                        "navigator stopped 2.00 m from the goal (radius 0.5 m)")
+    won = "reached: within 0.5 m of the goal" if episode == 0 else "navigator: goal reached"
+    reason = won if success else ("max_steps (10) without reaching" if episode % 2 else
+                                  "navigator stopped 2.00 m from the goal (radius 0.5 m)")
     return pb.EvaluationRow(env=env, db_size=db, method=method, episode=episode, success=success,
                             spl=0.5 * success, pe_success=True, vf_success=success, path_length_m=3.0, steps=10,
-                            final_distance_m=0.2 if success else 2.0, reason=reason)
+                            final_distance_m=0.2 if success else 2.0, reason=reason,
+                            min_distance_m=0.2 if success else 0.5 * episode)
 
 
 def test_report_pairs_methods_episode_by_episode_and_lists_missing_cells(tmp_path: Path) -> None:
@@ -90,8 +92,8 @@ def test_report_pairs_methods_episode_by_episode_and_lists_missing_cells(tmp_pat
     assert "| small | 300 | gsplatvnm | 4 | 0.50 | 0.15-0.85 |" in md
     assert "not in this report: small/500" in md
     ends = outcome_table(df).filter(pl.col("method") == "gsplatvnm").row(0, named=True)
-    assert (ends["reached, stopped"], ends["stopped early"], ends["max_steps"], ends["median final m"]) == (
-        2, 1, 1, pytest.approx(1.1))
+    assert (ends["reached"], ends["reached, stopped"], ends["stopped early"], ends["max_steps"]) == (1, 1, 1, 1)
+    assert (ends["median final m"], ends["median closest m"]) == (pytest.approx(1.1), pytest.approx(0.6))
 
 
 def test_sweep_maps_large_dbs_with_the_global_mapper() -> None:

@@ -137,9 +137,9 @@ TINY_ORACLE = ["-p", "env=tiny", "-p", "method=oracle", "-p", "trials=5", "-p", 
                "-p", "height=90", "-p", "max_steps=300"]
 
 
-# The shipped checkpoint reaches the goal in 2 of these 5 held-out episodes (3 of 10, datasets/checkpoints/
-# README.md); the others wander or stop early. The test asks for at least one full success, with every check
-# that a success must pass, and for honest bookkeeping of the rest.
+# The shipped checkpoint reaches the goal region in most of these 5 held-out episodes (datasets/checkpoints/
+# README.md); the others wander or stop early. The test asks for at least one success, with every check that a
+# success must pass, and for honest bookkeeping of the rest, under both success rules.
 def test_rollout_on_tiny_follows_ground_truth_targets_to_the_goal(tmp_path: Path,
                                                                   capsys: pytest.CaptureFixture[str]) -> None:
     cache = tmp_path / "c"
@@ -150,15 +150,28 @@ def test_rollout_on_tiny_follows_ground_truth_targets_to_the_goal(tmp_path: Path
         steps = r.read_all("/rollout/steps", pb.RolloutStep)
         assert r.counts["/rollout/observation"] == len(steps) == sum(o.steps for o in outs)
         summary = r.first("/rollout/summary", pb.Scalars).values
+        assert r.metadata()["gsplatvnm.rollout"]["success_rule"] == "reach"
     assert len(outs) == 5 and all(o.method == "oracle" and o.geodesic_m >= 2.0 for o in outs)
     wins = [o for o in outs if o.success]
-    assert wins, "no episode reached the goal: " + "; ".join(f"{o.reason}, {o.final_distance_m:.2f} m" for o in outs)
-    for o in wins:
-        ep = [s for s in steps if s.episode == o.episode]
-        assert o.final_distance_m <= 0.5 and ep[-1].reached and 0.0 < o.spl <= 1.0
+    assert wins, "no episode reached the goal: " + "; ".join(f"{o.reason}, {o.min_distance_m:.2f} m" for o in outs)
+    for o in wins:  # the simulator ended the episode on entering the radius
+        assert o.reason == "reached: within 0.5 m of the goal" and o.final_distance_m <= 0.5
+        assert o.min_distance_m == pytest.approx(o.final_distance_m) and 0.0 < o.spl <= 1.0
         assert o.spl == pytest.approx(o.geodesic_m / max(o.geodesic_m, o.path_length_m))
-        assert ep[-1].closest_node == max(s.closest_node for s in ep), "did not localise at the goal node"
     for o in outs:
-        if not o.success:
-            assert o.spl == 0.0 and (o.final_distance_m > 0.5 or o.steps == 300)
+        if not o.success:  # never inside the radius
+            assert o.spl == 0.0 and o.min_distance_m > 0.5 and o.final_distance_m >= o.min_distance_m
     assert summary["success_rate"] == pytest.approx(len(wins) / 5) and summary["success_radius_m"] == 0.5
+
+    # success_rule=stop: the robot must also stop inside the radius; passing through it is not enough.
+    stop = [*TINY_ORACLE, "-p", "trials=2", "-p", "success_rule=stop"]
+    assert main(["run", "rollout", *stop, "--cache", str(cache)]) == 0
+    with McapReader(Path(_show("rollout", cache, stop, capsys)["artefact"]), ROLLOUT_TOPICS) as r:
+        outs = r.read_all("/rollout/outcome", pb.RolloutOutcome)
+        steps = r.read_all("/rollout/steps", pb.RolloutStep)
+    assert len(outs) == 2
+    for o in outs:
+        last = [s for s in steps if s.episode == o.episode][-1]
+        assert o.success == (o.final_distance_m <= 0.5) and o.min_distance_m <= o.final_distance_m + 1e-9
+        assert o.reason.startswith("navigator") == last.reached and not o.reason.startswith("reached")
+        assert o.steps == 300 or last.reached

@@ -120,12 +120,17 @@ def _sr_plot(table: pl.DataFrame, path: Path) -> None:
     fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(4.5 * max(1, len(envs)), 3.4), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=False):
         sub = table.filter(pl.col("env") == env)
-        for method in sub["method"].unique(maintain_order=True).to_list():
+        methods = sub["method"].unique(maintain_order=True).to_list()
+        all_sizes = sorted(set(sub["db_size"].to_list()))
+        step = 0.015 * max(all_sizes)  # methods side by side, so that tied SRs do not hide each other
+        for j, method in enumerate(methods):
             m = sub.filter(pl.col("method") == method).sort("db_size")
             sizes, sr, ci = m["db_size"].to_list(), m["SR"].to_list(), _sr_intervals(m)
             err = [[s - lo for s, (lo, _) in zip(sr, ci, strict=True)],
                    [hi - s for s, (_, hi) in zip(sr, ci, strict=True)]]
-            ax.errorbar(sizes, sr, yerr=err, marker="o", capsize=3, label=method)
+            x = [d + (j - (len(methods) - 1) / 2) * step for d in sizes]
+            ax.errorbar(x, sr, yerr=err, marker="o", capsize=3, label=method)
+        ax.set_xticks(all_sizes)
         ax.set_title(f"SR vs DB size, {env} (95% Wilson)")
         ax.set_xlabel("DB images")
         ax.set_ylim(-0.05, 1.05)

@@ -26,6 +26,7 @@ from pipeline.core.graph import Node, downstream, topo_order
 from pipeline.core.hashing import code_closure, digest_of_files, library_version, tree_files
 from pipeline.core.progress import log
 from pipeline.core.stage import Artefact, StageContext, StageSpec, get_stage, load_stages
+from pipeline.core.threads import settle_threads
 from pipeline.errors import InputError, PipelineError, StageFailed
 
 KEY_FORMAT = "2"  # 2: "code" is the closure of imported modules, one hash per module
@@ -115,6 +116,7 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
                     "libs": comps["libs"],
                 }
                 ctx = StageContext(spec, cfg, inputs, staging, meta)
+                settle_threads()  # same torch/numba thread state whatever this process ran before
                 spec.fn(ctx, cfg)
                 main = staging / spec.artefact_name
                 if not main.is_file():

@@ -2,13 +2,14 @@
 
 Usage::
 
-    OMP_WAIT_POLICY=PASSIVE .venv/bin/python tools/bench_vnm.py [--threads 2] [--ticks 10] [--radius 4]
-        [--samples 8] [--train-steps 3] [--batch 16]
+    OMP_WAIT_POLICY=PASSIVE .venv/bin/python tools/bench_vnm.py [--threads 1,2] [--ticks 10] [--radius 4]
+        [--samples 8] [--train-steps 3] [--batch 16] [--configs lite,small]
 
-Prints one table: per configuration, the median time of a full ``Navigator.step`` (context queue, windowed
-localisation over 2 radius + 1 targets, DDPM sampling of 8 waypoint sets, MPPI), its parts, the ratio to
-the 100 ms goal, and training samples/s. Each time is given as wall clock and as CPU time / threads (what
-the step would take on otherwise idle cores; the wall clock is inflated when other jobs share the cores).
+Prints one table: per configuration and torch thread count, the median time of a full ``Navigator.step``
+(context queue, windowed localisation over 2 radius + 1 targets, DDPM sampling of 8 waypoint sets, MPPI), its
+parts, the ratio to the 100 ms goal, the wall-clock ratio to the first thread count, and training samples/s.
+Each time is given as wall clock and as CPU time / threads (what the step would take on otherwise idle cores;
+the wall clock is inflated when other jobs share the cores).
 Synthetic images; weights are random (speed does not depend on them). For ``lite`` the frozen trunk's features
 are computed once per training frame before the first step (not in samples/s) and once per target and per
 camera frame in the navigator (in the control step).
@@ -91,45 +92,51 @@ def time_training(cfg: NomadConfig, steps: int, batch: int) -> tuple[float, floa
 def main() -> None:
     """Run the benchmark and print the table."""
     ap = argparse.ArgumentParser(description="VNM control-step and training benchmark")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", default="1,2", help="torch thread counts to compare, comma-separated")
+    ap.add_argument("--configs", default="", help="subset of: full, small, small96, lite (default all)")
     ap.add_argument("--ticks", type=int, default=10)
     ap.add_argument("--radius", type=int, default=4)
     ap.add_argument("--samples", type=int, default=8)
     ap.add_argument("--train-steps", type=int, default=3)
     ap.add_argument("--batch", type=int, default=16)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    threads = [int(t) for t in args.threads.split(",") if t.strip()]
     configs = {
-        "full (nomad.yaml, 96x96)": NomadConfig(),
-        "small (64x64)": NomadConfig.small(),
-        "small @ 96x96": replace(NomadConfig.small(), image_size=(96, 96)),
-        "lite (frozen Lite0, 112x64)": NomadConfig.lite(),
+        "full": ("full (nomad.yaml, 96x96)", NomadConfig()),
+        "small": ("small (64x64)", NomadConfig.small()),
+        "small96": ("small @ 96x96", replace(NomadConfig.small(), image_size=(96, 96))),
+        "lite": ("lite (frozen Lite0, 112x64)", NomadConfig.lite()),
     }
+    chosen = [c.strip() for c in args.configs.split(",") if c.strip()] or list(configs)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
-        f"torch {torch.__version__}, threads {torch.get_num_threads()}, load average {load:.1f}, "
-        f"window {2 * args.radius + 1} targets, {args.samples} samples x 10 DDPM steps, MPPI 512 x 8; "
-        "cells: wall / CPU-per-thread"
+        f"torch {torch.__version__}, load average {load:.1f}, window {2 * args.radius + 1} targets, "
+        f"{args.samples} samples x 10 DDPM steps, MPPI 512 x 8; cells: wall / CPU-per-thread"
     )
     print(
-        f"| config | params (M) | control step ms | ratio to {GOAL_MS:.0f} ms (CPU) | localise ms | "
-        "sample ms | MPPI ms | train samples/s |"
+        f"| config | threads | params (M) | control step ms | ratio to {GOAL_MS:.0f} ms (CPU) | step vs "
+        f"{threads[0]} thread(s) (wall) | localise ms | sample ms | MPPI ms | train samples/s |"
     )
-    print("|" + "---|" * 8)
-    for name, cfg in configs.items():
-        c = time_control(cfg, args.ticks, args.radius, args.samples)
-        batch = args.batch if cfg != NomadConfig() else max(2, args.batch // 2)
-        sps = time_training(cfg, args.train_steps, batch)
+    print("|" + "---|" * 10)
+    for key in chosen:
+        name, cfg = configs[key]
+        first = None
+        for n in threads:
+            torch.set_num_threads(n)
+            c = time_control(cfg, args.ticks, args.radius, args.samples)
+            batch = args.batch if cfg != NomadConfig() else max(2, args.batch // 2)
+            sps = time_training(cfg, args.train_steps, batch)
+            first = first or c["step"][0]
 
-        def cell(k: str, c: dict[str, tuple[float, float]] = c) -> str:
-            return f"{c[k][0]:.1f} / {c[k][1]:.1f}"
+            def cell(k: str, c: dict[str, tuple[float, float]] = c) -> str:
+                return f"{c[k][0]:.1f} / {c[k][1]:.1f}"
 
-        print(
-            f"| {name} | {count_parameters(build_model_seeded(cfg, 0)) / 1e6:.2f} | {cell('step')} | "
-            f"{c['step'][1] / GOAL_MS:.2f} | {cell('localise')} | {cell('sample')} | {cell('mppi')} | "
-            f"{sps[0]:.1f} / {sps[1]:.1f} |",
-            flush=True,
-        )
+            print(
+                f"| {name} | {n} | {count_parameters(build_model_seeded(cfg, 0)) / 1e6:.2f} | {cell('step')} | "
+                f"{c['step'][1] / GOAL_MS:.2f} | {c['step'][0] / first:.2f} | {cell('localise')} | "
+                f"{cell('sample')} | {cell('mppi')} | {sps[0]:.1f} / {sps[1]:.1f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

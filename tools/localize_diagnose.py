@@ -1,0 +1,111 @@
+"""Why did a start/goal pose search fail: the search, or the map?
+
+For every query of a cached ``localize`` artefact, renders the splat at the estimate and at the true pose
+(mapped into the splat frame through the evaluation-only Sim(3) to ground truth) and scores both against the
+query image with the stage's perceptual loss. A failed query whose true pose scores *better* than its estimate is
+a **search** failure (more trials or another seeding would help); one whose true pose scores worse is a **map**
+failure (the splat does not render that view well enough; more DB images or training would help).
+
+Usage::
+
+    OMP_WAIT_POLICY=PASSIVE .venv/bin/python tools/localize_diagnose.py --cache DIR [-p env=small -p db_size=300
+        -p trials=10 ...]
+
+Prints one Markdown table (one row per query) and the counts of each verdict. The parameters must name the
+cached ``localize`` target exactly as it was run (the stage is not re-run; a missing target is an error).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the diagnosis; returns the exit code."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cache", required=True)
+    ap.add_argument("-p", dest="params", action="append", default=[], metavar="KEY=VALUE")
+    args = ap.parse_args(argv)
+
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    from pipeline.core.cache import Cache
+    from pipeline.core.graph import resolve
+    from pipeline.core.runner import Runner
+    from pipeline.core.stage import load_stages
+    from pipeline.errors import PipelineError
+    from pipeline.geometry import matrix_to_pose2d
+    from pipeline.io import messages as fx
+    from pipeline.io.mcap_io import McapReader
+    from pipeline.io.schemas import pb
+    from pipeline.nav.perceptual import EfficientNetPerceptual
+    from pipeline.stages.common import resize_rgb
+    from pipeline.stages.localize import LocalizeConfig, splat_camera, world_from_splat
+    from pipeline.stages.splat import load_splat, to_metric
+
+    try:
+        load_stages()
+        params = dict(p.split("=", 1) for p in args.params)
+        root = resolve("localize", params)
+        cache = Cache(args.cache)
+        keys = {id(item.node): item.key for item in Runner(cache, None).plan(root)}
+        nodes = {"localize": root, **{n: root.inputs[n] for n in ("splat", "episodes", "sfm")}}
+        arts = {}
+        for name, node in nodes.items():
+            key = keys.get(id(node))
+            art = cache.lookup(key) if key else None
+            if art is None:
+                raise PipelineError(f"{name} is not cached in {args.cache} for these parameters")
+            arts[name] = art
+    except (PipelineError, ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    cfg = root.config
+    assert isinstance(cfg, LocalizeConfig)
+    with McapReader(arts["splat"].mcap) as r:
+        act = load_splat(r).activated()
+        cam = splat_camera(r, cfg, cfg.render_scale)
+    with McapReader(arts["sfm"].mcap) as r:
+        world_from = world_from_splat(r)
+    with McapReader(arts["episodes"].mcap) as r:
+        images = {role: {int(m.frame_id.split("/")[1]): fx.decode_image(m)
+                         for m in r.read_all(f"/episodes/{role}_image", CompressedImage)} for role in ("start", "goal")}
+    with McapReader(arts["localize"].mcap) as r:
+        estimates = r.read_all("/localize/estimates", pb.PoseEstimate)
+
+    def to_world(q: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.array(matrix_to_pose2d(to_metric(world_from, cam.rig.T_world_cam(q[None])[0])))
+
+    # The splat-to-world map of planar poses is a planar similarity: invert it from three probes.
+    p0, px, py = (to_world(np.array(v, dtype=np.float64)) for v in ([0, 0, 0], [1, 0, 0], [0, 1, 0]))
+    lin = np.stack([px[:2] - p0[:2], py[:2] - p0[:2]], axis=1)
+
+    def to_splat(x: float, y: float, yaw: float) -> NDArray[np.float64]:
+        xy = np.linalg.solve(lin, np.array([x, y]) - p0[:2])
+        yaw0 = to_world(np.array([xy[0], xy[1], 0.0]))[2]
+        return np.array([xy[0], xy[1], yaw - yaw0])
+
+    metric = EfficientNetPerceptual()
+    counts = {"ok": 0, "search": 0, "map": 0}
+    print("| episode | role | PE ok | loss at estimate | loss at truth | verdict |")
+    print("|---|---|---|---|---|---|")
+    for e in estimates:
+        truth = to_splat(e.truth.x, e.truth.y, e.truth.yaw)
+        est = np.array([e.estimate.x, e.estimate.y, e.estimate.yaw])
+        target = resize_rgb(images[e.role][e.episode], cam.width, cam.height)
+        loss_est, loss_truth = metric.distance(target, cam.render(act, np.stack([est, truth])))
+        verdict = "ok" if e.pe_success else ("search" if loss_truth < loss_est else "map")
+        counts[verdict] += 1
+        print(f"| {e.episode} | {e.role} | {'yes' if e.pe_success else 'no'} | {loss_est:.3f} | {loss_truth:.3f} | "
+              f"{verdict} |")
+    print(f"\n{counts['ok']} found, {counts['search']} search failures (the truth scores better), "
+          f"{counts['map']} map failures (the truth scores worse than the wrong estimate)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -192,6 +192,24 @@ def code_closure(roots: tuple[str, ...]) -> dict[str, str]:
     return dict(sorted(hashes.items()))
 
 
+def changed_since(code: dict[str, str]) -> list[str]:
+    """The source files of ``code`` (a :func:`code_closure` result) whose contents differ from it now.
+
+    :func:`code_closure` is memoised per process, so a key describes the sources as they were when the process
+    first hashed them. A file edited after that can still be imported (lazily, inside a stage function) and run
+    under the old key; the runner checks this after each stage and refuses to cache such an artefact.
+
+    Returns:
+        The paths (as strings) of the modules whose file changed or vanished, sorted.
+    """
+    out = []
+    for name, digest in code.items():
+        found = _module_file(name)
+        if found is None or not found[0].is_file() or sha256_file(found[0]) != digest:
+            out.append(str(found[0]) if found else name)
+    return sorted(out)
+
+
 # Distributions that provide the same import under different names.
 _ALIASES = {"open3d": ("open3d", "open3d-cpu")}
 

@@ -23,7 +23,7 @@ from pipeline import __version__
 from pipeline.config import build_config, canonical_json, config_to_dict
 from pipeline.core.cache import Cache
 from pipeline.core.graph import Node, downstream, topo_order
-from pipeline.core.hashing import code_closure, digest_of_files, library_version, tree_files
+from pipeline.core.hashing import changed_since, code_closure, digest_of_files, library_version, tree_files
 from pipeline.core.progress import log
 from pipeline.core.stage import Artefact, StageContext, StageSpec, get_stage, load_stages
 from pipeline.core.threads import settle_threads
@@ -118,6 +118,11 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
                 ctx = StageContext(spec, cfg, inputs, staging, meta)
                 settle_threads()  # same torch/numba thread state whatever this process ran before
                 spec.fn(ctx, cfg)
+                stale = changed_since(comps["code"])
+                if stale:
+                    raise PipelineError(
+                        f"source changed while the run was going on: {', '.join(stale)}; the artefact would be "
+                        "cached under the key of other code, so it is not (run again)")
                 main = staging / spec.artefact_name
                 if not main.is_file():
                     raise RuntimeError(f"stage wrote no {spec.artefact_name}")

@@ -215,3 +215,50 @@ def test_config_file_and_qualified_overrides(cache_dir: Path, tmp_path: Path) ->
     with McapReader(Path(show["artefact"])) as r:
         (msg,) = r.read_all("/fx/sum", pb.Scalars)
     assert msg.values["sum"] == pytest.approx(0.5 * 2 * (0 + 1 + 2 + 3))
+
+
+EDIT_STAGE = '''
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.core.stage import stage
+from pipeline.io.mcap_io import timestamp
+from pipeline.io.schemas import pb
+from edit_pkg import helper
+
+
+@dataclass(frozen=True)
+class EditConfig:
+    marker: str = ""  # while this file exists, the stage "saves an edit" of its helper as it runs
+
+
+@stage("fx_edit", config=EditConfig, topics={"/fx/values": "gsplatvnm.Scalars"}, description="fixture: edits")
+def fx_edit(ctx, cfg):
+    marker = Path(cfg.marker)
+    if marker.exists():
+        marker.unlink()
+        path = Path(helper.__file__)
+        path.write_text(path.read_text() + "# edited while running\\n")
+    with ctx.writer() as w:
+        w.write("/fx/values", pb.Scalars(timestamp=timestamp(0), values={"v": helper.value()}), 0)
+'''
+
+
+def test_a_source_edit_during_the_run_caches_nothing(cache_dir: Path, tmp_path: Path) -> None:
+    pkg = tmp_path / "plug" / "edit_pkg"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "helper.py").write_text("def value():\n    return 1.0\n")
+    (pkg / "stage.py").write_text(EDIT_STAGE)
+    marker = tmp_path / "edit-now"
+    marker.write_text("")
+    env = cli_env(GSPLATVNM_PLUGINS="edit_pkg.stage", PYTHONPATH=f"{tmp_path / 'plug'}{os.pathsep}{ROOT}")
+    cmd = [sys.executable, "-m", "pipeline", "run", "fx_edit", "-p", f"marker={marker}", "--cache", str(cache_dir)]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    err = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
+    assert proc.returncode == 1 and len(err) == 1, proc.stderr
+    assert "source changed" in err[0] and "helper.py" in err[0]
+    assert _published(cache_dir, "fx_edit") == [] and list((cache_dir / "staging").iterdir()) == []
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr  # the edit is on disk now and in the key
+    assert len(_published(cache_dir, "fx_edit")) == 1

@@ -33,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
+    from pipeline.config import parse_assignments
     from pipeline.core.cache import Cache
     from pipeline.core.graph import resolve
     from pipeline.core.runner import Runner
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         load_stages()
-        params = dict(p.split("=", 1) for p in args.params)
+        params = parse_assignments(args.params)
         root = resolve("localize", params)
         cache = Cache(args.cache)
         keys = {id(item.node): item.key for item in Runner(cache, None).plan(root)}
@@ -61,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             if art is None:
                 raise PipelineError(f"{name} is not cached in {args.cache} for these parameters")
             arts[name] = art
-    except (PipelineError, ValueError, KeyError) as e:
+    except PipelineError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     cfg = root.config

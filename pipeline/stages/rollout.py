@@ -227,8 +227,7 @@ def run_episode(
     closest = dist
     reach = cfg.success_rule == "reach"
     for k in range(cfg.max_steps):
-        if reach and dist <= radius:
-            reason = f"reached: within {radius} m of the goal"
+        if reach and dist <= radius:  # the simulator ends the episode on arrival
             break
         pose = robot.pose
         odom = robot.odom
@@ -257,10 +256,9 @@ def run_episode(
         length += robot.step(out.v, out.w).moved
         dist = float(np.hypot(*(np.array(robot.pose[:2]) - goal)))
         closest = min(closest, dist)
-    else:
-        if reach and dist <= radius:  # entered the region on the last step
-            reason = f"reached: within {radius} m of the goal"
     success = dist <= radius
+    if reach and success:
+        reason = f"reached: within {radius} m of the goal"
     if not success and reason.startswith("navigator"):
         reason = f"navigator stopped {dist:.2f} m from the goal (radius {radius} m)"
     return outcome(success, steps, length, dist, closest, reason, 1000.0 * ctl / max(1, steps))

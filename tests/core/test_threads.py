@@ -7,6 +7,8 @@ import sys
 
 import pytest
 
+from tests.conftest import ROOT
+
 SCRIPT = """
 import numba, numpy as np, torch
 from pipeline.core.threads import settle_threads
@@ -29,7 +31,7 @@ print(torch.get_num_threads())
 
 def _threads_after_kernel(settle: bool) -> int:
     out = subprocess.run([sys.executable, "-c", SCRIPT.format(settle=settle)], capture_output=True, text=True,
-                         check=True, env={"NUMBA_NUM_THREADS": "2", "OMP_WAIT_POLICY": "PASSIVE",
+                         check=True, cwd=ROOT, env={"NUMBA_NUM_THREADS": "2", "OMP_WAIT_POLICY": "PASSIVE",
                                           "PATH": "/usr/bin:/bin"})
     return int(out.stdout.strip().splitlines()[-1])
 

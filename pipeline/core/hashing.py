@@ -26,6 +26,44 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+# sha256 of each source file as this process first read it (see snapshot_sources).
+_SEEN_SOURCES: dict[str, str] = {}
+
+
+def source_hash(path: Path) -> str:
+    """sha256 of a source file as this process first saw it (a key describes the code the process loaded)."""
+    key = str(Path(path).resolve())
+    if key not in _SEEN_SOURCES:
+        _SEEN_SOURCES[key] = sha256_file(Path(path))
+    return _SEEN_SOURCES[key]
+
+
+def snapshot_sources(packages: tuple[str, ...]) -> None:
+    """Record the hash of every source file of ``packages`` now, before the stages import them lazily.
+
+    Stage functions import their helpers when they first run, which can be long after the process started
+    (a worker of a sweep lives for hours). The cache key of a stage uses these first-seen hashes, so it
+    describes the code the process loaded; :func:`changed_since` then catches any file edited since, whether
+    it was imported before or after the edit. Without the snapshot, a module imported before an edit ran under
+    a key hashed after it (an artefact cached under the key of code that did not run).
+
+    Args:
+        packages: top-level package names (``pipeline`` and plugin packages); unknown ones are skipped.
+    """
+    for name in packages:
+        try:
+            spec = importlib.util.find_spec(name)
+        except (ImportError, ValueError):
+            continue
+        if spec is None or spec.origin is None or not spec.submodule_search_locations:
+            if spec is not None and spec.origin and spec.origin.endswith(".py"):
+                source_hash(Path(spec.origin))
+            continue
+        for loc in spec.submodule_search_locations:
+            for f in sorted(Path(loc).rglob("*.py")):
+                source_hash(f)
+
+
 def tree_files(root: Path, exclude: tuple[str, ...] = ()) -> dict[str, dict[str, int | str]]:
     """``{relative posix path: {"sha256", "bytes"}}`` for every regular file under ``root``."""
     out: dict[str, dict[str, int | str]] = {}
@@ -182,7 +220,7 @@ def code_closure(roots: tuple[str, ...]) -> dict[str, str]:
                 continue
             names = None if names is None else names | old
         demanded[name] = names
-        hashes[name] = sha256_file(origin)
+        hashes[name] = source_hash(origin)
         parts = name.split(".")
         todo.extend((".".join(parts[:i]), frozenset()) for i in range(1, len(parts)))  # their __init__ runs first
         for mod, used in _used_imports(origin, name, is_package, names):
@@ -195,9 +233,10 @@ def code_closure(roots: tuple[str, ...]) -> dict[str, str]:
 def changed_since(code: dict[str, str]) -> list[str]:
     """The source files of ``code`` (a :func:`code_closure` result) whose contents differ from it now.
 
-    :func:`code_closure` is memoised per process, so a key describes the sources as they were when the process
-    first hashed them. A file edited after that can still be imported (lazily, inside a stage function) and run
-    under the old key; the runner checks this after each stage and refuses to cache such an artefact.
+    A key describes the sources as the process first saw them (:func:`snapshot_sources`, at start-up). A
+    file edited after that may have been imported before the edit or be imported (lazily, inside a stage
+    function) after it; either way the key may not describe what ran, so the runner checks this after each
+    stage and refuses to cache such an artefact.
 
     Returns:
         The paths (as strings) of the modules whose file changed or vanished, sorted.

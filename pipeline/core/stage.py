@@ -130,8 +130,12 @@ def load_stages(plugins: tuple[str, ...] = ()) -> dict[str, StageSpec]:
     Raises:
         UsageError: a plugin module cannot be imported.
     """
-    importlib.import_module("pipeline.stages")
+    from pipeline.core.hashing import snapshot_sources
+
     env = tuple(p for p in os.environ.get(PLUGIN_ENV, "").split(",") if p.strip())
+    # Source hashes first, before any stage imports its helpers: cache keys describe the loaded code.
+    snapshot_sources(("pipeline", *sorted({m.strip().split(".")[0] for m in (*env, *plugins)})))
+    importlib.import_module("pipeline.stages")
     for mod in (*env, *plugins):
         try:
             importlib.import_module(mod.strip())

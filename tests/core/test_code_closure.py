@@ -17,6 +17,7 @@ def _forget() -> None:
     """Drop the memoised closures, module lookups and parses (the fixture package changes between tests)."""
     for fn in (hashing.code_closure, hashing._module_file, hashing._parse, hashing._used_imports):
         fn.cache_clear()
+    hashing._SEEN_SOURCES.clear()
 
 FILES = {
     "__init__.py": "from cc_pkg.reexport import shout  # a re-export nobody here uses\n",

@@ -262,3 +262,81 @@ def test_a_source_edit_during_the_run_caches_nothing(cache_dir: Path, tmp_path: 
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr  # the edit is on disk now and in the key
     assert len(_published(cache_dir, "fx_edit")) == 1
+
+
+LOADED_STAGE = '''
+import importlib
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.core.stage import Dep, stage
+from pipeline.io.mcap_io import timestamp
+from pipeline.io.schemas import pb
+
+
+@dataclass(frozen=True)
+class LoadedConfig:
+    marker: str = ""
+
+
+@stage("fx_loader", config=LoadedConfig, topics={"/fx/values": "gsplatvnm.Scalars"}, description="fixture")
+def fx_loader(ctx, cfg):
+    # imports the helper out of sight of its code closure, then, while the marker exists, edits it on disk
+    helper = importlib.import_module("loaded_pkg.helper")
+    marker = Path(cfg.marker)
+    if marker.exists():
+        marker.unlink()
+        path = Path(helper.__file__)
+        path.write_text(path.read_text().replace("return 1.0", "return 2.0"))
+    with ctx.writer() as w:
+        w.write("/fx/values", pb.Scalars(timestamp=timestamp(0), values={"v": 0.0}), 0)
+'''
+
+USER_STAGE = '''
+from dataclasses import dataclass
+
+from pipeline.core.stage import Dep, stage
+from pipeline.io.mcap_io import timestamp
+from pipeline.io.schemas import pb
+from loaded_pkg.stage import LoadedConfig
+
+
+@stage("fx_user", config=LoadedConfig, deps=lambda cfg: {"first": Dep("fx_loader")},
+       topics={"/fx/values": "gsplatvnm.Scalars"}, description="fixture: uses the helper loaded before the edit")
+def fx_user(ctx, cfg):
+    from loaded_pkg import helper
+
+    with ctx.writer() as w:
+        w.write("/fx/values", pb.Scalars(timestamp=timestamp(0), values={"v": helper.value()}), 0)
+'''
+
+
+def test_a_module_loaded_before_an_edit_is_not_cached_under_the_edited_key(cache_dir: Path, tmp_path: Path) -> None:
+    """fx_loader imports the helper and then edits it; fx_user (another module, so its key is computed after the
+    edit), in the same process, runs the loaded (old) helper. Its key must not be the edited file's: it fails
+    instead of caching 1.0 under the key of 2.0."""
+    pkg = tmp_path / "plug" / "loaded_pkg"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "helper.py").write_text("def value():\n    return 1.0\n")
+    (pkg / "stage.py").write_text(LOADED_STAGE)
+    (pkg / "user.py").write_text(USER_STAGE)  # its own module: its code closure is hashed after the edit
+    marker = tmp_path / "edit-now"
+    marker.write_text("")
+    env = cli_env(GSPLATVNM_PLUGINS="loaded_pkg.stage,loaded_pkg.user",
+                  PYTHONPATH=f"{tmp_path / 'plug'}{os.pathsep}{ROOT}")
+    cmd = [sys.executable, "-m", "pipeline", "run", "fx_user", "-p", f"marker={marker}", "--cache", str(cache_dir)]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    err = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
+    assert proc.returncode == 1 and len(err) == 1, proc.stderr
+    assert "source changed" in err[0] and "helper.py" in err[0]
+    assert _published(cache_dir, "fx_user") == []
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    show = json.loads(subprocess.run([*cmd[:3], "show", "fx_user", *cmd[5:7], "--json", *cmd[7:]], cwd=ROOT,
+                                     env=env, capture_output=True, text=True, timeout=300, check=True).stdout)
+    from pipeline.io.mcap_io import McapReader
+
+    with McapReader(Path(show["artefact"])) as r:
+        (msg,) = r.read_all("/fx/values", pb.Scalars)
+    assert msg.values["v"] == 2.0  # the edited helper, under the edited key

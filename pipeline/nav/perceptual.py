@@ -207,6 +207,43 @@ class EfficientNetPerceptual:
         return torch.cat(res).numpy()
 
     @torch.no_grad()
+    def distance_to_features(self, target: ImageBatch, features: Sequence[torch.Tensor]) -> F64:
+        """:meth:`distance` from ``target`` to images given by their precomputed :meth:`features`.
+
+        The same arithmetic, chunk by chunk, as :meth:`distance` on the images themselves (identical values),
+        without rendering or encoding them again: a bank of features computed once serves every query.
+
+        Args:
+            target: (H, W, 3) image.
+            features: ``L`` tensors (B, C_l, H_l, W_l) from :meth:`features` of this metric.
+
+        Returns:
+            (B,) float64 distances in [0, 4].
+
+        Raises:
+            NavInputError: a target batch, or features that do not match this network's taps.
+        """
+        tgt = to_nchw(target, "target")
+        if tgt.shape[0] != 1:
+            raise NavInputError(f"target: expected one image, got a batch of {tgt.shape[0]}")
+        ft = [_unit(t) for t in self._forward(tgt)[0]]
+        if len(features) != len(ft) or any(
+            tuple(f.shape[1:]) != tuple(t.shape[1:]) for f, t in zip(features, ft, strict=True)
+        ):
+            raise NavInputError(
+                f"features: expected {len(ft)} taps shaped {[tuple(t.shape[1:]) for t in ft]}, got "
+                f"{[tuple(f.shape[1:]) for f in features]}"
+            )
+        n = int(features[0].shape[0])
+        res: list[torch.Tensor] = []
+        for s in range(0, n, self.cfg.batch_size):
+            d = torch.zeros(min(n, s + self.cfg.batch_size) - s, dtype=torch.float64)
+            for a, b in zip(features, ft, strict=True):
+                d += ((a[s : s + self.cfg.batch_size] - b) ** 2).sum(dim=1).mean(dim=(1, 2)).double()
+            res.append(d / len(ft))
+        return torch.cat(res).numpy() if res else np.zeros(0)
+
+    @torch.no_grad()
     def descriptor(self, images: ImageBatch) -> F64:
         """Global image descriptors for retrieval (cosine similarity = dot product).
 

@@ -18,7 +18,9 @@ Beyond the paper:
   seeds and TPE alike. Before TPE, every pose of a lattice over the bounds (``grid_spacing`` apart, cells
   that collide dropped) times ``grid_yaws`` headings is scored with a cheap, smoother *coarse* loss (a
   low-resolution render and metric, whose basin is wider); the ``grid_keep`` best distinct basins are
-  refined with the coarse loss (``grid_refine_evals`` each) and enqueued as the first fine trials.
+  refined with the coarse loss (``grid_refine_evals`` each) and enqueued as the first fine trials. The
+  lattice does not depend on the query: :func:`build_coarse_bank` renders and encodes it once per map, and
+  every query's sweep is then one feature comparison (the same losses).
 * **Local refinement**: the last ``refine_fraction`` of the trial budget runs a (1+lambda) evolution strategy
   from
   each of the ``refine_starts`` best distinct basins found so far (Gaussian steps from a seeded
@@ -44,6 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import optuna
+import torch
 from numpy.typing import NDArray
 
 from pipeline.nav.ellipsoid import EllipsoidSet
@@ -234,21 +237,36 @@ def _coarse_sweep(
     hi: F64,
     cfg: PoseSearchConfig,
     rng: np.random.Generator,
+    bank: CoarseBank | None = None,
 ) -> tuple[F64, int]:
-    """Score the lattice with the coarse loss, then refine its ``grid_keep`` best distinct basins.
+    """Score the lattice with the coarse loss (from ``bank``'s features when given), then refine its
+    ``grid_keep`` best distinct basins.
 
     Returns:
         ((K, 3) refined basins, best first; number of coarse evaluations).
     """
-    grid = sweep_lattice(lo, hi, cfg.grid_spacing, cfg.grid_yaws, collision_fn)
+    if bank is not None:
+        if (bank.spacing, bank.n_yaws) != (float(cfg.grid_spacing), int(cfg.grid_yaws)):
+            raise NavInputError(
+                f"coarse_bank: built with spacing {bank.spacing} and {bank.n_yaws} yaws, the search asks for "
+                f"{cfg.grid_spacing} and {cfg.grid_yaws}"
+            )
+        if not isinstance(metric, EfficientNetPerceptual):
+            raise NavInputError("coarse_bank: needs an EfficientNetPerceptual coarse metric")
+        grid = bank.poses
+    else:
+        grid = sweep_lattice(lo, hi, cfg.grid_spacing, cfg.grid_yaws, collision_fn)
     if len(grid) == 0:
         return np.zeros((0, 3)), 0
-    losses = np.concatenate(
-        [
-            _evaluate(grid[k : k + cfg.batch_size], target, render_fn, None, metric, 0.0)
-            for k in range(0, len(grid), cfg.batch_size)
-        ]
-    )
+    if bank is not None and isinstance(metric, EfficientNetPerceptual):
+        losses = metric.distance_to_features(target, bank.features)
+    else:
+        losses = np.concatenate(
+            [
+                _evaluate(grid[k : k + cfg.batch_size], target, render_fn, None, metric, 0.0)
+                for k in range(0, len(grid), cfg.batch_size)
+            ]
+        )
     yaw_tol = max(math.radians(cfg.basin_yaw_deg), math.pi / cfg.grid_yaws)
     starts = _distinct_starts(grid, losses, cfg.grid_keep, max(cfg.basin_radius, cfg.grid_spacing), yaw_tol)
     best_q = grid[starts].copy()
@@ -280,6 +298,88 @@ def _coarse_sweep(
     return best_q[order], n_eval
 
 
+def search_bounds(db_poses: F64, cfg: PoseSearchConfig) -> tuple[F64, F64]:
+    """The xy search box: the DB camera positions' bounding box grown by ``cfg.bounds_margin``.
+
+    Args:
+        db_poses: (N, 3) DB camera poses.
+        cfg: search settings.
+
+    Returns:
+        ``(lo, hi)``, each (2,).
+
+    Raises:
+        NavInputError: not a finite (N, 3) array with N >= 1.
+    """
+    db = np.asarray(db_poses, dtype=np.float64)
+    if db.ndim != 2 or db.shape[1] != 3 or db.shape[0] < 1 or not np.all(np.isfinite(db)):
+        raise NavInputError(f"db_poses: expected finite (N, 3) with N >= 1, got {db.shape}")
+    lo = db[:, :2].min(axis=0) - cfg.bounds_margin
+    hi = db[:, :2].max(axis=0) + cfg.bounds_margin
+    return lo, np.maximum(hi, lo + 1e-6)
+
+
+@dataclass(frozen=True)
+class CoarseBank:
+    """The coarse sweep's lattice, rendered and encoded once per map: it does not depend on the query.
+
+    Attributes:
+        poses: (P, 3) lattice poses (:func:`sweep_lattice` over :func:`search_bounds`).
+        features: the coarse metric's unit-normalised taps of their renders, ``L`` tensors (P, C_l, H_l, W_l).
+        spacing: lattice step it was built with.
+        n_yaws: headings per cell it was built with.
+    """
+
+    poses: F64
+    features: list[torch.Tensor]
+    spacing: float
+    n_yaws: int
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the features."""
+        return int(sum(f.numel() * f.element_size() for f in self.features))
+
+
+def build_coarse_bank(
+    render_fn: RenderFn,
+    metric: EfficientNetPerceptual,
+    collision_fn: CollisionFn | None,
+    db_poses: F64,
+    cfg: PoseSearchConfig,
+) -> CoarseBank:
+    """Render and encode the coarse lattice once, for every :func:`search_pose` over the same map.
+
+    Rendered in ``cfg.batch_size`` chunks, like the sweep without a bank, so the losses are the same values.
+
+    Args:
+        render_fn: the coarse renderer ``poses (B, 3) -> images (B, H, W, 3)``.
+        metric: the coarse metric.
+        collision_fn: drops lattice cells that collide (as in the sweep).
+        db_poses: (N, 3) DB camera poses (the search bounds).
+        cfg: settings (``grid_spacing`` > 0).
+
+    Returns:
+        The bank.
+
+    Raises:
+        NavInputError: ``grid_spacing`` is 0, bad DB poses, or a renderer returning the wrong count.
+    """
+    if not cfg.grid_spacing > 0:
+        raise NavInputError("build_coarse_bank: grid_spacing must be > 0 (the coarse sweep is off)")
+    lo, hi = search_bounds(db_poses, cfg)
+    grid = sweep_lattice(lo, hi, cfg.grid_spacing, cfg.grid_yaws, collision_fn)
+    chunks: list[list[torch.Tensor]] = []
+    for k in range(0, len(grid), cfg.batch_size):
+        q = grid[k : k + cfg.batch_size]
+        images = render_fn(q)
+        if len(images) != q.shape[0]:
+            raise NavInputError(f"render_fn: returned {len(images)} images for {q.shape[0]} poses")
+        chunks.append(metric.features(images))
+    feats = [torch.cat([c[i] for c in chunks]) for i in range(len(chunks[0]))] if chunks else []
+    return CoarseBank(poses=grid, features=feats, spacing=float(cfg.grid_spacing), n_yaws=int(cfg.grid_yaws))
+
+
 def make_collision_fn(ellipsoids: EllipsoidSet, z: float, radius: float) -> CollisionFn:
     """Collision indicator of a robot sphere of ``radius`` centred at ``(x, y, z)`` for poses (B, 3) -> (B,)
     bool.
@@ -305,6 +405,7 @@ def search_pose(
     descriptor_model: EfficientNetPerceptual | None = None,
     coarse_render_fn: RenderFn | None = None,
     coarse_metric: PerceptualDistance | None = None,
+    coarse_bank: CoarseBank | None = None,
 ) -> PoseEstimate:
     """Estimate the planar pose of ``target_rgb`` in the splat.
 
@@ -321,6 +422,8 @@ def search_pose(
         coarse_render_fn: renderer of the coarse sweep (default ``render_fn``; a lower resolution is cheaper).
         coarse_metric: loss of the coarse sweep (default ``metric``; a low working resolution widens the
             basin).
+        coarse_bank: the lattice's coarse features from :func:`build_coarse_bank` with the same DB poses,
+            renderer and metric (the same losses without rendering the lattice again for every query).
 
     Returns:
         The estimate with confidence and trial history.
@@ -329,13 +432,9 @@ def search_pose(
         NavInputError: on bad DB arrays, or when render/collision callbacks return the wrong shapes.
     """
     cfg = cfg or PoseSearchConfig()
+    lo, hi = search_bounds(db_poses, cfg)
     db = np.asarray(db_poses, dtype=np.float64)
-    if db.ndim != 2 or db.shape[1] != 3 or db.shape[0] < 1 or not np.all(np.isfinite(db)):
-        raise NavInputError(f"db_poses: expected finite (N, 3) with N >= 1, got {db.shape}")
     metric = metric or EfficientNetPerceptual()
-    lo = db[:, :2].min(axis=0) - cfg.bounds_margin
-    hi = db[:, :2].max(axis=0) + cfg.bounds_margin
-    hi = np.maximum(hi, lo + 1e-6)
     dists: dict[str, optuna.distributions.BaseDistribution] = {
         "x": optuna.distributions.FloatDistribution(float(lo[0]), float(hi[0])),
         "y": optuna.distributions.FloatDistribution(float(lo[1]), float(hi[1])),
@@ -368,7 +467,8 @@ def search_pose(
         sweep, n_coarse = np.zeros((0, 3)), 0
         if cfg.grid_spacing > 0:
             sweep, n_coarse = _coarse_sweep(
-                target_rgb, coarse_render_fn or render_fn, coarse_metric or metric, collision_fn, lo, hi, cfg, rng
+                target_rgb, coarse_render_fn or render_fn, coarse_metric or metric, collision_fn, lo, hi, cfg, rng,
+                coarse_bank,
             )
             for q in sweep[: max(0, cfg.n_trials - len(seeds))]:
                 study.enqueue_trial(_params(q, lo, hi))

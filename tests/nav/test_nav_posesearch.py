@@ -228,3 +228,45 @@ def test_coarse_sweep_finds_a_view_that_no_db_image_faces(render_poses: Render, 
     # the sweep winners are fine trials right after the retrieval seeds
     n_seeds = len(est.seed_indices)
     np.testing.assert_allclose(est.history_poses[n_seeds : n_seeds + 4, :2], est.sweep_poses[:, :2])
+
+
+def test_coarse_bank_gives_the_same_search_without_rendering_the_lattice_per_query(
+    render_poses: Render, lite0: EfficientNetPerceptual
+) -> None:
+    """The lattice is query-independent: encoded once, it must give bit-identical searches, and the bank's
+    renders are the only lattice renders (a query then renders just its refinement and fine trials)."""
+    from pipeline.nav.perceptual import PerceptualConfig
+    from pipeline.nav.posesearch import build_coarse_bank
+
+    db_poses = np.array([(x, y, a) for x in (-1.5, 1.5) for y in (-1.5, 1.5) for a in (0.0, np.pi / 2)])
+    db_desc = lite0.descriptor(render_poses(db_poses))
+    cfg = PoseSearchConfig(n_trials=16, seed=0, grid_spacing=0.8, grid_yaws=6, grid_keep=3, grid_refine_evals=4)
+    coarse = EfficientNetPerceptual(PerceptualConfig(size=(32, 64)))
+    calls: list[int] = []
+
+    def counted(q: np.ndarray) -> np.ndarray:
+        calls.append(len(q))
+        return render_poses(q)
+
+    bank = build_coarse_bank(counted, coarse, None, db_poses, cfg)
+    assert sum(calls) == len(bank.poses) > 0 and bank.nbytes > 0
+    for truth in (np.array([0.9, -0.4, 2.0]), np.array([-1.0, 1.1, -0.7])):
+        target = render_poses(truth[None])[0]
+        calls.clear()
+        plain = search_pose(target, render_poses, None, db_poses, db_desc, cfg, lite0, coarse_render_fn=counted,
+                            coarse_metric=coarse)
+        assert sum(calls) == len(bank.poses) + 3 * 4
+        calls.clear()
+        banked = search_pose(target, render_poses, None, db_poses, db_desc, cfg, lite0, coarse_render_fn=counted,
+                             coarse_metric=coarse, coarse_bank=bank)
+        assert sum(calls) == 3 * 4  # only the basins' refinement renders
+        np.testing.assert_array_equal(banked.sweep_poses, plain.sweep_poses)
+        np.testing.assert_array_equal(banked.history_poses, plain.history_poses)
+        np.testing.assert_array_equal(banked.history_losses, plain.history_losses)
+        assert banked.coarse_trials == plain.coarse_trials
+    other = PoseSearchConfig(n_trials=16, grid_spacing=0.5, grid_yaws=6)
+    with pytest.raises(NavInputError, match="coarse_bank: built with spacing 0.8"):
+        search_pose(target, render_poses, None, db_poses, db_desc, other, lite0, coarse_metric=coarse,
+                    coarse_bank=bank)
+    with pytest.raises(NavInputError, match="grid_spacing must be > 0"):
+        build_coarse_bank(counted, coarse, None, db_poses, PoseSearchConfig())

@@ -3,13 +3,15 @@
 Usage::
 
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python tools/bench_vnm.py [--threads 1,2] [--ticks 10] [--radius 4]
-        [--samples 8] [--train-steps 3] [--batch 16] [--configs lite,small]
+        [--samples 8] [--train-steps 3] [--batch 16] [--configs lite,small] [--lanes 1,2,4,8,16]
 
 Prints one table: per configuration and torch thread count, the median time of a full ``Navigator.step``
 (context queue, windowed localisation over 2 radius + 1 targets, DDPM sampling of 8 waypoint sets, MPPI), its
 parts, the ratio to the 100 ms goal, the wall-clock ratio to the first thread count, and training samples/s.
 Each time is given as wall clock and as CPU time / threads (what the step would take on otherwise idle cores;
 the wall clock is inflated when other jobs share the cores).
+A second table compares the waypoint sampling of several episodes batched together (``rollout.lanes``): the
+time per lane and tick, and its speed-up over the first lane count.
 Synthetic images; weights are random (speed does not depend on them). For ``lite`` the frozen trunk's features
 are computed once per training frame before the first step (not in samples/s) and once per target and per
 camera frame in the navigator (in the control step).
@@ -30,7 +32,7 @@ import torch
 from pipeline.vnm.dataset import Trajectory
 from pipeline.vnm.model import NomadConfig, build_model_seeded, count_parameters
 from pipeline.vnm.mppi import MPPI
-from pipeline.vnm.navigate import Navigator, NavigatorConfig
+from pipeline.vnm.navigate import Navigator, NavigatorConfig, sample_lanes
 from pipeline.vnm.train import TrainConfig, train
 
 GOAL_MS = 100.0
@@ -78,6 +80,20 @@ def time_control(cfg: NomadConfig, ticks: int, radius: int, samples: int) -> dic
     return out
 
 
+def time_lanes(cfg: NomadConfig, lanes: list[int], ticks: int, samples: int) -> dict[int, tuple[float, float]]:
+    """Per-lane times of :func:`sample_lanes` (one network batch of ``lanes`` x ``samples`` rows)."""
+    model = build_model_seeded(cfg, 0).eval()
+    nav = Navigator(model, synthetic_trajectory(4, 180, 320, 0).images, NavigatorConfig(num_samples=samples))
+    out = {}
+    for n in lanes:
+        conds = torch.randn(n, cfg.encoding_size)
+        seeds = list(range(n))
+        sample_lanes(model, nav.scheduler, conds, seeds, samples, 0.125)  # warm-up
+        wall, cpu = timed(lambda c=conds, s=seeds: sample_lanes(model, nav.scheduler, c, s, samples, 0.125), ticks)
+        out[n] = (wall / n, cpu / n)
+    return out
+
+
 def time_training(cfg: NomadConfig, steps: int, batch: int) -> tuple[float, float]:
     """Training samples/s (wall, CPU-equivalent) after one warm-up step."""
     trajs = [synthetic_trajectory(40, 60, 80, s) for s in range(2)]
@@ -99,6 +115,8 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=8)
     ap.add_argument("--train-steps", type=int, default=3)
     ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--lanes", default="1,2,4,8,16",
+                    help="lane counts of the batched waypoint sampling to compare (rollout.lanes), comma-separated")
     args = ap.parse_args()
     threads = [int(t) for t in args.threads.split(",") if t.strip()]
     configs = {
@@ -137,6 +155,19 @@ def main() -> None:
                 f"{cell('sample')} | {cell('mppi')} | {sps[0]:.1f} / {sps[1]:.1f} |",
                 flush=True,
             )
+    lanes = [int(n) for n in args.lanes.split(",") if n.strip()]
+    if lanes:
+        torch.set_num_threads(threads[0])
+        print(f"\nWaypoint sampling of several episodes in one batch (rollout.lanes), {threads[0]} thread(s): "
+              f"ms per lane and tick, wall / CPU-per-thread")
+        print("| config | " + " | ".join(f"{n} lanes" for n in lanes) + " | " +
+              " | ".join(f"{n} vs {lanes[0]} (wall)" for n in lanes[1:]) + " |")
+        print("|" + "---|" * (2 * len(lanes)))
+        for key in chosen:
+            name, cfg = configs[key]
+            t = time_lanes(cfg, lanes, args.ticks, args.samples)
+            print(f"| {name} | " + " | ".join(f"{t[n][0]:.1f} / {t[n][1]:.1f}" for n in lanes) + " | " +
+                  " | ".join(f"{t[lanes[0]][0] / t[n][0]:.2f}x" for n in lanes[1:]) + " |", flush=True)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,9 @@ With ``success_rule=stop`` the episode runs until the navigator stops or ``max_s
 position is within the radius (a stricter, Habitat-style rule: the robot must also know it arrived). SPL =
 success x geodesic / max(geodesic, path length). An episode without usable targets is a recorded failure.
 The navigation loop runs torch single-threaded: its tensors are tiny and a second thread makes each control step
-about 4x slower on the 2-core CPU (``tools/bench_vnm.py --threads 1`` vs ``2``).
+about 4x slower on the 2-core CPU (``tools/bench_vnm.py --threads 1`` vs ``2``). Episodes run ``lanes`` at a time
+(:func:`run_episodes`): the diffusion sampling, most of a control step, runs for all lanes in one network batch
+(8 lanes: 3x less time per episode step, ``tools/bench_vnm.py --lanes``).
 
 Output ``rollout.mcap``: ``/rollout/steps`` (RolloutStep per step), ``/rollout/outcome`` (RolloutOutcome per
 episode), ``/rollout/observation`` and ``/rollout/subgoal`` (jpeg, frame ids ``episode/<i>`` and
@@ -21,10 +23,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
@@ -72,6 +77,9 @@ class RolloutConfig(CameraFields):
     mppi_samples, mppi_horizon, mppi_lambda: MPPI sampled sequences, horizon (steps) and temperature.
     seed: seed of the diffusion sampling, MPPI and odometry noise (per episode offsets).
     image_format: observation images written as jpeg (quality 90).
+    lanes: episodes run together, their waypoints sampled in one network batch of this many lanes (padded
+        when fewer run). An episode's result depends on this number (the batch shape changes the float
+        rounding) but not on the other episodes; 1 runs them one by one. ``tools/bench_vnm.py --lanes``.
     """
 
     max_steps: int = 500
@@ -96,8 +104,10 @@ class RolloutConfig(CameraFields):
     mppi_horizon: int = 8
     mppi_lambda: float = 0.02
     seed: int = 0
+    lanes: int = 8
 
     def __post_init__(self) -> None:
+        check_range("rollout", "lanes", self.lanes, 1, 1024)
         check_range("rollout", "max_steps", self.max_steps, 1, 1_000_000)
         if self.success_radius is not None:
             check_range("rollout", "success_radius", self.success_radius, 0.01, 100.0)
@@ -173,7 +183,7 @@ def run_episode(
     radius: float,
     method: str,
 ) -> EpisodeResult:
-    """Run one episode in closed loop and write its steps, images and outcome.
+    """Run one episode in closed loop and write its steps, images and outcome (:func:`run_episodes` of one).
 
     Args:
         w: the rollout MCAP writer.
@@ -182,86 +192,191 @@ def run_episode(
         vnm: the model and its waypoint scale.
         renderer: simulator renderer (the robot's camera).
         grid: traversability grid (inflated by the robot radius).
-        cfg: rollout settings.
+        cfg: rollout settings (``lanes`` included: the network batch shape).
         radius: success radius (m).
         method: the targets' method name (for the outcome record).
 
     Returns:
         The episode's result.
     """
+    return run_episodes(w, [episode], {int(episode.index): targets}, vnm, renderer, grid, cfg, radius, method)[0]
+
+
+@dataclass
+class _Lane:
+    """One running episode of :func:`run_episodes`."""
+
+    index: int
+    episode: Any
+    nav: Any  # pipeline.vnm.navigate.Navigator
+    robot: Any  # pipeline.sim.robot.RobotSim
+    goal: NDArray[np.float64]
+    t_base: float
+    t0: float
+    dist: float
+    closest: float
+    buf: list[tuple[str, Any, int]] = field(default_factory=list)
+    length: float = 0.0
+    ctl: float = 0.0
+    ticks: int = 0
+    reached_by_navigator: bool = False
+
+
+def run_episodes(
+    w: McapWriter,
+    episodes: Sequence[Any],
+    targets: Mapping[int, TargetSequence | None],
+    vnm: LoadedVnm,
+    renderer: Renderer,
+    grid: OccupancyGrid,
+    cfg: RolloutConfig,
+    radius: float,
+    method: str,
+    on_done: Callable[[EpisodeResult], None] | None = None,
+) -> list[EpisodeResult]:
+    """Run episodes in closed loop, ``cfg.lanes`` at a time, and write their steps, images and outcomes.
+
+    Every control tick renders each running episode's observation at its true pose and localises it
+    (:meth:`Navigator.begin`), samples the waypoints of all lanes in one network batch
+    (:func:`pipeline.vnm.navigate.sample_lanes`, padded to ``cfg.lanes`` rows), then ends each lane's tick
+    (:meth:`Navigator.finish`) and moves its robot. A lane whose episode ends takes the next episode. An
+    episode's result depends on the lane count (the batch shape) but not on the other episodes.
+    Messages are buffered per episode and written in the order of ``episodes`` (each episode's steps, then
+    its outcome), as a one-lane run writes them.
+
+    Args:
+        w: the rollout MCAP writer.
+        episodes: ``gsplatvnm.Episode`` messages.
+        targets: target sequence per episode index (missing, None or ok=False: a recorded failure).
+        vnm: the model and its waypoint scale.
+        renderer: simulator renderer (the robot's camera).
+        grid: traversability grid (inflated by the robot radius).
+        cfg: rollout settings.
+        radius: success radius (m).
+        method: the targets' method name (for the outcome records).
+        on_done: called with each result once written (progress).
+
+    Returns:
+        The results, in the order of ``episodes``.
+    """
+    import torch
+
     from pipeline.sim.robot import RobotConfig, RobotSim
-    from pipeline.vnm.navigate import Navigator
+    from pipeline.vnm.navigate import Navigator, sample_lanes
 
-    i = int(episode.index)
-    start = (float(episode.start.x), float(episode.start.y), float(episode.start.yaw))
-    goal = np.array([episode.goal.x, episode.goal.y], dtype=np.float64)
     block = max(1000.0, math.ceil((cfg.max_steps + 1) * 0.5 / 1000.0) * 1000.0)
-    t_base = i * block
-    t0 = time.perf_counter()
+    reach = cfg.success_rule == "reach"
+    order = [int(ep.index) for ep in episodes]
+    finished: dict[int, tuple[EpisodeResult, list[tuple[str, Any, int]]]] = {}
+    results: list[EpisodeResult] = []
 
-    def outcome(success: bool, steps: int, length: float, final: float, closest: float, reason: str,
-                ctl_ms: float) -> EpisodeResult:
-        res = EpisodeResult(i, success, steps, length, float(episode.geodesic_m), final, closest,
-                            spl(success, float(episode.geodesic_m), length), reason, time.perf_counter() - t0,
-                            ctl_ms)
-        t = seconds_to_ns(t_base)
-        w.write("/rollout/outcome", pb.RolloutOutcome(
+    def record(ep: Any, buf: list[tuple[str, Any, int]], t0: float, success: bool, steps: int, length: float,
+               final: float, closest: float, reason: str, ctl_ms: float) -> None:
+        i = int(ep.index)
+        res = EpisodeResult(i, success, steps, length, float(ep.geodesic_m), final, closest,
+                            spl(success, float(ep.geodesic_m), length), reason, time.perf_counter() - t0, ctl_ms)
+        t = seconds_to_ns(i * block)
+        buf.append(("/rollout/outcome", pb.RolloutOutcome(
             timestamp=timestamp(t), episode=i, method=method, success=res.success, steps=res.steps,
             path_length_m=res.path_length_m, geodesic_m=res.geodesic_m, final_distance_m=res.final_distance_m,
-            min_distance_m=res.min_distance_m, spl=res.spl, reason=res.reason, sim_time_s=0.5 * res.steps), t)
-        return res
+            min_distance_m=res.min_distance_m, spl=res.spl, reason=res.reason, sim_time_s=0.5 * res.steps), t))
+        finished[i] = (res, buf)
+        while len(results) < len(order) and order[len(results)] in finished:  # write in episode order
+            done, msgs = finished.pop(order[len(results)])
+            for topic, msg, log_t in msgs:
+                w.write(topic, msg, log_t)
+            results.append(done)
+            if on_done is not None:
+                on_done(done)
 
-    start_dist = float(np.hypot(*(np.array(start[:2]) - goal)))
-    if targets is None or not targets.ok:
-        why = "no target sequence" if targets is None else (targets.reason or "empty target sequence")
-        return outcome(False, 0, 0.0, start_dist, start_dist, f"targets: {why}", 0.0)
-    nav = Navigator(vnm.model, targets.images, _navigator_config(cfg, vnm, i))
-    robot = RobotSim(grid, RobotConfig(radius=cfg.robot_radius, odom_noise_v=cfg.odom_noise_v,
-                                       odom_noise_w=cfg.odom_noise_w),
-                     start, np.random.default_rng([cfg.seed, i]))
-    length = 0.0
-    ctl = 0.0
-    reason = f"max_steps ({cfg.max_steps}) without reaching"
-    steps = 0
-    dist = start_dist
-    closest = dist
-    reach = cfg.success_rule == "reach"
-    for k in range(cfg.max_steps):
-        if reach and dist <= radius:  # the simulator ends the episode on arrival
-            break
-        pose = robot.pose
-        odom = robot.odom
-        obs = renderer.render_pose(*pose).rgb
-        c0 = time.perf_counter()
-        out = nav.step(obs)
-        ctl += time.perf_counter() - c0
-        t = seconds_to_ns(t_base + k * 0.5)
-        w.write("/rollout/steps", pb.RolloutStep(
-            timestamp=timestamp(t), episode=i, step=k,
-            pose_gt=pb.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]),
-            odom=pb.Pose2D(x=odom[0], y=odom[1], yaw=odom[2]),
-            v=0.0 if out.reached else out.v, w=0.0 if out.reached else out.w,
-            waypoints=[float(v) for v in out.waypoints.reshape(-1)], closest_node=out.closest_node,
-            subgoal=out.subgoal_idx, distances=[float(d) for d in out.distances], reached=out.reached,
-            lost=out.lost), t)
-        w.write("/rollout/observation",
-                fx.compressed_image(fx.encode_jpeg(obs, 90), "jpeg", t, f"episode/{i}"), t)
-        sub = targets.images[out.subgoal_idx]
-        w.write("/rollout/subgoal",
-                fx.compressed_image(fx.encode_jpeg(sub, 90), "jpeg", t, f"episode/{i}/subgoal"), t)
-        steps = k + 1
-        if out.reached:
+    def retire(lane: _Lane) -> None:
+        success = lane.dist <= radius
+        if lane.reached_by_navigator:
             reason = "navigator: goal reached"
+            if not success:
+                reason = f"navigator stopped {lane.dist:.2f} m from the goal (radius {radius} m)"
+        else:
+            reason = f"max_steps ({cfg.max_steps}) without reaching"
+        if reach and success:
+            reason = f"reached: within {radius} m of the goal"
+        record(lane.episode, lane.buf, lane.t0, success, lane.ticks, lane.length, lane.dist, lane.closest, reason,
+               1000.0 * lane.ctl / max(1, lane.ticks))
+
+    queue = deque(episodes)
+
+    def next_lane() -> _Lane | None:
+        while queue:
+            ep = queue.popleft()
+            i = int(ep.index)
+            t0 = time.perf_counter()
+            start = (float(ep.start.x), float(ep.start.y), float(ep.start.yaw))
+            goal = np.array([ep.goal.x, ep.goal.y], dtype=np.float64)
+            start_dist = float(np.hypot(*(np.array(start[:2]) - goal)))
+            tg = targets.get(i)
+            if tg is None or not tg.ok:
+                why = "no target sequence" if tg is None else (tg.reason or "empty target sequence")
+                record(ep, [], t0, False, 0, 0.0, start_dist, start_dist, f"targets: {why}", 0.0)
+                continue
+            nav = Navigator(vnm.model, tg.images, _navigator_config(cfg, vnm, i))
+            robot = RobotSim(grid, RobotConfig(radius=cfg.robot_radius, odom_noise_v=cfg.odom_noise_v,
+                                               odom_noise_w=cfg.odom_noise_w),
+                             start, np.random.default_rng([cfg.seed, i]))
+            return _Lane(i, ep, nav, robot, goal, i * block, t0, start_dist, start_dist)
+        return None
+
+    n_lanes = max(1, cfg.lanes)
+    slots: list[_Lane | None] = [next_lane() for _ in range(n_lanes)]
+    while True:
+        for s in range(n_lanes):  # retire the episodes that ended, refill their lanes
+            lane = slots[s]
+            while lane is not None and (lane.reached_by_navigator or lane.ticks >= cfg.max_steps
+                                        or (reach and lane.dist <= radius)):
+                retire(lane)  # the simulator ends an episode on arrival (reach), the navigator on its claim
+                lane = slots[s] = next_lane()
+        live = [lane for lane in slots if lane is not None]
+        if not live:
             break
-        length += robot.step(out.v, out.w).moved
-        dist = float(np.hypot(*(np.array(robot.pose[:2]) - goal)))
-        closest = min(closest, dist)
-    success = dist <= radius
-    if reach and success:
-        reason = f"reached: within {radius} m of the goal"
-    if not success and reason.startswith("navigator"):
-        reason = f"navigator stopped {dist:.2f} m from the goal (radius {radius} m)"
-    return outcome(success, steps, length, dist, closest, reason, 1000.0 * ctl / max(1, steps))
+        begun = []
+        for lane in live:
+            pose, odom = lane.robot.pose, lane.robot.odom
+            obs = renderer.render_pose(*pose).rgb
+            c0 = time.perf_counter()
+            begun.append((pose, odom, obs, lane.nav.begin(obs)))
+            lane.ctl += time.perf_counter() - c0
+        c0 = time.perf_counter()
+        pad = n_lanes - len(live)  # a fixed batch shape: a lane's numbers do not depend on how many are live
+        conds = torch.stack([b[3].cond for b in begun] + [begun[-1][3].cond] * pad)
+        seeds = [b[3].seed for b in begun] + [begun[-1][3].seed] * pad
+        samples = sample_lanes(vnm.model, live[0].nav.scheduler, conds, seeds, cfg.diffusion_samples,
+                               vnm.metres_per_unit)
+        share = (time.perf_counter() - c0) / len(live)
+        for j, (lane, (pose, odom, obs, tick)) in enumerate(zip(live, begun, strict=True)):
+            c0 = time.perf_counter()
+            out = lane.nav.finish(tick, samples[j])
+            lane.ctl += time.perf_counter() - c0 + share
+            t = seconds_to_ns(lane.t_base + lane.ticks * 0.5)
+            i = lane.index
+            lane.buf.append(("/rollout/steps", pb.RolloutStep(
+                timestamp=timestamp(t), episode=i, step=lane.ticks,
+                pose_gt=pb.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]),
+                odom=pb.Pose2D(x=odom[0], y=odom[1], yaw=odom[2]),
+                v=0.0 if out.reached else out.v, w=0.0 if out.reached else out.w,
+                waypoints=[float(v) for v in out.waypoints.reshape(-1)], closest_node=out.closest_node,
+                subgoal=out.subgoal_idx, distances=[float(d) for d in out.distances], reached=out.reached,
+                lost=out.lost), t))
+            lane.buf.append(("/rollout/observation",
+                             fx.compressed_image(fx.encode_jpeg(obs, 90), "jpeg", t, f"episode/{i}"), t))
+            sub = targets[i].images[out.subgoal_idx]  # type: ignore[union-attr]
+            lane.buf.append(("/rollout/subgoal",
+                             fx.compressed_image(fx.encode_jpeg(sub, 90), "jpeg", t, f"episode/{i}/subgoal"), t))
+            lane.ticks += 1
+            if out.reached:
+                lane.reached_by_navigator = True
+                continue
+            lane.length += lane.robot.step(out.v, out.w).moved
+            lane.dist = float(np.hypot(*(np.array(lane.robot.pose[:2]) - lane.goal)))
+            lane.closest = min(lane.closest, lane.dist)
+    return results
 
 
 def _deps(cfg: RolloutConfig) -> dict[str, Dep]:
@@ -289,14 +404,11 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
     grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
     renderer = Renderer(scene, cfg.camera())
     radius = success_radius_for(env_name, cfg.success_radius)
-    results: list[EpisodeResult] = []
     with single_thread(), ctx.writer() as w, ctx.progress(len(episodes), f"rollout ({method or 'targets'})") as advance:
         w.write("/camera/calibration",
                 fx.camera_calibration(renderer.K, cfg.width, cfg.height, 0, "camera"), 0)
-        for ep in episodes:
-            results.append(run_episode(w, ep, targets.get(int(ep.index)), vnm, renderer, grid, cfg, radius,
-                                       method))
-            advance()
+        results = run_episodes(w, episodes, {int(ep.index): targets.get(int(ep.index)) for ep in episodes}, vnm,
+                               renderer, grid, cfg, radius, method, on_done=lambda _res: advance())
         n = max(1, len(results))
         ran = [r for r in results if r.steps > 0]
         summary = {

@@ -13,7 +13,7 @@ un-normalises and takes the cumulative sum.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 
@@ -99,6 +99,13 @@ class DDPMScheduler:
         Returns:
             (B, ...) x_{t-1}.
         """
+        noise = None
+        if t > 0:
+            noise = torch.randn(sample.shape, generator=generator, dtype=sample.dtype, device=sample.device)
+        return self._step(eps, t, sample, noise)
+
+    def _step(self, eps: torch.Tensor, t: int, sample: torch.Tensor, noise: torch.Tensor | None) -> torch.Tensor:
+        """:meth:`step` with the variance noise given (elementwise: any batch gives each row the same values)."""
         ab_t = float(self.alphas_cumprod[t])
         ab_prev = float(self.alphas_cumprod[t - 1]) if t > 0 else 1.0
         beta_prod_t = 1.0 - ab_t
@@ -111,9 +118,8 @@ class DDPMScheduler:
         mean = (ab_prev**0.5 * cur_beta / beta_prod_t) * x0 + (
             cur_alpha**0.5 * beta_prod_prev / beta_prod_t
         ) * sample
-        if t > 0:
+        if t > 0 and noise is not None:
             var = max(beta_prod_prev / beta_prod_t * cur_beta, 1e-20)
-            noise = torch.randn(sample.shape, generator=generator, dtype=sample.dtype, device=sample.device)
             mean = mean + var**0.5 * noise
         return mean
 
@@ -136,6 +142,33 @@ class DDPMScheduler:
         x = torch.randn(shape, generator=generator)
         for t in self.timesteps.tolist():
             x = self.step(eps_fn(x, int(t)), int(t), x, generator)
+        return x
+
+    def sample_lanes(
+        self,
+        eps_fn: Callable[[torch.Tensor, int], torch.Tensor],
+        lane_shape: tuple[int, ...],
+        generators: Sequence[torch.Generator],
+    ) -> torch.Tensor:
+        """:meth:`sample` of several lanes in one batch, each drawing its noise from its own generator.
+
+        Lane ``l`` draws exactly the noise :meth:`sample` would draw with ``generators[l]`` alone.
+
+        Args:
+            eps_fn: (x_t, t) -> predicted noise for the stacked batch (L * lane_shape[0], ...).
+            lane_shape: one lane's sample shape, e.g. (K, 8, 2).
+            generators: one seeded RNG per lane.
+
+        Returns:
+            x_0 of shape (L * lane_shape[0], *lane_shape[1:]), lane-major.
+        """
+        if len(generators) == 1:
+            return self.sample(eps_fn, lane_shape, generators[0])
+        x = torch.cat([torch.randn(lane_shape, generator=g) for g in generators])
+        for t in self.timesteps.tolist():
+            eps = eps_fn(x, int(t))
+            noise = torch.cat([torch.randn(lane_shape, generator=g) for g in generators]) if t > 0 else None
+            x = self._step(eps, int(t), x, noise)
         return x
 
 

@@ -235,21 +235,8 @@ class Navigator:
         Returns:
             (num_samples, len_traj_pred, 2) waypoints in metres (robot frame).
         """
-        k = self.cfg.num_samples
-        gen = torch.Generator().manual_seed(seed)
-        net = self.model.noise_pred_net
-        steps = self.scheduler.timesteps
-        # The condition is shared by all samples: FiLM biases once per step (not per sample and network call).
-        films = net.precompute_film(steps, cond)
-        row = {int(t): i for i, t in enumerate(steps.tolist())}
-
-        def eps_fn(x: torch.Tensor, t: int) -> torch.Tensor:
-            i = row[t]
-            return net.forward_film(x, [f[i : i + 1] for f in films])
-
-        nact = self.scheduler.sample(eps_fn, (k, self.mcfg.len_traj_pred, 2), gen)
-        wp = naction_to_waypoints(nact) * self.cfg.metres_per_unit
-        return wp.double().numpy()
+        return sample_lanes(self.model, self.scheduler, cond[None], [seed], self.cfg.num_samples,
+                            self.cfg.metres_per_unit)[0]
 
     def _select(self, samples: NDArray[np.float64]) -> NDArray[np.float64]:
         if self.cfg.selection == "first" or samples.shape[0] == 1:
@@ -259,13 +246,31 @@ class Navigator:
         return samples[int(np.argmin(d))]
 
     def step(self, obs_rgb: NDArray[np.uint8]) -> NavStep:
-        """Run one control tick.
+        """Run one control tick (:meth:`begin`, the diffusion sampling, :meth:`finish`).
 
         Args:
             obs_rgb: (H, W, 3) uint8 current camera image.
 
         Returns:
             The tick's commands and diagnostics.
+
+        Raises:
+            InputShapeError: not a uint8 (H, W, 3) image.
+        """
+        tick = self.begin(obs_rgb)
+        return self.finish(tick, self.sample_waypoints(tick.cond, tick.seed))
+
+    def begin(self, obs_rgb: NDArray[np.uint8]) -> PendingTick:
+        """First half of a tick: context queue and localisation, up to the subgoal's context vector.
+
+        Several navigators (lanes) can then sample their waypoints in one batch with :func:`sample_lanes`
+        and each end its tick with :meth:`finish`.
+
+        Args:
+            obs_rgb: (H, W, 3) uint8 current camera image.
+
+        Returns:
+            The tick's state before sampling.
 
         Raises:
             InputShapeError: not a uint8 (H, W, 3) image.
@@ -296,7 +301,22 @@ class Navigator:
         d_min = float(dists[min_idx])
         self.closest = start + min_idx
         sg = min(min_idx + int(d_min < cfg.close_threshold), end - start - 1)
-        samples = self.sample_waypoints(conds[sg], cfg.seed + self.tick)
+        return PendingTick(cond=conds[sg], seed=cfg.seed + self.tick, start=start, sg=sg, d_min=d_min,
+                           distances=dists, relocalized=relocalized)
+
+    def finish(self, tick: PendingTick, samples: NDArray[np.float64]) -> NavStep:
+        """Second half of a tick: select a waypoint set, control, goal-reached and lost rules.
+
+        Args:
+            tick: from :meth:`begin` of this navigator, this tick.
+            samples: (num_samples, len_traj_pred, 2) waypoints (m) sampled for ``tick.cond`` with ``tick.seed``.
+
+        Returns:
+            The tick's commands and diagnostics.
+        """
+        cfg = self.cfg
+        n = self.num_nodes
+        start, sg, d_min, dists = tick.start, tick.sg, tick.d_min, tick.distances
         wp = self._select(samples)
         if cfg.controller == "mppi":
             v, w = self.mppi.command(wp, cfg.waypoint_dt)
@@ -322,5 +342,82 @@ class Navigator:
             window_start=start,
             reached=self.reach_count >= cfg.reach_patience,
             lost=lost,
-            relocalized=relocalized,
+            relocalized=tick.relocalized,
         )
+
+
+@dataclass(frozen=True)
+class PendingTick:
+    """A tick between :meth:`Navigator.begin` and :meth:`Navigator.finish`.
+
+    Attributes:
+        cond: (D,) context vector of the subgoal.
+        seed: diffusion sampling seed of this tick.
+        start: first target index of the localisation window.
+        sg: subgoal index within the window.
+        d_min: smallest predicted distance in the window.
+        distances: (W,) predicted distances over the window.
+        relocalized: this tick searched all targets.
+    """
+
+    cond: torch.Tensor
+    seed: int
+    start: int
+    sg: int
+    d_min: float
+    distances: NDArray[np.float64]
+    relocalized: bool
+
+
+@torch.inference_mode()
+def sample_lanes(
+    model: NoMaD,
+    scheduler: DDPMScheduler,
+    conds: torch.Tensor,
+    seeds: list[int],
+    num_samples: int,
+    metres_per_unit: float,
+) -> NDArray[np.float64]:
+    """Diffusion-sample waypoint sets for several context vectors (lanes) in one batch.
+
+    Lane ``l``'s noise comes from its own generator seeded ``seeds[l]`` in the order a single lane draws it,
+    and every row of the network's batch depends only on its own inputs and the batch shape: a lane's samples
+    do not depend on what the other lanes hold (so pad to a fixed lane count to make them independent of how
+    many lanes are live). One lane is :meth:`Navigator.sample_waypoints`.
+
+    Args:
+        model: NoMaD (eval mode).
+        scheduler: its DDPM scheduler.
+        conds: (L, D) context vectors.
+        seeds: L sampling seeds.
+        num_samples: K waypoint sets per lane.
+        metres_per_unit: waypoint scale.
+
+    Returns:
+        (L, K, len_traj_pred, 2) waypoints in metres (robot frame).
+
+    Raises:
+        VnmConfigError: ``seeds`` does not have one entry per lane.
+    """
+    lanes = int(conds.shape[0])
+    if len(seeds) != lanes or lanes < 1:
+        raise VnmConfigError(f"sample_lanes: {len(seeds)} seeds for {lanes} context vectors")
+    k, t_len = num_samples, model.config.len_traj_pred
+    gens = [torch.Generator().manual_seed(int(s)) for s in seeds]
+    net = model.noise_pred_net
+    steps = scheduler.timesteps
+    # A lane's condition is shared by its K samples: FiLM biases once per step and lane, repeated over samples.
+    films = [net.precompute_film(steps, conds[i]) for i in range(lanes)]
+    row = {int(t): i for i, t in enumerate(steps.tolist())}
+
+    def eps_fn(x: torch.Tensor, t: int) -> torch.Tensor:
+        i = row[t]
+        if lanes == 1:
+            return net.forward_film(x, [f[i : i + 1] for f in films[0]])
+        return net.forward_film(
+            x, [torch.cat([fl[j][i : i + 1].expand(k, -1) for fl in films]) for j in range(len(films[0]))]
+        )
+
+    nact = scheduler.sample_lanes(eps_fn, (k, t_len, 2), gens)
+    wp = naction_to_waypoints(nact) * metres_per_unit
+    return wp.double().numpy().reshape(lanes, k, t_len, 2)

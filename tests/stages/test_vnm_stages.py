@@ -14,7 +14,14 @@ from pipeline.core.graph import resolve, topo_order
 from pipeline.core.stage import load_stages
 from pipeline.io.mcap_io import McapReader, McapWriter
 from pipeline.io.schemas import pb
-from pipeline.stages.rollout import ROLLOUT_TOPICS, RolloutConfig, run_episode, spl, success_radius_for
+from pipeline.stages.rollout import (
+    ROLLOUT_TOPICS,
+    RolloutConfig,
+    read_outcomes,
+    run_episode,
+    spl,
+    success_radius_for,
+)
 from pipeline.stages.targets import TargetSequence
 from pipeline.stages.vnm import CHECKPOINT_SIDECAR, DEFAULT_CHECKPOINT, REPO_ROOT, VNM_TOPICS, load_vnm
 from pipeline.vnm.model import load_checkpoint
@@ -175,3 +182,31 @@ def test_rollout_on_tiny_follows_ground_truth_targets_to_the_goal(tmp_path: Path
         assert o.success == (o.final_distance_m <= 0.5) and o.min_distance_m <= o.final_distance_m + 1e-9
         assert o.reason.startswith("navigator") == last.reached and not o.reason.startswith("reached")
         assert o.steps == 300 or last.reached
+
+
+def test_rollout_lanes_batch_episodes_without_coupling_them(tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """Three episodes sampled in one network batch (lanes=3) and episode 0 alone in the same 3-lane batch shape
+    (padded): episode 0's trajectory must be the same, so the other lanes do not leak into it."""
+    cache = tmp_path / "c"
+    base = [*TINY_ORACLE, "-p", "max_steps=30", "-p", "lanes=3"]
+
+    def run(trials: int) -> tuple[list[pb.RolloutStep], list[pb.RolloutOutcome]]:
+        args = [*base, "-p", f"trials={trials}"]
+        assert main(["run", "rollout", *args, "--cache", str(cache)]) == 0
+        with McapReader(Path(_show("rollout", cache, args, capsys)["artefact"]), ROLLOUT_TOPICS) as r:
+            return r.read_all("/rollout/steps", pb.RolloutStep), read_outcomes(r)
+
+    steps3, outs3 = run(3)
+    steps1, outs1 = run(1)
+    assert [o.episode for o in outs3] == [0, 1, 2] and [o.episode for o in outs1] == [0]
+    # written in episode order, each episode's steps contiguous, as a one-lane run writes them
+    assert [s.episode for s in steps3] == sorted(s.episode for s in steps3)
+    ep0 = [s for s in steps3 if s.episode == 0]
+    assert len(ep0) == len(steps1) == outs1[0].steps > 0
+    for a, b in zip(ep0, steps1, strict=True):
+        assert (a.pose_gt.x, a.pose_gt.y, a.pose_gt.yaw) == (b.pose_gt.x, b.pose_gt.y, b.pose_gt.yaw)
+        assert list(a.waypoints) == list(b.waypoints) and a.closest_node == b.closest_node
+    assert outs3[0] == outs1[0]
+    # the other episodes moved too (they were not idle padding)
+    assert all(o.steps > 0 for o in outs3)

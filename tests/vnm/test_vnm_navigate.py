@@ -8,7 +8,7 @@ import torch
 
 from pipeline.vnm.errors import InputShapeError, VnmConfigError
 from pipeline.vnm.model import NoMaD, build_model_seeded
-from pipeline.vnm.navigate import Navigator, NavigatorConfig, pd_control
+from pipeline.vnm.navigate import Navigator, NavigatorConfig, pd_control, sample_lanes
 
 
 def constant_distance(model: NoMaD, value: float) -> NoMaD:
@@ -123,3 +123,24 @@ def test_pd_control_and_input_checks(model: NoMaD, tiny_trajectories) -> None:  
         Navigator(model, targets, start_node=9)
     with pytest.raises(VnmConfigError, match="selection"):
         NavigatorConfig(selection="best")
+
+
+def test_sample_lanes_batches_episodes_without_coupling_them(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    """One lane is ``sample_waypoints``; in a batch each lane draws its own seed's noise, and changing one lane's
+    condition leaves the others' samples bit-identical (rows depend on their inputs and the batch shape only)."""
+    nav = Navigator(model, tiny_trajectories[0].images[::3], NavigatorConfig(num_samples=4))
+    conds = torch.randn(3, model.config.encoding_size, generator=torch.Generator().manual_seed(0))
+    one = sample_lanes(model, nav.scheduler, conds[:1], [5], 4, nav.cfg.metres_per_unit)
+    np.testing.assert_array_equal(one[0], nav.sample_waypoints(conds[0], 5))
+    three = sample_lanes(model, nav.scheduler, conds, [5, 6, 7], 4, nav.cfg.metres_per_unit)
+    assert three.shape == (3, 4, model.config.len_traj_pred, 2)
+    np.testing.assert_allclose(three[0], one[0], atol=1e-4)  # same noise, batch-shape rounding only
+    other = conds.clone()
+    other[1:] = torch.randn(2, model.config.encoding_size)
+    moved = sample_lanes(model, nav.scheduler, other, [5, 1, 2], 4, nav.cfg.metres_per_unit)
+    np.testing.assert_array_equal(moved[0], three[0])
+    assert not np.allclose(moved[1], three[1])
+    same = sample_lanes(model, nav.scheduler, conds[[0, 0]], [5, 5], 4, nav.cfg.metres_per_unit)
+    np.testing.assert_array_equal(same[0], same[1])
+    with pytest.raises(VnmConfigError, match="2 seeds for 3"):
+        sample_lanes(model, nav.scheduler, conds, [1, 2], 4, nav.cfg.metres_per_unit)

@@ -3,12 +3,14 @@
 Usage::
 
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python tools/bench_itg.py [--sizes 100 300] [--threads 2] [--knn 16]
-        [--window 2] [--batch 64] [--full]
+        [--window 2] [--batch 64] [--model small|full|lite]
 
 Prints one table: per DB size N and pairing, the ordered pairs sent through the NoMaD distance head, the
-wall-clock and CPU/threads build time, ms per pair, the edge count, and the all-pairs / k-NN time ratio.
-The model is the shipped small configuration (64x64; ``--full`` for the published 96x96 one) with random
-weights (speed does not depend on them); the DB is synthetic smooth-noise images at 120x160.
+wall-clock and CPU/threads build time, ms per pair, the edge count, the time of one start/goal node selection
+(``locate`` over all N nodes), and the all-pairs / k-NN time ratio. The model is the small configuration (64x64;
+``--model full`` for the published 96x96 one, ``--model lite`` for the frozen-trunk one of the shipped
+checkpoint) with random weights (speed does not depend on them); the DB is synthetic smooth-noise images at
+120x160.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from pipeline.baselines import ItgConfig, build_itg
+from pipeline.baselines import ItgConfig, build_itg, locate
 from pipeline.vnm.model import NomadConfig, build_model_seeded
 
 
@@ -40,14 +42,18 @@ def main() -> None:
     ap.add_argument("--knn", type=int, default=16)
     ap.add_argument("--window", type=int, default=2)
     ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--full", action="store_true", help="published 96x96 NoMaD instead of the small config")
+    ap.add_argument("--model", choices=("small", "full", "lite"), default="small",
+                    help="small (64x64), full (published 96x96) or lite (frozen Lite0 trunk, the shipped checkpoint's)")
+    ap.add_argument("--full", action="store_true", help="same as --model full")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    mcfg = NomadConfig() if args.full else NomadConfig.small()
+    name = "full" if args.full else args.model
+    mcfg = {"small": NomadConfig.small, "full": NomadConfig, "lite": NomadConfig.lite}[name]()
     model = build_model_seeded(mcfg, 0).eval()
-    print(f"model: {'published' if args.full else 'small'} {mcfg.image_size}, threads {args.threads}, "
+    print(f"model: {name} {mcfg.image_size}, threads {args.threads}, "
           f"batch {args.batch}, knn {args.knn}, temporal window {args.window}")
-    cols = ("N", 5), ("pairing", 8), ("pairs", 7), ("wall s", 8), ("cpu s", 8), ("ms/pair", 8), ("edges", 6)
+    cols = (("N", 5), ("pairing", 8), ("pairs", 7), ("wall s", 8), ("cpu s", 8), ("ms/pair", 8), ("edges", 6),
+            ("locate ms", 9))
     header = " ".join(f"{c:>{w}}" for c, w in cols) + f" {'ratio':>7}"
     print(header)
     print("-" * len(header))
@@ -60,12 +66,17 @@ def main() -> None:
             t0, c0 = time.perf_counter(), time.process_time()
             g = build_itg(model, db, cfg)
             wall, cpu = time.perf_counter() - t0, (time.process_time() - c0) / args.threads
-            rows[pairing] = (g.n_pairs_evaluated, wall, cpu, g.n_edges)
-        for pairing, (pairs, wall, cpu, edges) in rows.items():
+            t0 = time.perf_counter()
+            for k in range(3):  # start and goal node selection, as the targets stage does per episode
+                locate(model, g, db[(7 * k) % n], direction="to_node")
+                locate(model, g, db[(5 * k) % n], direction="from_node")
+            loc = (time.perf_counter() - t0) / 6
+            rows[pairing] = (g.n_pairs_evaluated, wall, cpu, g.n_edges, loc)
+        for pairing, (pairs, wall, cpu, edges, loc) in rows.items():
             ratio = rows["all"][1] / wall
             ms = 1e3 * wall / max(pairs, 1)
             print(f"{n:>5} {pairing:>8} {pairs:>7} {wall:>8.2f} {cpu:>8.2f} {ms:>8.3f} {edges:>6} "
-                  f"{ratio:>6.1f}x")
+                  f"{1e3 * loc:>9.0f} {ratio:>6.1f}x")
     print("ratio = all-pairs wall time / this row's wall time")
 
 

@@ -35,7 +35,7 @@ from __future__ import annotations
 import heapq
 import struct
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -180,6 +180,13 @@ class Itg:
     weight: F64
     cfg: ItgConfig
     n_pairs_evaluated: int = 0
+    _encoder: list[_NodeEncoder] = field(default_factory=list, init=False, repr=False, compare=False)
+
+    def encoder(self, model: NoMaD) -> _NodeEncoder:
+        """The DB images' preprocessed inputs (trunk features) and tokens for ``model``, computed once."""
+        if not self._encoder or self._encoder[0].model is not model:
+            self._encoder[:] = [_NodeEncoder(model, self.images, self.cfg)]
+        return self._encoder[0]
 
     def __post_init__(self) -> None:
         """Raises:
@@ -244,7 +251,12 @@ class _NodeEncoder:
         self.model = model.eval()
         self.cfg = cfg
         self.c = model.config.context_size
-        self.x = preprocess(images, model.config.image_size, cfg.crop_aspect)  # (N, 3, h, w)
+        x = preprocess(images, model.config.image_size, cfg.crop_aspect)  # (N, 3, h, w)
+        # A frozen-trunk model's trunk runs once per DB image here, not twice per evaluated pair; the published
+        # encoder's features() is the identity.
+        ve, bs = model.vision_encoder, cfg.batch_size
+        with torch.inference_mode():
+            self.x = torch.cat([ve.features(x[s : s + bs]) for s in range(0, len(x), bs)]) if len(x) else x
         self._tokens: torch.Tensor | None = None
 
     @property
@@ -429,7 +441,9 @@ def build_itg(model: NoMaD, db_images: NDArray[np.uint8], cfg: ItgConfig | None 
         src, dst = candidate_pairs(_descriptors(enc, images), cfg)
     d = _pair_distances(enc, src, dst)
     s, t, w = _select_edges(src, dst, d, n, cfg)
-    return Itg(images=images, src=s, dst=t, weight=w, cfg=cfg, n_pairs_evaluated=int(src.size))
+    itg = Itg(images=images, src=s, dst=t, weight=w, cfg=cfg, n_pairs_evaluated=int(src.size))
+    itg._encoder.append(enc)  # locate() reuses the features and tokens
+    return itg
 
 
 def locate(
@@ -460,9 +474,9 @@ def locate(
     if direction not in ("to_node", "from_node"):
         raise ItgInputError(f"direction: must be 'to_node' or 'from_node', got {direction!r}")
     cfg = itg.cfg
-    enc = _NodeEncoder(model, itg.images, cfg)
-    qx = preprocess(q, model.config.image_size, cfg.crop_aspect)  # (1, 3, h, w)
+    enc = itg.encoder(model)
     with torch.inference_mode():
+        qx = model.vision_encoder.features(preprocess(q, model.config.image_size, cfg.crop_aspect))  # (1, C, h, w)
         qtok = model.vision_encoder.encode_frames(qx)[:, None].expand(-1, enc.c + 1, -1)  # (1, c + 1, D)
     n = itg.n_nodes
     dist = np.empty(n, dtype=np.float64)

@@ -218,7 +218,9 @@ def project_gaussians(
     """
     R = viewmats[:, :3, :3]  # (C, 3, 3)
     t = viewmats[:, :3, 3]  # (C, 3)
-    p_cam = torch.einsum("cij,nj->cni", R, means) + t[:, None, :]  # (C, N, 3)
+    # One matmul per camera, not one over the batch: a batched matmul's kernel (and its rounding) depends on the
+    # batch shape and the CPU, and a camera must render the same alone or in a batch.
+    p_cam = torch.stack([means @ R[c].T for c in range(R.shape[0])]) + t[:, None, :]  # (C, N, 3)
     z = p_cam[..., 2]
     valid = (z > near_plane) & (z < far_plane)
     z_safe = torch.where(valid, z, torch.ones_like(z))
@@ -234,7 +236,7 @@ def project_gaussians(
     # cov2d = J R cov3d R^T J^T = (J R M)(J R M)^T with M = rot * scale: rows u, v of J R M (C, N, 3).
     # Written elementwise: batched 3x3 matmuls are slow on CPU, especially under autograd.
     M = quat_to_rotmat(quats) * scales[:, None, :]  # (N, 3, 3)
-    A = torch.einsum("cij,njk->cnik", R, M)  # (C, N, 3, 3) = R M
+    A = torch.stack([torch.matmul(R[c], M) for c in range(R.shape[0])])  # (C, N, 3, 3) = R M, per camera
     u = (fx / z_safe)[..., None] * A[..., 0, :] - (fx * tx / z_safe**2)[..., None] * A[..., 2, :]
     v = (fy / z_safe)[..., None] * A[..., 1, :] - (fy * ty / z_safe**2)[..., None] * A[..., 2, :]
     sa = (u * u).sum(-1) + eps2d

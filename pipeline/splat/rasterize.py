@@ -226,12 +226,14 @@ def rasterization(
     else:
         offsets, flatten_ids = bin_gaussians_cpu(proj, tiles_x, tiles_y)
         gauss = flatten_ids % N
+        # index_select, not x[ids]: the backward of advanced indexing on CPU (index_put_ with accumulate) sums
+        # the per-intersection gradients in a thread-dependent order; index_select's (index_add_) does not.
         render, alphas = composite_cpu(
-            xy_flat[flatten_ids],
-            conic_flat[flatten_ids],
-            opacities[gauss],
-            feat_flat[flatten_ids],
-            proj.extents.reshape(C * N, 2)[flatten_ids],
+            torch.index_select(xy_flat, 0, flatten_ids),
+            torch.index_select(conic_flat, 0, flatten_ids),
+            torch.index_select(opacities, 0, gauss),
+            torch.index_select(feat_flat, 0, flatten_ids),
+            torch.index_select(proj.extents.reshape(C * N, 2), 0, flatten_ids),
             offsets,
             C,
             width,

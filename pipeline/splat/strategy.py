@@ -360,7 +360,8 @@ class DefaultStrategy:
         state["count"].index_add_(0, gs_ids, torch.ones(gs_ids.numel(), dtype=state["count"].dtype))
         if self.refine_scale2d_stop_iter > 0:
             r = rmax[visible].to(state["radii"].dtype) / float(max(info["width"], info["height"]))
-            state["radii"][gs_ids] = torch.maximum(state["radii"][gs_ids], r)
+            # amax over every camera that sees a Gaussian (an indexed assignment keeps an arbitrary one)
+            state["radii"].scatter_reduce_(0, gs_ids, r, reduce="amax")
 
     @torch.no_grad()
     def step_post_backward(

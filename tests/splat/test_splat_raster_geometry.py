@@ -309,3 +309,22 @@ def test_empty_scene_renders_background_and_backpropagates(backend: str) -> None
     assert torch.equal(renders.detach(), bg[:, None, None, :].expand(1, H, W, 3))
     (renders.sum() + alphas.sum()).backward()
     assert means.grad is not None and means.grad.shape == (0, 3)
+
+
+def test_gradients_are_deterministic_with_many_intersections_on_two_threads() -> None:
+    """20000 Gaussians on a 40x30 image: thousands of intersections per Gaussian row. The backward of x[ids]
+    (index_put_ with accumulate) summed them in a thread-dependent order on CPU; index_select's does not."""
+    T, viewmats, Ks = cam()
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        grads = []
+        for _ in range(4):
+            params = [p.requires_grad_(True) for p in random_params(20000, 4, T)]
+            renders, alphas, _ = rasterization(*params, viewmats, Ks, W, H, backend="cpu")
+            (renders.square().sum() + alphas.sum()).backward()
+            grads.append([p.grad for p in params])
+    finally:
+        torch.set_num_threads(before)
+    for g in grads[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(grads[0], g, strict=True))

@@ -5,8 +5,9 @@ Usage::
     python tools/golden.py check     # regenerate into a temporary cache and diff against datasets/golden/
     python tools/golden.py update    # after an intended change: regenerate and overwrite datasets/golden/
 
-``check`` exits 1 when any artefact differs beyond the diff tolerances (``pipeline diff``), and writes the
-Markdown report to ``--report`` (default: ``golden-report.md`` in the working directory).
+``check`` exits 1 when any artefact differs beyond the diff tolerances (``pipeline diff``; the CPU-dependent
+``sfm`` and ``splat`` artefacts by their quality summaries, see ``SUMMARY_CHECKS``), and writes the Markdown report
+to ``--report`` (default: ``golden-report.md`` in the working directory).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import shutil
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -38,6 +40,47 @@ TARGETS: dict[str, dict[str, str]] = {
               "cap_max": "2000", "num_threads": "1"},
 }
 TOLERANCE = Tolerance(atol=1e-5, rtol=1e-5, pose_m=1e-4, pose_deg=0.01, psnr_db=45.0)
+
+# Artefacts whose bytes depend on the CPU: COLMAP's SIFT and matching round differently on different processors
+# (pycolmap 4.2.1, the same explore artefact, one thread, each machine repeatable: an AMD EPYC of 2026-12-17
+# triangulated 2 points more than the machine that wrote the copies, poses up to 6 mm apart), and the splat
+# trains from those poses. They are compared by their quality summary, within about five times that spread
+# (a broken mapper or trainer moves these by much more); every other artefact is compared at TOLERANCE.
+# stage -> (topic, message type, {field: ("abs" | "rel", bound)})
+SUMMARY_CHECKS: dict[str, tuple[str, Any, dict[str, tuple[str, float]]]] = {
+    "sfm": ("/sfm/stats", "SfmStats", {
+        "num_images": ("abs", 0), "num_registered": ("abs", 0), "num_points": ("rel", 0.05),
+        "mean_reprojection_error_px": ("abs", 0.05), "ate_m": ("abs", 0.01), "rotation_error_deg": ("abs", 0.25),
+        "scale_error_rel": ("abs", 0.01)}),
+    "splat": ("/splat/info", "SplatInfo", {
+        "num_gaussians": ("rel", 0.02), "iterations": ("abs", 0), "heldout_psnr": ("abs", 0.5),
+        "heldout_ssim": ("abs", 0.01), "heldout_perceptual": ("abs", 0.02)}),
+}
+
+
+def summary_diff(stage: str, ref: Path, fresh: Path) -> tuple[bool, str]:
+    """Compare the quality summary of a CPU-dependent artefact; returns (ok, Markdown section)."""
+    from pipeline.io.mcap_io import McapReader
+    from pipeline.io.schemas import pb
+
+    topic, type_name, bounds = SUMMARY_CHECKS[stage]
+    msg_type = getattr(pb, type_name)
+    with McapReader(ref) as r:
+        a = r.first(topic, msg_type)
+    with McapReader(fresh) as r:
+        b = r.first(topic, msg_type)
+    rows, ok = [], True
+    for name, (kind, bound) in bounds.items():
+        va, vb = float(getattr(a, name)), float(getattr(b, name))
+        d = abs(va - vb) if kind == "abs" else abs(va - vb) / max(abs(va), 1e-12)
+        good = d <= bound
+        ok &= good
+        status = "same" if good else "CHANGED"
+        rows.append(f"| `{name}` | {va:.6g} | {vb:.6g} | {kind} {d:.3g} <= {bound:g} | {status} |")
+    md = [f"### Quality summary: `{ref.name}` vs `{fresh.name}` ({topic}; bytes depend on the CPU)", "",
+          f"**{'within bounds' if ok else 'DIFFERENT'}**", "", "| field | golden | fresh | difference | status |",
+          "|---|---|---|---|---|", *rows, ""]
+    return ok, "\n".join(md)
 
 
 def regenerate(cache_dir: Path) -> dict[str, Path]:
@@ -86,6 +129,15 @@ def main(argv: list[str] | None = None) -> int:
             if not ref.is_file():
                 print(f"golden: {name} is not in {GOLDEN} (run `python tools/golden.py update`)")
                 ok = False
+                continue
+            stage = name.rsplit("-", 1)[0]
+            if stage in SUMMARY_CHECKS:
+                same, section = summary_diff(stage, ref, path)
+                md.append(section)
+                print(f"golden: {name}: {'within bounds' if same else 'DIFFERENT'} (quality summary)")
+                if not same:
+                    print(section)
+                ok &= same
                 continue
             rep = diff_files(ref, path, TOLERANCE)
             md.append(rep.to_markdown())

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from pipeline.vnm.dataset import Trajectory
+from pipeline.vnm.diffusion import DDPMScheduler
 from pipeline.vnm.model import NomadConfig, build_model_seeded, count_parameters
 from pipeline.vnm.mppi import MPPI
 from pipeline.vnm.navigate import Navigator, NavigatorConfig, sample_lanes
@@ -83,13 +84,13 @@ def time_control(cfg: NomadConfig, ticks: int, radius: int, samples: int) -> dic
 def time_lanes(cfg: NomadConfig, lanes: list[int], ticks: int, samples: int) -> dict[int, tuple[float, float]]:
     """Per-lane times of :func:`sample_lanes` (one network batch of ``lanes`` x ``samples`` rows)."""
     model = build_model_seeded(cfg, 0).eval()
-    nav = Navigator(model, synthetic_trajectory(4, 180, 320, 0).images, NavigatorConfig(num_samples=samples))
+    sched = DDPMScheduler(cfg.num_diffusion_iters)
     out = {}
     for n in lanes:
         conds = torch.randn(n, cfg.encoding_size)
         seeds = list(range(n))
-        sample_lanes(model, nav.scheduler, conds, seeds, samples, 0.125)  # warm-up
-        wall, cpu = timed(lambda c=conds, s=seeds: sample_lanes(model, nav.scheduler, c, s, samples, 0.125), ticks)
+        sample_lanes(model, sched, conds, seeds, samples, 0.125)  # warm-up
+        wall, cpu = timed(lambda c=conds, s=seeds: sample_lanes(model, sched, c, s, samples, 0.125), ticks)
         out[n] = (wall / n, cpu / n)
     return out
 

@@ -92,6 +92,14 @@ def _unit(f: torch.Tensor) -> torch.Tensor:
     return f / (torch.sqrt(torch.sum(f * f, dim=1, keepdim=True)) + _EPS)
 
 
+def _tap_distance(units: Sequence[torch.Tensor], target: Sequence[torch.Tensor]) -> torch.Tensor:
+    """(B,) float64 mean over taps of the spatially averaged squared distance of unit features to the target's."""
+    d = torch.zeros(units[0].shape[0], dtype=torch.float64)
+    for a, b in zip(units, target, strict=True):
+        d += ((a - b) ** 2).sum(dim=1).mean(dim=(1, 2)).double()
+    return d / len(target)
+
+
 @dataclass(frozen=True)
 class PerceptualConfig:
     """Settings of :class:`EfficientNetPerceptual`.
@@ -193,18 +201,17 @@ class EfficientNetPerceptual:
         Returns:
             (B,) float64 distances in [0, 4].
         """
+        ft = self._target_taps(target)
+        res = [_tap_distance([_unit(a) for a in self._forward(chunk)[0]], ft)
+               for chunk in self._batches(to_nchw(images))]
+        return torch.cat(res).numpy()
+
+    def _target_taps(self, target: ImageBatch) -> list[torch.Tensor]:
+        """Unit-normalised taps of one target image (1, C_l, H_l, W_l) each."""
         tgt = to_nchw(target, "target")
         if tgt.shape[0] != 1:
             raise NavInputError(f"target: expected one image, got a batch of {tgt.shape[0]}")
-        ft = [_unit(t) for t in self._forward(tgt)[0]]
-        res: list[torch.Tensor] = []
-        for chunk in self._batches(to_nchw(images)):
-            taps, _ = self._forward(chunk)
-            d = torch.zeros(chunk.shape[0], dtype=torch.float64)
-            for a, b in zip(taps, ft, strict=True):
-                d += ((_unit(a) - b) ** 2).sum(dim=1).mean(dim=(1, 2)).double()
-            res.append(d / len(ft))
-        return torch.cat(res).numpy()
+        return [_unit(t) for t in self._forward(tgt)[0]]
 
     @torch.no_grad()
     def distance_to_features(self, target: ImageBatch, features: Sequence[torch.Tensor]) -> F64:
@@ -223,10 +230,7 @@ class EfficientNetPerceptual:
         Raises:
             NavInputError: a target batch, or features that do not match this network's taps.
         """
-        tgt = to_nchw(target, "target")
-        if tgt.shape[0] != 1:
-            raise NavInputError(f"target: expected one image, got a batch of {tgt.shape[0]}")
-        ft = [_unit(t) for t in self._forward(tgt)[0]]
+        ft = self._target_taps(target)
         if len(features) != len(ft) or any(
             tuple(f.shape[1:]) != tuple(t.shape[1:]) for f, t in zip(features, ft, strict=True)
         ):
@@ -234,13 +238,8 @@ class EfficientNetPerceptual:
                 f"features: expected {len(ft)} taps shaped {[tuple(t.shape[1:]) for t in ft]}, got "
                 f"{[tuple(f.shape[1:]) for f in features]}"
             )
-        n = int(features[0].shape[0])
-        res: list[torch.Tensor] = []
-        for s in range(0, n, self.cfg.batch_size):
-            d = torch.zeros(min(n, s + self.cfg.batch_size) - s, dtype=torch.float64)
-            for a, b in zip(features, ft, strict=True):
-                d += ((a[s : s + self.cfg.batch_size] - b) ** 2).sum(dim=1).mean(dim=(1, 2)).double()
-            res.append(d / len(ft))
+        n, bs = int(features[0].shape[0]), self.cfg.batch_size
+        res = [_tap_distance([f[s : s + bs] for f in features], ft) for s in range(0, n, bs)]
         return torch.cat(res).numpy() if res else np.zeros(0)
 
     @torch.no_grad()

@@ -234,15 +234,18 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
         coarse_cam = splat_camera(r, cfg, cfg.coarse_scale)
     act = model.activated()
     queries = [(ep, role) for ep in episodes for role in ("start", "goal")]
+
+    def coarse_render(q: np.ndarray) -> np.ndarray:
+        return coarse_cam.render(act, q, 2 * cfg.batch_size)
+
     bank = None
     if cfg.grid_spacing > 0 and queries:
         # The coarse lattice is the same for every query: render and encode it once.
         t0 = time.perf_counter()
-        bank = build_coarse_bank(lambda q: coarse_cam.render(act, q, 2 * cfg.batch_size), coarse_metric, collide,
-                                 db_poses, scfg)
-        ctx.record_timing("coarse_bank_s", time.perf_counter() - t0)
-        ctx.log(f"coarse lattice: {len(bank.poses)} poses, {bank.nbytes / 2**20:.0f} MiB of features, "
-                f"{time.perf_counter() - t0:.1f} s")
+        bank = build_coarse_bank(coarse_render, coarse_metric, collide, db_poses, scfg)
+        took = time.perf_counter() - t0
+        ctx.record_timing("coarse_bank_s", took)
+        ctx.log(f"coarse lattice: {len(bank.poses)} poses, {bank.nbytes / 2**20:.0f} MiB of features, {took:.1f} s")
     t_total = 0.0
     with ctx.writer() as w, ctx.progress(len(queries), "localize") as advance:
         for k, (ep, role) in enumerate(queries):
@@ -250,8 +253,7 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
             t0 = time.perf_counter()
             est = search_pose(target, lambda q: cam.render(act, q, cfg.batch_size), collide, db_poses, db_desc,
                               scfg, metric=metric, descriptor_model=desc_model,
-                              coarse_render_fn=lambda q: coarse_cam.render(act, q, 2 * cfg.batch_size),
-                              coarse_metric=coarse_metric, coarse_bank=bank)
+                              coarse_render_fn=coarse_render, coarse_metric=coarse_metric, coarse_bank=bank)
             t_total += time.perf_counter() - t0
             T_world = to_metric(W_from_S, cam.rig.T_world_cam(np.array([[est.x, est.y, est.yaw]]))[0])
             world = matrix_to_pose2d(T_world)

@@ -172,41 +172,10 @@ def _navigator_config(cfg: RolloutConfig, vnm: LoadedVnm, episode: int) -> Any:
     )
 
 
-def run_episode(
-    w: McapWriter,
-    episode: Any,
-    targets: TargetSequence | None,
-    vnm: LoadedVnm,
-    renderer: Renderer,
-    grid: OccupancyGrid,
-    cfg: RolloutConfig,
-    radius: float,
-    method: str,
-) -> EpisodeResult:
-    """Run one episode in closed loop and write its steps, images and outcome (:func:`run_episodes` of one).
-
-    Args:
-        w: the rollout MCAP writer.
-        episode: the ``gsplatvnm.Episode`` message (start, goal, geodesic).
-        targets: its target sequence (None or ok=False: recorded as a failure).
-        vnm: the model and its waypoint scale.
-        renderer: simulator renderer (the robot's camera).
-        grid: traversability grid (inflated by the robot radius).
-        cfg: rollout settings (``lanes`` included: the network batch shape).
-        radius: success radius (m).
-        method: the targets' method name (for the outcome record).
-
-    Returns:
-        The episode's result.
-    """
-    return run_episodes(w, [episode], {int(episode.index): targets}, vnm, renderer, grid, cfg, radius, method)[0]
-
-
 @dataclass
 class _Lane:
     """One running episode of :func:`run_episodes`."""
 
-    index: int
     episode: Any
     nav: Any  # pipeline.vnm.navigate.Navigator
     robot: Any  # pipeline.sim.robot.RobotSim
@@ -220,6 +189,11 @@ class _Lane:
     ctl: float = 0.0
     ticks: int = 0
     reached_by_navigator: bool = False
+
+    @property
+    def index(self) -> int:
+        """The episode's index."""
+        return int(self.episode.index)
 
 
 def run_episodes(
@@ -321,10 +295,10 @@ def run_episodes(
             robot = RobotSim(grid, RobotConfig(radius=cfg.robot_radius, odom_noise_v=cfg.odom_noise_v,
                                                odom_noise_w=cfg.odom_noise_w),
                              start, np.random.default_rng([cfg.seed, i]))
-            return _Lane(i, ep, nav, robot, goal, i * block, t0, start_dist, start_dist)
+            return _Lane(ep, nav, robot, goal, i * block, t0, start_dist, start_dist)
         return None
 
-    n_lanes = max(1, cfg.lanes)
+    n_lanes = cfg.lanes
     slots: list[_Lane | None] = [next_lane() for _ in range(n_lanes)]
     while True:
         for s in range(n_lanes):  # retire the episodes that ended, refill their lanes

@@ -139,10 +139,7 @@ class DDPMScheduler:
         Returns:
             x_0 of ``shape`` (normalised deltas for NoMaD).
         """
-        x = torch.randn(shape, generator=generator)
-        for t in self.timesteps.tolist():
-            x = self.step(eps_fn(x, int(t)), int(t), x, generator)
-        return x
+        return self.sample_lanes(eps_fn, shape, [generator])
 
     def sample_lanes(
         self,
@@ -152,7 +149,7 @@ class DDPMScheduler:
     ) -> torch.Tensor:
         """:meth:`sample` of several lanes in one batch, each drawing its noise from its own generator.
 
-        Lane ``l`` draws exactly the noise :meth:`sample` would draw with ``generators[l]`` alone.
+        Lane ``l`` draws its noise from ``generators[l]`` in the order one lane alone draws it.
 
         Args:
             eps_fn: (x_t, t) -> predicted noise for the stacked batch (L * lane_shape[0], ...).
@@ -162,8 +159,6 @@ class DDPMScheduler:
         Returns:
             x_0 of shape (L * lane_shape[0], *lane_shape[1:]), lane-major.
         """
-        if len(generators) == 1:
-            return self.sample(eps_fn, lane_shape, generators[0])
         x = torch.cat([torch.randn(lane_shape, generator=g) for g in generators])
         for t in self.timesteps.tolist():
             eps = eps_fn(x, int(t))

@@ -412,8 +412,6 @@ def sample_lanes(
 
     def eps_fn(x: torch.Tensor, t: int) -> torch.Tensor:
         i = row[t]
-        if lanes == 1:
-            return net.forward_film(x, [f[i : i + 1] for f in films[0]])
         return net.forward_film(
             x, [torch.cat([fl[j][i : i + 1].expand(k, -1) for fl in films]) for j in range(len(films[0]))]
         )

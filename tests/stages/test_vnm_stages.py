@@ -18,7 +18,7 @@ from pipeline.stages.rollout import (
     ROLLOUT_TOPICS,
     RolloutConfig,
     read_outcomes,
-    run_episode,
+    run_episodes,
     spl,
     success_radius_for,
 )
@@ -127,10 +127,10 @@ def test_episode_without_targets_is_a_recorded_failure(tmp_path: Path) -> None:
     none = TargetSequence(np.zeros((0, 1, 1, 3), np.uint8), np.zeros((0, 3)), ok=False,
                           reason="no path in splat")
     path = tmp_path / "rollout.mcap"
+    ep4 = pb.Episode(index=4, start=ep.start, goal=ep.goal, geodesic_m=5.0)
     with McapWriter(path) as w:
-        r1 = run_episode(w, ep, none, vnm, None, None, RolloutConfig(), 0.5, "gsplatvnm")  # type: ignore[arg-type]
-        r2 = run_episode(w, pb.Episode(index=4, start=ep.start, goal=ep.goal, geodesic_m=5.0), None, vnm,
-                         None, None, RolloutConfig(), 0.5, "gsplatvnm")  # type: ignore[arg-type]
+        r1, r2 = run_episodes(w, [ep, ep4], {3: none, 4: None}, vnm, None, None,  # type: ignore[arg-type]
+                              RolloutConfig(), 0.5, "gsplatvnm")
     assert not r1.success and r1.steps == 0 and r1.final_distance_m == pytest.approx(5.0)
     assert r1.reason == "targets: no path in splat" and r2.reason == "targets: no target sequence"
     with McapReader(path) as r:

@@ -1,7 +1,8 @@
 """Procedural indoor scenes (and user meshes) as textured triangle meshes with metadata.
 
 Public entry point: :func:`build_scene`. Scene definitions live in ``datasets/scenes/<env>.toml``; the
-training family ``train-<k>`` is generated from ``datasets/scenes/train.toml``. A path to a
+families ``train-<k>`` (training) and ``val-<k>`` (validation: the same generator, disjoint seeds) are generated
+from ``datasets/scenes/train.toml``. A path to a
 ``.glb/.gltf/.obj/.ply`` file loads a user mesh instead (glTF files are converted from y-up to z-up;
 the floor is moved to z = 0).
 """
@@ -40,6 +41,8 @@ U8 = NDArray[np.uint8]
 SCENE_FORMAT = "gsplatvnm-scene/1"
 DEFAULT_DEFINITIONS_DIR = Path(__file__).resolve().parents[2] / "datasets" / "scenes"
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")
+# Generated scene families (``<family>-<k>``): train for training, val for choosing defaults and recipes.
+GENERATED_FAMILIES = ("train", "val")
 _FACE_DTYPE = np.dtype([("n", "u1"), ("vi", "<i4", (3,)), ("m", "u1"), ("uv", "<f4", (6,)), ("chart", "<i4")])
 
 
@@ -285,16 +288,17 @@ def load_definition(env: str, definitions_dir: Path | None = None) -> SceneDefin
         SceneDefinitionError: unknown env, unreadable TOML or an invalid field (named in the message).
     """
     ddir = definitions_dir or DEFAULT_DEFINITIONS_DIR
-    if env.startswith("train-"):
-        k_str = env[len("train-") :]
+    family = next((f for f in GENERATED_FAMILIES if env.startswith(f + "-")), None)
+    if family is not None:
+        k_str = env[len(family) + 1 :]
         if not k_str.isdigit():
-            raise SceneDefinitionError(f"env {env!r}: training scenes are named train-<k> with k = 0, 1, ...")
-        return _train_definition(int(k_str), ddir / "train.toml")
+            raise SceneDefinitionError(f"env {env!r}: {family} scenes are named {family}-<k> with k = 0, 1, ...")
+        return _train_definition(int(k_str), ddir / "train.toml", family)
     path = ddir / f"{env}.toml"
     if not path.is_file():
         avail = sorted(p.stem for p in ddir.glob("*.toml") if p.stem != "train")
         raise SceneDefinitionError(
-            f"unknown env {env!r} (no {path}); known: {avail} or train-<k> or a mesh path"
+            f"unknown env {env!r} (no {path}); known: {avail} or train-<k>, val-<k> or a mesh path"
         )
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
@@ -343,12 +347,19 @@ def load_definition(env: str, definitions_dir: Path | None = None) -> SceneDefin
     )
 
 
-def _train_definition(k: int, path: Path) -> SceneDefinition:
+def _train_definition(k: int, path: Path, family: str = "train") -> SceneDefinition:
+    """Member ``k`` of a generated family: ``train`` (seed ``seed_base + k``) or ``val`` (``val_seed_base + k``)."""
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise SceneDefinitionError(f"{path}: {e}") from e
-    seed = int(_req(doc, "seed_base", int, str(path))) + k
+    base_key = "seed_base" if family == "train" else f"{family}_seed_base"
+    base = int(_req(doc, base_key, int, str(path)))
+    span = int(doc.get("family_span", 10_000))
+    if k >= span:
+        raise SceneDefinitionError(f"env {family}-{k}: k must be < {span} ({path}: family_span), "
+                                   "so that the families' seeds stay disjoint")
+    seed = base + k
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x1A40]))
     rooms, doors = random_layout(
         rng,
@@ -358,13 +369,13 @@ def _train_definition(k: int, path: Path) -> SceneDefinition:
         furniture_range=tuple(doc.get("furniture_range", [1, 4])),
     )  # type: ignore[arg-type]
     return SceneDefinition(
-        name=f"train-{k}",
+        name=f"{family}-{k}",
         seed=seed,
         rooms=tuple(rooms),
         doors=tuple((a, b, at, 0.9) for a, b, at in doors),
         wall_height=float(doc.get("wall_height", 2.5)),
         texel_m=float(doc.get("texel_m", 0.02)),
-        source=f"{path.name}#{k}",
+        source=f"{path.name}#{family}-{k}" if family != "train" else f"{path.name}#{k}",
     )
 
 
@@ -409,7 +420,7 @@ def build_scene(env: str, seed: int | None = None, definitions_dir: Path | None 
     info: dict[str, Any] = {
         "seed": s,
         "source": f"procedural:{d.source}",
-        "family": "train" if env.startswith("train-") else "eval",
+        "family": next((f for f in GENERATED_FAMILIES if env.startswith(f + "-")), "eval"),
         "area_m2": round(sum(r.area for r in d.rooms), 4),
         "wall_height": d.wall_height,
         "wall_thickness": d.wall_thickness,

@@ -5,6 +5,7 @@ Graph (``pipeline stages`` prints it with descriptions)::
     scene -> explore -> sfm -> splat -> localize -> plan -> targets -> rollout -> evaluate -> sweep
     scene -> episodes ----------------^                                ^
     vnm (training scenes) ---------------------------------------------+
+    val-<k> scenes -> episodes, targets, rollout -> tracking (the tracking benchmark)
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import importlib
 
 STAGE_MODULES: tuple[str, ...] = (
     "scene", "explore", "episodes", "sfm", "splat", "localize", "plan", "targets", "vnm", "rollout", "evaluate",
-    "sweep",
+    "sweep", "tracking",
 )
 
 for _m in STAGE_MODULES:

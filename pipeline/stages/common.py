@@ -19,7 +19,7 @@ if TYPE_CHECKING:
     from pipeline.sim.scenes import Scene
 
 EVAL_ENVS = ("tiny", "small", "medium", "large")
-ENV_HELP = "tiny|small|medium|large|train-<k>|<path to a .glb/.gltf/.obj/.ply mesh>"
+ENV_HELP = "tiny|small|medium|large|train-<k>|val-<k>|<path to a .glb/.gltf/.obj/.ply mesh>"
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,233 @@
+"""``tracking``: the tracking benchmark: how well NoMaD follows a target sequence, on validation scenes.
+
+One ``rollout`` per scene (``val-<first> .. val-<first + scenes - 1>`` by default, or the envs named in
+``envs``) with ``trials`` episodes each, at the paper's protocol (500 steps, 0.5 m radius; 1.0 m on ``large``)
+and the targets of ``method`` (``oracle``: simulator renders along the true shortest path, so that only the
+navigation model is measured). The report gives SR with its Wilson interval, SPL, how episodes ended (reached /
+stopped early = a false arrival / max_steps) and two diagnostics of the navigator's localisation along the
+sequence: the share of steps whose closest node is within one node of the true nearest target, and the
+median distance of the robot to the target path (the polyline start -> targets -> goal).
+
+Every default of the navigation model and loop is chosen with this benchmark on ``val-<k>`` scenes; the test
+envs (small, medium, large) are only run to report (``envs=small,medium,large``).
+
+Output ``tracking.mcap``: ``/tracking/summary`` (Scalars), ``/tracking/episodes`` (one Scalars per episode,
+in env order; the env of each is in the ``gsplatvnm.tracking`` metadata record), sidecars ``report.md`` and
+``episodes.csv``.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.core.stage import Dep, StageContext, stage
+from pipeline.errors import ConfigError
+from pipeline.io.mcap_io import timestamp
+from pipeline.io.schemas import pb
+
+TRACKING_TOPICS = {"/tracking/summary": "gsplatvnm.Scalars", "/tracking/episodes": "gsplatvnm.Scalars"}
+TRACKING_METADATA = "gsplatvnm.tracking"
+END_CLASSES = ("reached", "stopped early", "max_steps", "no targets")
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Args:
+    scenes: validation scenes val-<first_scene> .. val-<first_scene + scenes - 1> (ignored when envs is set).
+    first_scene: first validation scene index.
+    envs: explicit envs instead of the val scenes (e.g. small,medium,large to report on the test envs).
+    trials: episodes per scene.
+    max_steps: control steps per episode (paper: 500).
+    method: the targets followed (oracle: ground-truth renders; any targets method works).
+    """
+
+    scenes: int = 8
+    first_scene: int = 0
+    envs: tuple[str, ...] = ()
+    trials: int = 5
+    max_steps: int = 500
+    method: str = "oracle"
+
+    def __post_init__(self) -> None:
+        if not self.envs and not 1 <= self.scenes <= 1000:
+            raise ConfigError(f"tracking.scenes: {self.scenes} must be in [1, 1000]")
+        if self.first_scene < 0:
+            raise ConfigError(f"tracking.first_scene: {self.first_scene} must be >= 0")
+
+    def env_names(self) -> list[str]:
+        """The envs of the benchmark, in report order."""
+        if self.envs:
+            return list(self.envs)
+        return [f"val-{k}" for k in range(self.first_scene, self.first_scene + self.scenes)]
+
+
+def _deps(cfg: TrackingConfig) -> dict[str, Dep]:
+    deps = {}
+    for env in cfg.env_names():
+        p = {"env": env, "method": cfg.method, "trials": str(cfg.trials), "max_steps": str(cfg.max_steps)}
+        deps[f"rollout:{env}"] = Dep("rollout", p)
+        deps[f"targets:{env}"] = Dep("targets", p)
+        deps[f"episodes:{env}"] = Dep("episodes", p)
+    return deps
+
+
+def end_class(success: bool, reason: str) -> str:
+    """How an episode ended: one of :data:`END_CLASSES` (success first: the robot entered the radius)."""
+    from pipeline.report import outcome_class
+
+    c = outcome_class(success, reason)
+    if success:
+        return "reached"
+    return c if c in END_CLASSES else "max_steps"
+
+
+def distance_to_polyline(points: NDArray[np.float64], poly: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Euclidean distance of each point to a polyline.
+
+    Args:
+        points: (N, 2).
+        poly: (K, 2), K >= 1.
+
+    Returns:
+        (N,) distances.
+    """
+    if len(poly) == 1:
+        return np.asarray(np.hypot(*(points - poly[0]).T))
+    a, b = poly[:-1], poly[1:]  # (S, 2)
+    ab = b - a
+    L2 = np.maximum((ab**2).sum(axis=1), 1e-12)
+    t = np.clip(((points[:, None, :] - a[None]) * ab[None]).sum(axis=2) / L2[None], 0.0, 1.0)  # (N, S)
+    proj = a[None] + t[..., None] * ab[None]
+    return np.asarray(np.linalg.norm(points[:, None, :] - proj, axis=2).min(axis=1))
+
+
+@dataclass(frozen=True)
+class EpisodeTracking:
+    """Tracking diagnostics of one episode."""
+
+    env: str
+    episode: int
+    success: bool
+    spl: float
+    end: str
+    steps: int
+    geodesic_m: float
+    final_distance_m: float
+    node_within_one: float  # share of steps whose closest node is within one node of the true nearest
+    median_path_distance_m: float
+    node_hits: int
+    node_steps: int
+    path_distances: NDArray[np.float64]
+
+
+def episode_tracking(env: str, outcome: pb.RolloutOutcome, steps: list[pb.RolloutStep], plan: pb.Plan | None,
+                     episode: pb.Episode) -> EpisodeTracking:
+    """Diagnostics of one rollout episode against its target sequence (plan poses, then the goal).
+
+    The target nodes are the plan's poses followed by the goal image's pose (the goal), as the navigator
+    sees them; the true nearest node of a step is the one whose position is nearest to the robot's.
+    """
+    nodes = np.array([[q.x, q.y] for q in plan.poses] if plan is not None else [], dtype=np.float64).reshape(-1, 2)
+    goal = np.array([[episode.goal.x, episode.goal.y]])
+    nodes = np.concatenate([nodes, goal])
+    poly = np.concatenate([np.array([[episode.start.x, episode.start.y]]), nodes])
+    pos = np.array([[s.pose_gt.x, s.pose_gt.y] for s in steps], dtype=np.float64).reshape(-1, 2)
+    hits = 0
+    path_d = np.zeros(0)
+    if len(pos):
+        true_near = np.argmin(np.linalg.norm(pos[:, None, :] - nodes[None], axis=2), axis=1)
+        est = np.array([s.closest_node for s in steps])
+        hits = int(np.sum(np.abs(est - true_near) <= 1))
+        path_d = distance_to_polyline(pos, poly)
+    return EpisodeTracking(
+        env=env, episode=int(outcome.episode), success=bool(outcome.success), spl=float(outcome.spl),
+        end=end_class(outcome.success, outcome.reason), steps=int(outcome.steps),
+        geodesic_m=float(outcome.geodesic_m), final_distance_m=float(outcome.final_distance_m),
+        node_within_one=hits / len(pos) if len(pos) else float("nan"),
+        median_path_distance_m=float(np.median(path_d)) if len(path_d) else float("nan"),
+        node_hits=hits, node_steps=len(pos), path_distances=path_d)
+
+
+def summarize(rows: list[EpisodeTracking]) -> dict[str, float]:
+    """SR with its Wilson interval, SPL, end classes, false-arrival rate and the pooled diagnostics."""
+    from pipeline.report import wilson_interval
+
+    n = len(rows)
+    k = sum(r.success for r in rows)
+    lo, hi = wilson_interval(k, n)
+    steps = sum(r.node_steps for r in rows)
+    dists = np.concatenate([r.path_distances for r in rows]) if rows else np.zeros(0)
+    out = {"episodes": float(n), "sr": k / max(n, 1), "sr_low": lo, "sr_high": hi,
+           "spl": float(np.mean([r.spl for r in rows])) if rows else 0.0,
+           "node_within_one": sum(r.node_hits for r in rows) / steps if steps else float("nan"),
+           "median_path_distance_m": float(np.median(dists)) if len(dists) else float("nan"),
+           "p90_path_distance_m": float(np.quantile(dists, 0.9)) if len(dists) else float("nan")}
+    for c in END_CLASSES:
+        out[c.replace(" ", "_")] = float(sum(r.end == c for r in rows))
+    out["false_arrival_rate"] = out["stopped_early"] / max(n, 1)
+    return out
+
+
+def report_markdown(rows: list[EpisodeTracking], title: str) -> str:
+    """The benchmark's tables: one line per env and the total."""
+    lines = [f"# {title}", "",
+             "| env | n | SR | 95 % CI | SPL | reached | stopped early | max_steps | node +-1 | median path m |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    groups: dict[str, list[EpisodeTracking]] = {}
+    for r in rows:
+        groups.setdefault(r.env, []).append(r)
+    for env, rs in [*groups.items(), ("all", rows)]:
+        s = summarize(rs)
+        lines.append(f"| {env} | {int(s['episodes'])} | {s['sr']:.2f} | {s['sr_low']:.2f}-{s['sr_high']:.2f} | "
+                     f"{s['spl']:.2f} | {int(s['reached'])} | {int(s['stopped_early'])} | {int(s['max_steps'])} | "
+                     f"{s['node_within_one']:.2f} | {s['median_path_distance_m']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+@stage("tracking", config=TrackingConfig, deps=_deps, topics=TRACKING_TOPICS,
+       description="tracking benchmark: rollouts on val scenes, SR (Wilson), end classes, node accuracy")
+def tracking_stage(ctx: StageContext, cfg: TrackingConfig) -> None:
+    rows: list[EpisodeTracking] = []
+    for env in cfg.env_names():
+        with ctx.open_input(f"episodes:{env}") as r:
+            episodes = {m.index: m for m in r.read_all("/episodes", pb.Episode)}
+        with ctx.open_input(f"targets:{env}") as r:
+            plans = {p.episode: p for p in r.read_all("/targets/plan", pb.Plan)}
+        with ctx.open_input(f"rollout:{env}") as r:
+            outcomes = sorted(r.read_all("/rollout/outcome", pb.RolloutOutcome), key=lambda o: o.episode)
+            by_ep: dict[int, list[pb.RolloutStep]] = {}
+            if "/rollout/steps" in r.topics:
+                for m in r.read_all("/rollout/steps", pb.RolloutStep):
+                    by_ep.setdefault(m.episode, []).append(m)
+        for o in outcomes:
+            rows.append(episode_tracking(env, o, sorted(by_ep.get(o.episode, []), key=lambda s: s.step),
+                                         plans.get(o.episode), episodes[o.episode]))
+    summary = summarize(rows)
+    md = report_markdown(rows, f"Tracking benchmark ({cfg.method} targets, {cfg.trials} episodes per env, "
+                               f"max {cfg.max_steps} steps)")
+    md_path, csv_path = ctx.path("report.md"), ctx.path("episodes.csv")
+    md_path.write_text(md, encoding="utf-8")
+    fields = ("env", "episode", "success", "spl", "end", "steps", "geodesic_m", "final_distance_m",
+              "node_within_one", "median_path_distance_m")
+    with csv_path.open("w", newline="", encoding="utf-8") as f:
+        wr = csv.writer(f)
+        wr.writerow(fields)
+        for r in rows:
+            wr.writerow([getattr(r, k) if not isinstance(getattr(r, k), float) else f"{getattr(r, k):.4f}"
+                         for k in fields])
+    with ctx.writer() as w:
+        w.write("/tracking/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=summary), 0)
+        for i, r in enumerate(rows):
+            w.write("/tracking/episodes", pb.Scalars(timestamp=timestamp(i), step=i, values={
+                "episode": float(r.episode), "success": float(r.success), "spl": r.spl,
+                "end": float(END_CLASSES.index(r.end)), "steps": float(r.steps),
+                "node_within_one": r.node_within_one, "median_path_distance_m": r.median_path_distance_m}), i)
+        w.add_sidecar("report.md", md_path, "text/markdown")
+        w.add_sidecar("episodes.csv", csv_path, "text/csv")
+        w.add_metadata(TRACKING_METADATA, {"envs": [r.env for r in rows], "method": cfg.method,
+                                           "end_classes": list(END_CLASSES)})
+    ctx.log("\n" + md)

@@ -54,16 +54,19 @@ def resolve(target: str, params: Mapping[str, Any]) -> Node:
     memo: dict[str, Node] = {}
     used: set[str] = set()
 
-    def visit(name: str, p: Mapping[str, Any], chain: tuple[str, ...]) -> Node:
-        if name in chain:
-            raise UsageError(f"dependency cycle: {' -> '.join((*chain, name))}")
+    def visit(name: str, p: Mapping[str, Any], chain: tuple[tuple[str, str], ...]) -> Node:
+        # A stage may depend on itself with another config (a DAgger round on the previous round's model);
+        # a cycle is the same stage with the same config again.
         spec = get_stage(name)
         cfg, consumed = build_config(spec.config, name, p)
+        here = (name, canonical_json(config_to_dict(cfg)))
+        if here in chain:
+            raise UsageError(f"dependency cycle: {' -> '.join([n for n, _ in chain] + [name])}")
         used.update(consumed)
         inputs = {}
         for input_name, dep in spec.deps(cfg).items():
             child = {**p, **dep.params}
-            inputs[input_name] = visit(dep.stage, child, (*chain, name))
+            inputs[input_name] = visit(dep.stage, child, (*chain, here))
         recipe = _recipe(spec, cfg, inputs)
         if recipe not in memo:
             memo[recipe] = Node(spec=spec, config=cfg, inputs=inputs, recipe=recipe)

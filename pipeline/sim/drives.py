@@ -94,7 +94,35 @@ def _sample_drive(
     return None
 
 
-def _densify(path: F64, step: float = 0.05) -> F64:
+def expert_command(path: F64, pose: tuple[float, float, float], grid: OccupancyGrid, robot_cfg: RobotConfig,
+                   lookahead: float, turn_speed: float, arc_room_m: float,
+                   bumped: bool = False) -> tuple[float, float, float]:
+    """The driving expert: pure pursuit along ``path``, turning on a slow arc where there is room.
+
+    Args:
+        path: (N, 2) dense path.
+        pose: robot pose (x, y, yaw).
+        grid: traversability grid (its clearance decides where an arc fits).
+        robot_cfg: the robot's limits and radius.
+        lookahead: pure-pursuit look-ahead (m).
+        turn_speed: forward speed (m/s) kept while turning where there is room (NoMaD's waypoints are
+            positions: a turn in place would label them all zero).
+        arc_room_m: clearance beyond the robot radius needed for the arc.
+        bumped: the robot collided since it last faced the path: turn in place until it does.
+
+    Returns:
+        ``(v, w, heading error)``; the caller limits v near the path's end.
+    """
+    x, y, _ = pose
+    v, w, err = pursuit_command(path, pose, lookahead, robot_cfg)
+    ci, cj = grid.world_to_cell(x, y)
+    roomy = float(grid.clearance[int(ci), int(cj)]) >= robot_cfg.radius + arc_room_m
+    if roomy and (not bumped or abs(err) < 1.0):  # near walls or after a collision: turn in place
+        v = max(v, turn_speed)
+    return v, w, err
+
+
+def densify(path: F64, step: float = 0.05) -> F64:
     """Resample a polyline at ``step`` spacing (pure pursuit needs points between the string-pulled corners)."""
     seg = np.hypot(*np.diff(path, axis=0).T)
     s = np.concatenate([[0.0], np.cumsum(seg)])
@@ -143,7 +171,7 @@ def goal_drives(
                 raise ConfigError(f"no goal drive of {cfg.min_goal_m}-{cfg.max_goal_m} m fits this scene")
             continue
         start, path = drawn
-        path = _densify(path)
+        path = densify(path)
         robot = RobotSim(grid, robot_cfg, start, noise)
         goal = (float(path[-1, 0]), float(path[-1, 1]))
         wait, dwell, k = cfg.wait_frames, cfg.dwell_frames, 0
@@ -160,13 +188,10 @@ def goal_drives(
                 dwell -= 1
                 v, w, mode = 0.0, 0.0, "dwell"
             else:
-                v, w, err = pursuit_command(path, (x, y, yaw), cfg.lookahead, robot_cfg)
+                v, w, err = expert_command(path, (x, y, yaw), grid, robot_cfg, cfg.lookahead, cfg.turn_speed,
+                                           cfg.arc_room_m, bumped)
                 if abs(err) < 1.0:
                     bumped = False
-                ci, cj = grid.world_to_cell(x, y)
-                roomy = float(grid.clearance[int(ci), int(cj)]) >= robot_cfg.radius + cfg.arc_room_m
-                if roomy and not bumped:  # near walls or after a collision: turn in place
-                    v = max(v, cfg.turn_speed)
                 v, mode = min(v, remaining / robot_cfg.dt), "drive"
             T = renderer.camera_pose(x, y, yaw)
             r = renderer.render(T)

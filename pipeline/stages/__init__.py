@@ -14,7 +14,7 @@ import importlib
 
 STAGE_MODULES: tuple[str, ...] = (
     "scene", "explore", "episodes", "sfm", "splat", "localize", "plan", "targets", "vnm", "rollout", "evaluate",
-    "sweep", "tracking",
+    "sweep", "tracking", "trackdata",
 )
 
 for _m in STAGE_MODULES:

@@ -155,7 +155,8 @@ class EpisodeResult:
     control_ms: float  # mean wall-clock ms of Navigator.step (VNM + MPPI), not written
 
 
-def _navigator_config(cfg: RolloutConfig, vnm: LoadedVnm, episode: int) -> Any:
+def navigator_config(cfg: RolloutConfig, vnm: LoadedVnm, episode: int) -> Any:
+    """The navigation-loop settings of ``cfg`` for one episode (its diffusion and MPPI seeds)."""
     from pipeline.vnm.mppi import MPPIConfig
     from pipeline.vnm.navigate import NavigatorConfig
 
@@ -291,7 +292,7 @@ def run_episodes(
                 why = "no target sequence" if tg is None else (tg.reason or "empty target sequence")
                 record(ep, [], t0, False, 0, 0.0, start_dist, start_dist, f"targets: {why}", 0.0)
                 continue
-            nav = Navigator(vnm.model, tg.images, _navigator_config(cfg, vnm, i))
+            nav = Navigator(vnm.model, tg.images, navigator_config(cfg, vnm, i))
             robot = RobotSim(grid, RobotConfig(radius=cfg.robot_radius, odom_noise_v=cfg.odom_noise_v,
                                                odom_noise_w=cfg.odom_noise_w),
                              start, np.random.default_rng([cfg.seed, i]))

@@ -216,18 +216,19 @@ def tracking_stage(ctx: StageContext, cfg: TrackingConfig) -> None:
     with csv_path.open("w", newline="", encoding="utf-8") as f:
         wr = csv.writer(f)
         wr.writerow(fields)
-        for r in rows:
-            wr.writerow([getattr(r, k) if not isinstance(getattr(r, k), float) else f"{getattr(r, k):.4f}"
+        for row in rows:
+            wr.writerow([getattr(row, k) if not isinstance(getattr(row, k), float) else f"{getattr(row, k):.4f}"
                          for k in fields])
     with ctx.writer() as w:
         w.write("/tracking/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=summary), 0)
-        for i, r in enumerate(rows):
+        for i, row in enumerate(rows):
             w.write("/tracking/episodes", pb.Scalars(timestamp=timestamp(i), step=i, values={
-                "episode": float(r.episode), "success": float(r.success), "spl": r.spl,
-                "end": float(END_CLASSES.index(r.end)), "steps": float(r.steps),
-                "node_within_one": r.node_within_one, "median_path_distance_m": r.median_path_distance_m}), i)
+                "episode": float(row.episode), "success": float(row.success), "spl": row.spl,
+                "end": float(END_CLASSES.index(row.end)), "steps": float(row.steps),
+                "node_within_one": row.node_within_one,
+                "median_path_distance_m": row.median_path_distance_m}), i)
         w.add_sidecar("report.md", md_path, "text/markdown")
         w.add_sidecar("episodes.csv", csv_path, "text/csv")
-        w.add_metadata(TRACKING_METADATA, {"envs": [r.env for r in rows], "method": cfg.method,
+        w.add_metadata(TRACKING_METADATA, {"envs": [row.env for row in rows], "method": cfg.method,
                                            "end_classes": list(END_CLASSES)})
     ctx.log("\n" + md)

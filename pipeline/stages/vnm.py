@@ -46,7 +46,9 @@ class VnmStageConfig:
     model: lite (frozen ImageNet Lite0 trunk + trainable heads, 112x64; the CPU default), small (all
         trainable, 64x64) or full (published nomad.yaml, 96x96).
     data: goals (goal drives: shortest-path drives from random poses to random goals, where the goal decides
-        the motion) or explore (frontier exploration runs, as the image DBs).
+        the motion), explore (frontier exploration runs, as the image DBs) or track (tracking drives, the
+        ``trackdata`` stage: target sequences 0.5 m apart along shortest paths, the expert driving them with
+        DART noise, every state labelled by the expert).
     num_scenes: training scenes train-0 .. train-(num_scenes-1), one recording each.
     traj_len: images per recording (0.5 s apart).
     data_width, data_height: resolution of the training images (same 120 deg FOV as the robot's camera).
@@ -57,6 +59,12 @@ class VnmStageConfig:
     alpha: distance-loss weight (published 1e-4; larger helps short CPU runs train the distance head).
     mask_distance_loss: train the distance head only on goal-conditioned samples (published: all samples,
         so half of them carry labels the masked goal cannot explain).
+    goal_mask_prob: probability of masking the goal in a training sample (published 0.5).
+    negative_prob: share of negative goals (another drive's target) with data=track.
+    rounds: DAgger rounds after the first model (data=track): round r rolls the round r-1 model out in
+        dagger_scenes training scenes (``trackdata driver=policy``, dagger_frames frames each), the expert
+        labels every visited state, and training goes on from the round r-1 weights on all data so far for
+        dagger_steps steps.
     seed: seed of the initialisation, sampling and noise (exploration run k uses seed k).
     checkpoint: a NoMaD checkpoint to load instead of training (ours or an official nomad.pth; relative
         paths are looked up in the working directory, then the repository root); empty or "none": train.
@@ -67,7 +75,7 @@ class VnmStageConfig:
     """
 
     model: Literal["lite", "small", "full"] = "lite"
-    data: Literal["goals", "explore"] = "goals"
+    data: Literal["goals", "explore", "track"] = "goals"
     num_scenes: int = 6
     traj_len: int = 300
     data_width: int = 128
@@ -78,6 +86,12 @@ class VnmStageConfig:
     warmup_steps: int = 50
     alpha: float = 1e-4
     mask_distance_loss: bool = False
+    goal_mask_prob: float = 0.5
+    negative_prob: float = 0.1
+    rounds: int = 0
+    dagger_scenes: int = 32
+    dagger_frames: int = 300
+    dagger_steps: int = 2000
     seed: int = 0
     checkpoint: str = DEFAULT_CHECKPOINT
     init: str = ""
@@ -92,6 +106,14 @@ class VnmStageConfig:
         check_range("vnm", "batch_size", self.batch_size, 1, 4096)
         check_range("vnm", "warmup_steps", self.warmup_steps, 0, 10_000_000)
         check_range("vnm", "alpha", self.alpha, 0.0, 1.0)
+        check_range("vnm", "goal_mask_prob", self.goal_mask_prob, 0.0, 1.0)
+        check_range("vnm", "negative_prob", self.negative_prob, 0.0, 1.0)
+        check_range("vnm", "rounds", self.rounds, 0, 100)
+        check_range("vnm", "dagger_scenes", self.dagger_scenes, 1, 10_000)
+        check_range("vnm", "dagger_frames", self.dagger_frames, 16, 100_000)
+        check_range("vnm", "dagger_steps", self.dagger_steps, 1, 10_000_000)
+        if self.rounds and self.data != "track":
+            raise ConfigError("vnm.rounds: DAgger rounds need vnm.data=track")
         if not self.lr > 0:
             raise ConfigError(f"vnm.lr: {self.lr!r} must be > 0")
         if self.metres_per_unit is not None and not self.metres_per_unit > 0:
@@ -127,9 +149,24 @@ def _external(cfg: VnmStageConfig) -> dict[str, str]:
     return {"init": sha256_file(resolve_checkpoint(cfg.init, "vnm.init"))} if cfg.init.strip() else {}
 
 
+def _track_dep(cfg: VnmStageConfig, k: int, seed: int, frames: int, driver: str, **extra: str) -> Dep:
+    return Dep("trackdata", {"env": f"train-{k}", "trackdata.seed": str(seed), "trackdata.num_frames": str(frames),
+                             "trackdata.width": str(cfg.data_width), "trackdata.height": str(cfg.data_height),
+                             "trackdata.driver": driver, **extra})
+
+
 def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
     if not cfg.trains:
         return {}
+    if cfg.data == "track":
+        deps = {f"track{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert") for k in range(cfg.num_scenes)}
+        for r in range(1, cfg.rounds + 1):  # DAgger: the states of the round r-1 policy
+            prev = {"vnm.rounds": str(r - 1)}
+            deps.update({f"dagger{r}-{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", **prev)
+                         for k in range(cfg.dagger_scenes)})
+        if cfg.rounds:
+            deps["previous"] = Dep("vnm", {"vnm.rounds": str(cfg.rounds - 1)})
+        return deps
     return {
         f"traj{k}": Dep("explore", {"env": f"train-{k}", "seed": str(k), "db_size": str(cfg.traj_len),
                                     "width": str(cfg.data_width), "height": str(cfg.data_height),
@@ -165,7 +202,30 @@ def _load_given(cfg: VnmStageConfig) -> tuple[NoMaD, float, dict[str, Any]]:
     return model, float(mpu), {"source": path.name, "source_sha256": sha256_file(path), "file_meta": meta}
 
 
+def _tracks(ctx: StageContext, cfg: VnmStageConfig) -> list[Any]:
+    """The tracking drives of every ``track*`` / ``dagger*`` input, one TrackSequence per episode."""
+    from pipeline.stages.trackdata import read_tracks
+    from pipeline.vnm.dataset import TrackSequence
+
+    out = []
+    for name in sorted((n for n in ctx.inputs if n.startswith(("track", "dagger"))),
+                       key=lambda n: (n.startswith("dagger"), n)):
+        with ctx.open_input(name) as r:
+            a = read_tracks(r)
+        for e in np.unique(a["episode"]):
+            fr, tg = a["episode"] == e, a["target_episode"] == e
+            m = int(tg.sum())
+            out.append(TrackSequence(frames=a["frames"][fr], actions=a["actions"][fr].astype(np.float64),
+                                     target_steps=a["target_steps"][fr][:, :m].astype(np.float64),
+                                     target_passed=a["target_passed"][fr][:, :m],
+                                     target_images=a["target_images"][tg],
+                                     metric_waypoint_spacing=SIM_METRIC_WAYPOINT_SPACING, name=f"{name}/{e}"))
+    return out
+
+
 def _trajectories(ctx: StageContext, cfg: VnmStageConfig) -> list[Any]:
+    if cfg.data == "track":
+        return _tracks(ctx, cfg)
     from pipeline.stages.explore import read_explore
     from pipeline.vnm.dataset import Trajectory
 
@@ -201,10 +261,12 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
     final: dict[str, float] = {}
     if cfg.trains:
         trajs = _trajectories(ctx, cfg)
-        tcfg = TrainConfig(model=_model_config(cfg.model), steps=cfg.steps, batch_size=cfg.batch_size,
+        steps = cfg.dagger_steps if cfg.rounds else cfg.steps
+        tcfg = TrainConfig(model=_model_config(cfg.model), steps=steps, batch_size=cfg.batch_size,
                            lr=cfg.lr, alpha=cfg.alpha, mask_distance_loss=cfg.mask_distance_loss,
-                           warmup_steps=min(cfg.warmup_steps, cfg.steps - 1), seed=cfg.seed)
-        every = max(1, cfg.steps // 20)
+                           goal_mask_prob=cfg.goal_mask_prob, negative_prob=cfg.negative_prob,
+                           warmup_steps=min(cfg.warmup_steps, steps - 1), seed=cfg.seed + cfg.rounds)
+        every = max(1, steps // 20)
         recent: list[TrainStep] = []
 
         def on_step(row: TrainStep) -> None:
@@ -217,7 +279,9 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
                 recent.clear()
 
         init = None
-        if cfg.init.strip():
+        if cfg.rounds:  # DAgger: go on from the previous round's weights
+            init = load_vnm(ctx.input("previous")).model
+        elif cfg.init.strip():
             from pipeline.vnm.errors import CheckpointError
             from pipeline.vnm.model import load_checkpoint
 
@@ -229,19 +293,25 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
                 raise ConfigError(f"vnm.init: {cfg.init} is not a '{cfg.model}' model (set vnm.model to match)")
         # One torch thread: the batches are small and a second thread makes a step ~3x slower on 2 cores
         # (tools/bench_vnm.py, train samples/s).
-        with single_thread(), ctx.progress(cfg.steps, f"vnm training ({cfg.model})") as advance:
+        what = f"vnm training ({cfg.model}, {cfg.data}" + (f", DAgger round {cfg.rounds})" if cfg.rounds else ")")
+        with single_thread(), ctx.progress(steps, what) as advance:
             model, curve = train(trajs, tcfg, on_step=on_step, init=init)
         final = evaluate_loss(model, trajs, tcfg)
         ws = tcfg.data.waypoint_spacing
         mpu = cfg.metres_per_unit or SIM_METRIC_WAYPOINT_SPACING * ws
-        names = sorted({t.name.split("/")[0] for t in trajs}, key=lambda n: int(n.split("-")[1]))
+        if cfg.data == "track":
+            names = [f"train-{k}" for k in range(max(cfg.num_scenes, cfg.dagger_scenes if cfg.rounds else 0))]
+        else:
+            names = sorted({t.name.split("/")[0] for t in trajs}, key=lambda n: int(n.split("-")[1]))
         prov: dict[str, Any] = {"source": "trained", "train_scenes": names, "data": cfg.data,
                                 "init": Path(cfg.init).name if cfg.init.strip() else "",
+                                "dagger_rounds": cfg.rounds,
                                 "train_trajectories": len(trajs),
                                 "train_frames": sum(len(t) for t in trajs)}
         sd = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
         torch.save({"model": sd, "config": model.config.to_dict(),
-                    "gsplatvnm": {"metres_per_unit": mpu, "train_steps": cfg.steps,
+                    "gsplatvnm": {"metres_per_unit": mpu, "train_steps": steps, "data": cfg.data,
+                                  "dagger_rounds": cfg.rounds,
                                   "train_scenes": ",".join(prov["train_scenes"])}}, str(ckpt))
     else:
         model, mpu, prov = _load_given(cfg)

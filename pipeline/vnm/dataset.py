@@ -267,22 +267,7 @@ class NomadDataset:
             The batch.
         """
         items = [self.get(int(i), rng) for i in indices]
-        if self._features is not None:
-            obs = torch.stack([it[0] for it in items]).float()
-            goal = torch.stack([it[1] for it in items]).float()
-        else:
-            obs = normalize_images(
-                torch.stack([it[0] for it in items]).reshape(len(items), -1, 3, *items[0][0].shape[-2:])
-            ).flatten(1, 2)
-            goal = normalize_images(torch.stack([it[1] for it in items]))
-        return Batch(
-            obs=obs,
-            goal=goal,
-            actions=torch.tensor(np.stack([it[2] for it in items]), dtype=torch.float32),
-            distance=torch.tensor([it[3] for it in items], dtype=torch.float32),
-            action_mask=torch.tensor([it[4] for it in items], dtype=torch.float32),
-            negative=torch.tensor([it[5] for it in items], dtype=torch.bool),
-        )
+        return collate(items, self._features is not None)
 
 
 def load_gnm_trajectory(folder: str | Path, metric_waypoint_spacing: float) -> Trajectory:
@@ -362,3 +347,144 @@ def load_gnm_dataset(
     if not names:
         raise DatasetError(f"{r}: no trajectories (no */traj_data.pkl)")
     return [load_gnm_trajectory(r / n, metric_waypoint_spacing) for n in names]
+
+
+@dataclass(frozen=True, eq=False)
+class TrackSequence:
+    """One tracking drive as training data (``pipeline.sim.tracks``): states labelled by an expert.
+
+    Attributes:
+        frames: (T, H, W, 3) uint8 observations, 0.5 s apart (the context of frame t is t-3 .. t, the first
+            frame repeated before the start, as the navigator fills its queue).
+        actions: (T, len_traj_pred, 2) expert waypoints in the robot frame (m).
+        target_steps: (T, M) expert steps from each state to each target.
+        target_passed: (T, M) bool: the target is behind the state (no action label towards it).
+        target_images: (M, H, W, 3) uint8 target views (the last is the goal image).
+        metric_waypoint_spacing: metres per step (action label scale).
+        name: identifier.
+    """
+
+    frames: NDArray[np.uint8]
+    actions: NDArray[np.float64]
+    target_steps: NDArray[np.float64]
+    target_passed: NDArray[np.bool_]
+    target_images: NDArray[np.uint8]
+    metric_waypoint_spacing: float
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        """Raises:
+        DatasetError: inconsistent shapes.
+        """
+        t, m = self.frames.shape[0], self.target_images.shape[0]
+        if (self.frames.ndim != 4 or self.frames.dtype != np.uint8 or self.target_images.ndim != 4
+                or self.actions.shape[0] != t or self.target_steps.shape != (t, m)
+                or self.target_passed.shape != (t, m) or t < 1 or m < 1):
+            raise DatasetError(f"track {self.name!r}: inconsistent shapes (frames {self.frames.shape}, "
+                               f"actions {self.actions.shape}, target_steps {self.target_steps.shape}, "
+                               f"targets {self.target_images.shape})")
+
+    def __len__(self) -> int:
+        """Number of states."""
+        return int(self.frames.shape[0])
+
+
+@dataclass
+class TrackDataset:
+    """Samples of tracking drives: (context, target view, expert waypoints, expert temporal distance).
+
+    Per sample (a state t of a drive): with probability ``negative_prob`` the goal is a target view of another
+    drive (label ``max_dist_cat``, no action loss); otherwise a target of this drive drawn uniformly among
+    those within ``max_dist_cat`` steps (the nearest one when none is), label = the expert's steps clipped to
+    ``max_dist_cat``, action loss unless the target is behind the state. The interface is
+    :class:`NomadDataset`'s (``use_features``, ``batch``, ``len``), so :func:`pipeline.vnm.train.train` takes
+    either.
+
+    Args:
+        tracks: the drives.
+        cfg: sampling parameters (context size, horizon, image size, max_dist_cat).
+        negative_prob: share of negatives.
+    """
+
+    tracks: list[TrackSequence]
+    cfg: DatasetConfig = field(default_factory=DatasetConfig)
+    negative_prob: float = 0.1
+
+    def __post_init__(self) -> None:
+        """Resize the frames and targets and index the states.
+
+        Raises:
+            DatasetError: no drive.
+        """
+        if not self.tracks:
+            raise DatasetError("tracks: no tracking drives")
+        c = self.cfg
+        self._frames = [resize_images(t.frames, c.image_size, c.crop_aspect) for t in self.tracks]
+        self._targets = [resize_images(t.target_images, c.image_size, c.crop_aspect) for t in self.tracks]
+        self.index = [(ti, t) for ti, tr in enumerate(self.tracks) for t in range(tr.frames.shape[0])]
+        self._features = False
+
+    def use_features(self, extract: Callable[[torch.Tensor], torch.Tensor], chunk: int = 256) -> None:
+        """Replace frames and targets by frozen-trunk features (each image encoded once)."""
+
+        def enc(imgs: torch.Tensor) -> torch.Tensor:
+            with torch.no_grad():
+                parts = [extract(normalize_images(imgs[i : i + chunk])) for i in range(0, len(imgs), chunk)]
+            return torch.cat(parts).to(torch.float16)
+
+        self._frames = [enc(f) for f in self._frames]
+        self._targets = [enc(g) for g in self._targets]
+        self._features = True
+
+    def __len__(self) -> int:
+        """Number of states."""
+        return len(self.index)
+
+    def get(
+        self, i: int, rng: np.random.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor, NDArray[np.float64], float, float, bool]:
+        """One sample: (obs, goal, actions (T, 2) in spacing units, distance, action_mask, is_negative)."""
+        c = self.cfg
+        ti, t = self.index[i]
+        tr = self.tracks[ti]
+        frames = self._frames[ti]
+        ctx = [max(t - k * c.waypoint_spacing, 0) for k in range(c.context_size, -1, -1)]
+        obs = frames[ctx].reshape(-1, *frames.shape[-2:])
+        actions = tr.actions[t] / tr.metric_waypoint_spacing
+        if len(self.tracks) > 1 and rng.random() < self.negative_prob:
+            tj = int(rng.integers(0, len(self.tracks) - 1))
+            tj = tj + 1 if tj >= ti else tj
+            goal = self._targets[tj][int(rng.integers(0, self._targets[tj].shape[0]))]
+            return obs, goal, actions, float(c.max_dist_cat), 0.0, True
+        steps = tr.target_steps[t]
+        near = np.flatnonzero(steps <= c.max_dist_cat)
+        k = int(near[rng.integers(0, len(near))]) if len(near) else int(np.argmin(steps))
+        dist = float(min(steps[k], c.max_dist_cat))
+        mask = 0.0 if tr.target_passed[t, k] else 1.0
+        return obs, self._targets[ti][k], actions, dist, mask, False
+
+    def batch(self, indices: NDArray[np.int64], rng: np.random.Generator) -> Batch:
+        """Collate samples into a :class:`Batch`."""
+        items = [self.get(int(i), rng) for i in indices]
+        return collate(items, self._features)
+
+
+def collate(items: list[tuple[torch.Tensor, torch.Tensor, NDArray[np.float64], float, float, bool]],
+            features: bool) -> Batch:
+    """Samples -> :class:`Batch` (uint8 images normalised here; features only cast to float)."""
+    if features:
+        obs = torch.stack([it[0] for it in items]).float()
+        goal = torch.stack([it[1] for it in items]).float()
+    else:
+        obs = normalize_images(
+            torch.stack([it[0] for it in items]).reshape(len(items), -1, 3, *items[0][0].shape[-2:])
+        ).flatten(1, 2)
+        goal = normalize_images(torch.stack([it[1] for it in items]))
+    return Batch(
+        obs=obs,
+        goal=goal,
+        actions=torch.tensor(np.stack([it[2] for it in items]), dtype=torch.float32),
+        distance=torch.tensor([it[3] for it in items], dtype=torch.float32),
+        action_mask=torch.tensor([it[4] for it in items], dtype=torch.float32),
+        negative=torch.tensor([it[5] for it in items], dtype=torch.bool),
+    )

@@ -22,9 +22,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.vnm.dataset import Batch, DatasetConfig, NomadDataset, Trajectory
+from pipeline.vnm.dataset import Batch, DatasetConfig, NomadDataset, TrackDataset, TrackSequence, Trajectory
 from pipeline.vnm.diffusion import DDPMScheduler, waypoints_to_naction
-from pipeline.vnm.errors import VnmConfigError
+from pipeline.vnm.errors import DatasetError, VnmConfigError
 from pipeline.vnm.model import NoMaD, NomadConfig, build_model_seeded
 
 
@@ -44,6 +44,7 @@ class TrainConfig:
         goal_mask_prob: probability of masking the goal (published 0.5).
         mask_distance_loss: if True, the distance loss only counts goal-conditioned samples; False (published
             behaviour) trains the distance head on all samples.
+        negative_prob: share of negative goals (another drive's target view) when training on tracking drives.
         ema_power: EMA warm-up power (published 0.75).
         ema_max_decay: EMA decay cap.
         seed: seed of every RNG.
@@ -59,6 +60,7 @@ class TrainConfig:
     alpha: float = 1e-4
     goal_mask_prob: float = 0.5
     mask_distance_loss: bool = False
+    negative_prob: float = 0.1
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
     seed: int = 0
@@ -189,16 +191,29 @@ def _lr_factor(step: int, cfg: TrainConfig) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * (step - cfg.warmup_steps) / span))
 
 
+def make_dataset(data: list[Trajectory] | list[TrackSequence], cfg: TrainConfig) -> NomadDataset | TrackDataset:
+    """The sampler of ``data``: :class:`NomadDataset` for trajectories, :class:`TrackDataset` for tracking drives.
+
+    Raises:
+        DatasetError: empty or mixed data.
+    """
+    if data and all(isinstance(d, TrackSequence) for d in data):
+        return TrackDataset(list(data), cfg.dataset_config(), cfg.negative_prob)  # type: ignore[arg-type]
+    if any(isinstance(d, TrackSequence) for d in data):
+        raise DatasetError("training data mixes trajectories and tracking drives")
+    return NomadDataset(list(data), cfg.dataset_config())  # type: ignore[arg-type]
+
+
 def train(
-    trajectories: list[Trajectory],
+    trajectories: list[Trajectory] | list[TrackSequence],
     cfg: TrainConfig,
     on_step: Callable[[TrainStep], None] | None = None,
     init: NoMaD | None = None,
 ) -> tuple[NoMaD, list[TrainStep]]:
-    """Train NoMaD on trajectories.
+    """Train NoMaD on trajectories or tracking drives.
 
     Args:
-        trajectories: training trajectories (training scenes only).
+        trajectories: training trajectories or tracking drives (training scenes only).
         cfg: training configuration.
         on_step: called after every step with its curve row (progress bars, MCAP logging).
         init: optional model to fine-tune (e.g. an official checkpoint); its config must equal ``cfg.model``.
@@ -212,7 +227,7 @@ def train(
     """
     if init is not None and init.config != cfg.model:
         raise VnmConfigError("init: model config differs from TrainConfig.model")
-    dataset = NomadDataset(trajectories, cfg.dataset_config())
+    dataset = make_dataset(trajectories, cfg)
     rng = np.random.default_rng(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     scheduler = DDPMScheduler(cfg.model.num_diffusion_iters)
@@ -255,7 +270,8 @@ def train(
 
 @torch.no_grad()
 def evaluate_loss(
-    model: NoMaD, trajectories: list[Trajectory], cfg: TrainConfig, n_samples: int = 64, seed: int = 1234
+    model: NoMaD, trajectories: list[Trajectory] | list[TrackSequence], cfg: TrainConfig, n_samples: int = 64,
+    seed: int = 1234
 ) -> dict[str, float]:
     """Loss of ``model`` (eval mode) on a fixed, seeded batch: same samples, masks, noise and steps
     every call.
@@ -270,7 +286,7 @@ def evaluate_loss(
     Returns:
         {"loss", "dist_loss", "diffusion_loss"}.
     """
-    dataset = NomadDataset(trajectories, cfg.dataset_config())
+    dataset = make_dataset(trajectories, cfg)
     rng = np.random.default_rng(seed)
     idx = rng.permutation(len(dataset))[: min(n_samples, len(dataset))]
     batch = dataset.batch(idx, rng)

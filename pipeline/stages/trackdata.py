@@ -1,0 +1,194 @@
+"""``trackdata``: tracking drives in one training scene, every state labelled by the expert (VNM training data).
+
+:mod:`pipeline.sim.tracks` records episodes as deployment sees them (start at a random heading, target views
+0.5 m apart along the shortest path, the goal image last) and labels each visited state with the noise-free
+expert's waypoints and its steps to every target. Who drives is ``driver``:
+
+* ``expert``: the expert with DART noise on the executed command (the noise only decides the states);
+* ``policy``: the NoMaD of the ``vnm`` input, following the targets in closed loop as in ``rollout``
+  (DAgger: the learner's own states, labelled by the expert). The ``vnm`` stage asks for these with
+  ``vnm.rounds``; each round's policy is the previous round's checkpoint.
+
+Only ``train-<k>`` scenes are accepted. Output ``trackdata.mcap``: ``/trackdata/summary`` (Scalars) and the
+arrays as ``.npy`` sidecars (frames, poses, per-frame episode, actions, target steps and passed flags, target
+images, poses and episode), read back by :func:`read_tracks`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.config import check_range
+from pipeline.core.stage import Dep, StageContext, stage
+from pipeline.errors import ConfigError, InputError
+from pipeline.io.mcap_io import McapReader, timestamp
+from pipeline.io.schemas import pb
+from pipeline.stages.common import CameraFields, load_scene, scene_grid
+
+if TYPE_CHECKING:
+    from pipeline.sim.tracks import TrackEpisode
+
+TRACKDATA_TOPICS = {"/trackdata/summary": "gsplatvnm.Scalars"}
+ARRAYS = ("frames", "poses", "episode", "actions", "target_steps", "target_passed", "target_images",
+          "target_poses", "target_episode")
+
+
+@dataclass(frozen=True)
+class TrackDataConfig(CameraFields):
+    """Args:
+    env: a training scene (train-<k>).
+    seed: episodes, start offsets and noise.
+    num_frames: frames to record.
+    driver: expert (with DART noise) or policy (the vnm input's NoMaD in closed loop: DAgger).
+    min_geodesic, max_geodesic: episode length range (m).
+    start_offset_m: start position offset from the path start (std, m).
+    noise_w: turn-rate noise on the executed command (std, rad/s).
+    burst_prob: per-step probability of a burst of random commands.
+    policy_max_frames: frames after which a policy-driven episode is abandoned.
+    robot_radius: robot radius (m).
+    """
+
+    env: str = "train-0"
+    seed: int = 0
+    num_frames: int = 400
+    driver: Literal["expert", "policy"] = "expert"
+    min_geodesic: float = 2.0
+    max_geodesic: float = 10.0
+    start_offset_m: float = 0.15
+    noise_w: float = 0.35
+    burst_prob: float = 0.05
+    policy_max_frames: int = 150
+    robot_radius: float = 0.18
+    grid_resolution: float = 0.05
+
+    def __post_init__(self) -> None:
+        check_range("trackdata", "num_frames", self.num_frames, 1, 1_000_000)
+        check_range("trackdata", "policy_max_frames", self.policy_max_frames, 2, 100_000)
+        if not self.env.startswith("train-"):
+            raise ConfigError(f"trackdata.env: {self.env!r} is not a training scene (train-<k>): VNM training "
+                              "data never comes from validation or test envs")
+
+
+def _deps(cfg: TrackDataConfig) -> dict[str, Dep]:
+    deps = {"scene": Dep("scene", {"env": cfg.env})}
+    if cfg.driver == "policy":
+        deps["vnm"] = Dep("vnm")
+    return deps
+
+
+class PolicyDriver:
+    """DAgger's driver: a NoMaD navigator following the episode's targets (the rollout stage's loop settings)."""
+
+    def __init__(self, vnm: Any, seed: int, max_frames: int) -> None:
+        self.vnm, self.seed, self.max_frames = vnm, seed, max_frames
+        self.nav: Any = None
+        self.episodes = 0
+        self.ticks = 0
+
+    def reset(self, episode: TrackEpisode) -> None:
+        from pipeline.stages.rollout import RolloutConfig, navigator_config
+        from pipeline.vnm.navigate import Navigator
+
+        cfg = navigator_config(RolloutConfig(seed=self.seed), self.vnm, self.episodes)
+        self.nav = Navigator(self.vnm.model, episode.target_images, cfg)
+        self.episodes += 1
+        self.ticks = 0
+
+    def command(self, rgb: NDArray[np.uint8], pose: tuple[float, float, float],
+                expert: tuple[float, float]) -> tuple[float, float] | None:
+        del pose, expert
+        self.ticks += 1
+        out = self.nav.step(rgb)
+        if out.reached or self.ticks >= self.max_frames:
+            return None  # the learner stopped (or gave up): the episode ends here
+        return out.v, out.w
+
+
+def _save(ctx: StageContext, w: Any, episodes: list[TrackEpisode]) -> dict[str, float]:
+    arrays: dict[str, NDArray[Any]] = {
+        "frames": np.concatenate([e.frames for e in episodes]),
+        "poses": np.concatenate([e.poses for e in episodes]),
+        "episode": np.concatenate([np.full(len(e.frames), i, np.int32) for i, e in enumerate(episodes)]),
+        "actions": np.concatenate([e.actions for e in episodes]).astype(np.float32),
+        "target_images": np.concatenate([e.target_images for e in episodes]),
+        "target_poses": np.concatenate([e.target_poses for e in episodes]),
+        "target_episode": np.concatenate([np.full(len(e.target_poses), i, np.int32)
+                                          for i, e in enumerate(episodes)]),
+    }
+    m_max = max(e.target_steps.shape[1] for e in episodes)
+    steps = np.full((len(arrays["frames"]), m_max), np.nan, np.float32)
+    passed = np.zeros((len(arrays["frames"]), m_max), bool)
+    row = 0
+    for e in episodes:
+        n, m = e.target_steps.shape
+        steps[row : row + n, :m] = e.target_steps
+        passed[row : row + n, :m] = e.target_passed
+        row += n
+    arrays["target_steps"], arrays["target_passed"] = steps, passed
+    for name in ARRAYS:
+        p = ctx.path(f"{name}.npy")
+        np.save(p, arrays[name], allow_pickle=False)
+        w.add_sidecar(f"{name}.npy", p, "application/x-npy")
+    return {"frames": float(len(arrays["frames"])), "episodes": float(len(episodes)),
+            "targets": float(len(arrays["target_poses"]))}
+
+
+@stage("trackdata", config=TrackDataConfig, deps=_deps, topics=TRACKDATA_TOPICS,
+       code=("pipeline.sim",), libs=("numpy", "open3d", "torch"),
+       description="tracking drives in a training scene labelled by the expert (DART noise or DAgger policy)")
+def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
+    from dataclasses import replace
+
+    from pipeline.sim.render import Renderer
+    from pipeline.sim.robot import RobotConfig
+    from pipeline.sim.tracks import TrackConfig, tracking_drives
+
+    scene = load_scene(ctx.input("scene"))
+    grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
+    renderer = Renderer(scene, cfg.camera())
+    tcfg = TrackConfig(num_frames=cfg.num_frames, seed=cfg.seed, min_geodesic=cfg.min_geodesic,
+                       max_geodesic=cfg.max_geodesic, start_offset_m=cfg.start_offset_m, noise_w=cfg.noise_w,
+                       burst_prob=cfg.burst_prob)
+    driver = None
+    if cfg.driver == "policy":
+        from pipeline.stages.vnm import load_vnm
+        from pipeline.vnm.threads import single_thread
+
+        driver = PolicyDriver(load_vnm(ctx.input("vnm")), cfg.seed, cfg.policy_max_frames)
+        tcfg = replace(tcfg, max_episode_frames=cfg.policy_max_frames + 1)
+    with ctx.progress(cfg.num_frames, f"tracking drives ({cfg.driver}) in {cfg.env}") as advance:
+        def on_progress(done: int, total: int) -> None:
+            del done, total
+            advance()
+
+        if driver is not None:
+            with single_thread():
+                episodes = tracking_drives(renderer, grid, RobotConfig(radius=cfg.robot_radius), tcfg, driver,
+                                           on_progress)
+        else:
+            episodes = tracking_drives(renderer, grid, RobotConfig(radius=cfg.robot_radius), tcfg, None,
+                                       on_progress)
+    with ctx.writer() as w:
+        summary = _save(ctx, w, episodes)
+        w.write("/trackdata/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=summary), 0)
+    ctx.log(f"{cfg.env}: {int(summary['episodes'])} episodes, {int(summary['frames'])} frames ({cfg.driver})")
+
+
+def read_tracks(reader: McapReader) -> dict[str, NDArray[Any]]:
+    """The arrays of a ``trackdata`` artefact (sidecars verified), by name (:data:`ARRAYS`).
+
+    Raises:
+        InputError: a sidecar is missing, altered or not a readable array.
+    """
+    out = {}
+    for name in ARRAYS:
+        p = reader.sidecar(f"{name}.npy")
+        try:
+            out[name] = np.load(p, allow_pickle=False)
+        except (OSError, ValueError) as e:
+            raise InputError(f"{p}: unreadable array ({e})") from None
+    return out

@@ -50,6 +50,7 @@ class TrackConfig:
     start_offset_m: standard deviation of the start position's offset from the path start (m).
     max_episode_frames: an episode that has not arrived after this many frames ends there.
     dwell_frames: stationary frames recorded at the goal (the expert's "arrived": stay).
+    stuck_frames: an episode ends when the robot moved less than 5 cm over this many frames.
     goal_tolerance: arrival radius of the expert (m).
     noise_w: standard deviation of the turn-rate offset added to the executed command (rad/s).
     noise_w_corr: AR(1) correlation of that offset from one step to the next.
@@ -71,6 +72,7 @@ class TrackConfig:
     start_offset_m: float = 0.15
     max_episode_frames: int = 200
     dwell_frames: int = 2
+    stuck_frames: int = 20
     goal_tolerance: float = 0.12
     noise_w: float = 0.35
     noise_w_corr: float = 0.8
@@ -308,6 +310,9 @@ def tracking_drives(
             if cmd is None:
                 break
             robot.step(*cmd)
+            if len(poses) >= cfg.stuck_frames and math.hypot(
+                    poses[-cfg.stuck_frames][0] - robot.pose[0], poses[-cfg.stuck_frames][1] - robot.pose[1]) < 0.05:
+                break  # stuck (against a corner, or turning on the spot): more of these frames teach nothing
         ep.frames, ep.poses = np.stack(frames), np.array(poses, dtype=np.float64)
         ep.actions, ep.target_steps, ep.target_passed = np.stack(acts), np.stack(steps), np.stack(passed)
         out.append(ep)

@@ -10,7 +10,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.core.stage import StageContext, stage
+from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.io.mcap_io import McapReader, timestamp
 from pipeline.io.schemas import pb
@@ -109,3 +109,26 @@ def fx_pair(ctx: StageContext, cfg: PairConfig) -> None:
             with ctx.open_input(name) as r:
                 for t, m in r.messages("/fx/values"):
                     w.write("/fx/values", m, t)
+
+
+@dataclass(frozen=True)
+class ChainConfig:
+    depth: int = 0
+    loop: bool = False
+
+
+def _chain_deps(cfg: ChainConfig) -> dict[str, Dep]:
+    if cfg.loop:  # the same stage with the same config: a cycle
+        return {"prev": Dep("fx_chain", {})}
+    return {"prev": Dep("fx_chain", {"fx_chain.depth": str(cfg.depth - 1)})} if cfg.depth > 0 else {}
+
+
+@stage("fx_chain", config=ChainConfig, deps=_chain_deps, topics={"/fx/values": "gsplatvnm.Scalars"},
+       description="fixture: depends on itself with depth - 1 (as a DAgger round on the previous round)")
+def fx_chain(ctx: StageContext, cfg: ChainConfig) -> None:
+    total = float(cfg.depth)
+    if "prev" in ctx.inputs:
+        with ctx.open_input("prev") as r:
+            total += sum(m.values["v"] for _, m in r.messages("/fx/values"))
+    with ctx.writer() as w:
+        w.write("/fx/values", pb.Scalars(timestamp=timestamp(0), values={"v": total}), 0)

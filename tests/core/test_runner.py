@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.core.cache import Cache
+from pipeline.io.mcap_io import McapReader as McapReaderForTest
 from pipeline.io.mcap_io import McapWriter, timestamp
 from pipeline.io.schemas import pb
 from tests.conftest import ROOT, cli_env, run_cli
@@ -340,3 +341,20 @@ def test_a_module_loaded_before_an_edit_is_not_cached_under_the_edited_key(cache
     with McapReader(Path(show["artefact"])) as r:
         (msg,) = r.read_all("/fx/values", pb.Scalars)
     assert msg.values["v"] == 2.0  # the edited helper, under the edited key
+
+
+def test_a_stage_may_depend_on_itself_with_another_config(tmp_path: Path) -> None:
+    """DAgger's shape: round r's stage reads round r-1's output of the same stage; a true cycle is refused."""
+    import tests.core.fixture_stages  # noqa: F401  (registers the fixture stages)
+    from pipeline.core.executors import make_executor
+    from pipeline.core.graph import resolve, topo_order
+    from pipeline.core.runner import Runner
+    from pipeline.errors import UsageError
+
+    root = resolve("fx_chain", {"fx_chain.depth": "3"})
+    assert sorted(n.config.depth for n in topo_order(root)) == [0, 1, 2, 3]
+    report = Runner(Cache(tmp_path / "c"), make_executor("local")).run(root)
+    with McapReaderForTest(report.artefacts[id(root)].mcap) as r:
+        assert [m.values["v"] for _, m in r.messages("/fx/values")] == [6.0]  # 3 + 2 + 1 + 0
+    with pytest.raises(UsageError, match="dependency cycle: fx_chain -> fx_chain"):
+        resolve("fx_chain", {"fx_chain.loop": "true"})

@@ -10,7 +10,15 @@ import pytest
 import torch
 from PIL import Image
 
-from pipeline.vnm.dataset import DatasetConfig, NomadDataset, Trajectory, load_gnm_dataset, to_local
+from pipeline.vnm.dataset import (
+    DatasetConfig,
+    NomadDataset,
+    TrackDataset,
+    TrackSequence,
+    Trajectory,
+    load_gnm_dataset,
+    to_local,
+)
 from pipeline.vnm.errors import DatasetError
 from pipeline.vnm.images import normalize_images, preprocess, resize_images
 
@@ -146,3 +154,48 @@ def test_cached_features_give_the_same_samples_as_images() -> None:
     assert torch.allclose(b.obs, expect, atol=1e-2)  # float16 cache
     assert torch.allclose(b.goal, extract(a.goal), atol=1e-2)
     assert torch.equal(a.actions, b.actions) and torch.equal(a.distance, b.distance)
+
+
+def _track(name: str, t: int = 6, m: int = 4, seed: int = 0) -> TrackSequence:
+    rng = np.random.default_rng(seed)
+    steps = np.array([[4.0 * (k + 1) - i for k in range(m)] for i in range(t)])
+    steps[:, -1] = 30.0  # beyond max_dist_cat: never drawn while a nearer target exists
+    passed = np.zeros((t, m), bool)
+    passed[:, 0] = steps[:, 0] < 1.5  # pretend the first target is behind late in the drive
+    return TrackSequence(frames=rng.integers(0, 255, (t, 20, 24, 3), dtype=np.uint8),
+                         actions=np.tile(np.linspace(0.125, 1.0, 8)[:, None] * [1.0, 0.0], (t, 1, 1)),
+                         target_steps=steps, target_passed=passed,
+                         target_images=rng.integers(0, 255, (m, 20, 24, 3), dtype=np.uint8),
+                         metric_waypoint_spacing=0.125, name=name)
+
+
+def test_track_dataset_labels_from_the_expert() -> None:
+    cfg = DatasetConfig(context_size=3, image_size=(24, 20))
+    ds = TrackDataset([_track("a"), _track("b", seed=1)], cfg, negative_prob=0.25)
+    assert len(ds) == 12
+    rng = np.random.default_rng(0)
+    seen_neg = seen_pos = 0
+    for _ in range(200):
+        i = int(rng.integers(0, len(ds)))
+        obs, goal, act, dist, mask, neg = ds.get(i, rng)
+        ti, t = ds.index[i]
+        assert obs.shape == (12, 20, 24) and goal.shape == (3, 20, 24)
+        assert act[:, 0] == pytest.approx(np.arange(1, 9)), "actions in spacing units (0.125 m)"
+        if neg:
+            seen_neg += 1
+            assert dist == cfg.max_dist_cat and mask == 0.0
+            assert not any(torch.equal(goal, g) for g in ds._targets[ti]), "a negative comes from another drive"
+            continue
+        seen_pos += 1
+        k = next(k for k, g in enumerate(ds._targets[ti]) if torch.equal(goal, g))
+        assert k != 3, "a target beyond max_dist_cat is not drawn while nearer ones exist"
+        assert dist == pytest.approx(min(ds.tracks[ti].target_steps[t, k], cfg.max_dist_cat))
+        assert mask == (0.0 if ds.tracks[ti].target_passed[t, k] else 1.0)
+    assert 20 < seen_neg < 90 and seen_pos > 100
+    # The first frames' context repeats the first frame (as the navigator fills its queue).
+    obs0, *_ = ds.get(0, rng)
+    assert torch.equal(obs0[:3], obs0[9:]) and torch.equal(obs0[:3], ds._frames[0][0])
+    with pytest.raises(DatasetError, match="inconsistent"):
+        TrackSequence(frames=np.zeros((3, 4, 4, 3), np.uint8), actions=np.zeros((2, 8, 2)),
+                      target_steps=np.zeros((3, 1)), target_passed=np.zeros((3, 1), bool),
+                      target_images=np.zeros((1, 4, 4, 3), np.uint8), metric_waypoint_spacing=0.125)

@@ -1,0 +1,104 @@
+"""trackdata (tracking drives, DART / DAgger), vnm data=track with DAgger rounds, and the tracking benchmark."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.core.graph import resolve, topo_order
+from pipeline.core.stage import load_stages
+from pipeline.io.mcap_io import McapReader
+from pipeline.io.schemas import pb
+from pipeline.stages.trackdata import TRACKDATA_TOPICS, read_tracks
+from pipeline.stages.tracking import TRACKING_TOPICS, distance_to_polyline, end_class
+from pipeline.stages.vnm import VNM_TOPICS
+from tests.conftest import show_manifest
+
+TRACK = ["-p", "vnm.checkpoint=none", "-p", "vnm.data=track", "-p", "num_scenes=1", "-p", "traj_len=24",
+         "-p", "data_width=48", "-p", "data_height=27", "-p", "vnm.steps=3", "-p", "batch_size=4"]
+DAGGER = ["-p", "vnm.rounds=1", "-p", "dagger_scenes=1", "-p", "dagger_frames=16", "-p", "dagger_steps=2"]
+
+
+def test_dagger_rounds_resolve_to_the_previous_rounds_models() -> None:
+    load_stages()
+    params = {"vnm.checkpoint": "none", "vnm.data": "track", "num_scenes": "2", "vnm.rounds": "2",
+              "dagger_scenes": "1", "env": "small", "seed": "9"}
+    root = resolve("vnm", params)
+    nodes = topo_order(root)
+    assert sorted(n.config.rounds for n in nodes if n.name == "vnm") == [0, 1, 2]
+    data = [n for n in nodes if n.name == "trackdata"]
+    assert {n.config.env for n in data} == {"train-0", "train-1"}, "only training scenes feed the VNM"
+    policy = sorted((n.config.seed, n.inputs["vnm"].config.rounds) for n in data if n.config.driver == "policy")
+    assert policy == [(1000, 0), (2000, 1)], "round r drives with the round r-1 model"
+    assert root.config.seed == 9 and all(n.inputs["vnm"].config.seed == 9 for n in data
+                                         if n.config.driver == "policy"), "a scene's seed leaked into the model"
+    assert root.inputs["previous"].config.rounds == 1
+
+
+def test_trackdata_refuses_non_training_scenes(cache_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "trackdata", "-p", "env=val-0", "--cache", str(cache_dir)]) == 2
+    assert "trackdata.env" in capsys.readouterr().err
+    assert main(["run", "vnm", *TRACK, "-p", "vnm.rounds=1", "-p", "vnm.data=goals",
+                 "--cache", str(cache_dir)]) == 2
+    assert "vnm.rounds" in capsys.readouterr().err
+
+
+def test_vnm_trains_on_tracking_drives_with_a_dagger_round(tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    cache = tmp_path / "c"
+    assert main(["run", "vnm", *TRACK, *DAGGER, "--cache", str(cache)]) == 0
+    man = show_manifest("vnm", cache, [*TRACK, *DAGGER], capsys)
+    with McapReader(Path(man["artefact"]), VNM_TOPICS) as r:
+        prov = json.loads(r.metadata()["gsplatvnm.vnm"]["provenance"])
+        curve = r.read_all("/vnm/train", pb.Scalars)
+    assert prov["data"] == "track" and prov["dagger_rounds"] == 1 and prov["train_scenes"] == ["train-0"]
+    assert len(curve) == 2 and all(np.isfinite(c.values["loss"]) for c in curve)
+    for driver, frames in (("expert", 24), ("policy", 16)):
+        extra = [*TRACK, *DAGGER, "-p", "env=train-0", "-p", f"trackdata.driver={driver}",
+                 "-p", f"trackdata.num_frames={frames}", "-p", "trackdata.width=48", "-p", "trackdata.height=27",
+                 "-p", f"trackdata.seed={0 if driver == 'expert' else 1000}", "-p", "vnm.rounds=0"]
+        man = show_manifest("trackdata", cache, extra, capsys)
+        with McapReader(Path(man["artefact"]), TRACKDATA_TOPICS) as r:
+            a = read_tracks(r)
+            summary = r.first("/trackdata/summary", pb.Scalars).values
+        n = len(a["frames"])
+        assert 1 <= n <= frames and summary["frames"] == n
+        assert a["frames"].shape[1:] == (27, 48, 3) and a["actions"].shape == (n, 8, 2)
+        assert a["target_steps"].shape[0] == n == a["target_passed"].shape[0]
+        assert a["target_images"].shape[0] == len(a["target_poses"]) == len(a["target_episode"])
+        assert set(np.unique(a["episode"])) == set(np.unique(a["target_episode"]))
+
+
+def test_tracking_benchmark_reports_sr_ends_and_node_accuracy(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    cache = tmp_path / "c"
+    args = ["-p", "tracking.scenes=1", "-p", "trials=2", "-p", "max_steps=6", "-p", "width=64", "-p", "height=36"]
+    assert main(["run", "tracking", *args, "--cache", str(cache)]) == 0
+    man = show_manifest("tracking", cache, args, capsys)
+    with McapReader(Path(man["artefact"]), TRACKING_TOPICS) as r:
+        s = r.first("/tracking/summary", pb.Scalars).values
+        eps = r.read_all("/tracking/episodes", pb.Scalars)
+        report = r.sidecar("report.md").read_text()
+        rows = list(csv.DictReader(r.sidecar("episodes.csv").open()))
+        envs = json.loads(r.metadata()["gsplatvnm.tracking"]["envs"])
+    assert s["episodes"] == 2 == len(eps) == len(rows) and envs == ["val-0", "val-0"]
+    assert s["reached"] + s["stopped_early"] + s["max_steps"] + s["no_targets"] == 2
+    assert 0.0 <= s["sr_low"] <= s["sr"] <= s["sr_high"] <= 1.0
+    assert 0.0 <= s["node_within_one"] <= 1.0 and s["median_path_distance_m"] >= 0.0
+    assert "| val-0 | 2 |" in report and "| all | 2 |" in report
+    assert {row["end"] for row in rows} <= {"reached", "stopped early", "max_steps", "no targets"}
+
+
+def test_tracking_diagnostics() -> None:
+    poly = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])
+    d = distance_to_polyline(np.array([[1.0, 0.5], [3.0, 1.0], [-1.0, 0.0], [2.0, 3.0]]), poly)
+    assert d == pytest.approx([0.5, 1.0, 1.0, 1.0])
+    assert end_class(True, "reached: within 0.5 m of the goal") == "reached"
+    assert end_class(False, "navigator stopped 1.20 m from the goal (radius 0.5 m)") == "stopped early"
+    assert end_class(False, "max_steps (500) without reaching") == "max_steps"
+    assert end_class(False, "targets: goal unreachable") == "no targets"

@@ -16,13 +16,14 @@ from pipeline.io.mcap_io import McapReader, timestamp
 from pipeline.io.schemas import pb
 
 EVALUATE_TOPICS = {"/evaluate/rows": "gsplatvnm.EvaluationRow", "/evaluate/summary": "gsplatvnm.Scalars"}
-METHOD = Literal["gsplatvnm", "itg", "no-itg", "oracle"]
+METHOD = Literal["gsplatvnm", "itg", "no-itg", "oracle", "splat-oracle"]
 
 
 @dataclass(frozen=True)
 class EvaluateConfig:
     """Args:
-    method: gsplatvnm | itg | no-itg | oracle (must match the targets' method: set the global `method`).
+    method: gsplatvnm | itg | no-itg | oracle | splat-oracle (must match the targets' method: set the global
+        `method`).
     """
 
     method: METHOD = "gsplatvnm"
@@ -30,14 +31,14 @@ class EvaluateConfig:
 
 def _deps(cfg: EvaluateConfig) -> dict[str, Dep]:
     deps = {"rollout": Dep("rollout"), "targets": Dep("targets"), "scene": Dep("scene"), "explore": Dep("explore")}
-    if cfg.method == "gsplatvnm":
+    if cfg.method in ("gsplatvnm", "splat-oracle"):
         deps["splat"] = Dep("splat")
     return deps
 
 
 def storage_bytes(ctx: StageContext, method: str) -> int:
     """Bytes of the map representation the method needs at run time (the paper's Table II)."""
-    if method == "gsplatvnm":
+    if method in ("gsplatvnm", "splat-oracle"):
         with ctx.open_input("splat") as r:
             return int(r.first("/splat/info", pb.SplatInfo).ply_bytes)
     if method == "oracle":
@@ -73,7 +74,7 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
             row = pb.EvaluationRow(
                 timestamp=timestamp(o.episode * 1_000_000_000), env=env, db_size=db_size, method=cfg.method,
                 episode=o.episode, success=o.success, spl=o.spl,
-                pe_success=pe.get(o.episode, cfg.method == "oracle"),
+                pe_success=pe.get(o.episode, cfg.method in ("oracle", "splat-oracle")),
                 vf_success=reached.get(o.episode, False) or o.success,
                 path_length_m=o.path_length_m, steps=o.steps, sim_time_s=0.5 * o.steps, storage_bytes=storage,
                 final_distance_m=o.final_distance_m, reason=o.reason, min_distance_m=o.min_distance_m)

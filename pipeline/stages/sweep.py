@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.io.schemas import pb
-from pipeline.stages.targets import METHODS
+from pipeline.stages.targets import METHODS, PAPER_METHODS
 
 SWEEP_TOPICS = {"/sweep/rows": "gsplatvnm.EvaluationRow"}
 
@@ -43,7 +43,7 @@ class SweepConfig:
     """Args:
     envs: environments.
     db_sizes: DB sizes per env as env:size/size/... (the paper's by default).
-    methods: any of gsplatvnm, itg, no-itg, oracle.
+    methods: any of gsplatvnm, itg, no-itg, oracle, splat-oracle (default: all but splat-oracle).
     trials: episodes per cell.
     max_steps: control steps per episode.
     global_mapper_above: DBs with more images than this are mapped with the global mapper (GLOMAP; COLMAP's
@@ -52,7 +52,7 @@ class SweepConfig:
 
     envs: tuple[str, ...] = ("small", "medium", "large")
     db_sizes: tuple[str, ...] = ("small:300/500/1000", "medium:500/800/1000", "large:300/1000/2000/3000")
-    methods: tuple[str, ...] = METHODS
+    methods: tuple[str, ...] = PAPER_METHODS
     trials: int = 20
     max_steps: int = 500
     global_mapper_above: int = 1500

@@ -7,7 +7,9 @@ Methods:
   VNM's predicted distances below a threshold; start/goal nodes are the DB images with the smallest distance;
 * ``no-itg``: NoMaD w/o ITG: the exploration sequence between those start and goal nodes (forward or reverse);
 * ``oracle``: images rendered by the simulator along the ground-truth shortest path (an upper bound that
-  separates VNM tracking from localisation and planning).
+  separates VNM tracking from localisation and planning);
+* ``splat-oracle``: images rendered by the splat at those same ground-truth poses (mapped into the splat's
+  frame by the SfM alignment): rendering is measured apart from localisation and planning.
 
 Every method also writes ``/targets/localization`` (where it believes start and goal are, scored against the
 truth for PE-SR): the pose search for gsplatvnm, the chosen DB nodes' poses for the ITG baselines.
@@ -15,8 +17,9 @@ truth for PE-SR): the pose search for gsplatvnm, the chosen DB nodes' poses for 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,14 +33,15 @@ from pipeline.stages.common import CameraFields, load_scene, scene_grid
 
 TARGET_TOPICS = {"/targets/plan": "gsplatvnm.Plan", "/targets/images": "foxglove.CompressedImage",
                  "/targets/localization": "gsplatvnm.PoseEstimate"}
-METHODS = ("gsplatvnm", "itg", "no-itg", "oracle")
+METHODS = ("gsplatvnm", "itg", "no-itg", "oracle", "splat-oracle")
+PAPER_METHODS = METHODS[:4]  # the sweep's and demo's default: the paper's method, its baselines and the oracle
 
 
 @dataclass(frozen=True)
 class TargetsConfig(CameraFields):
     """Args:
     method: gsplatvnm (splat renders along the plan) | itg | no-itg (DB images) | oracle (simulator renders
-        along the true shortest path).
+        along the true shortest path) | splat-oracle (splat renders along the true shortest path).
     spacing: distance between consecutive target views (m) for gsplatvnm/oracle.
     robot_radius: robot radius (m) of the oracle's traversability grid.
     itg_threshold: ITG edge threshold in the distance head's units (steps of 0.5 s; the paper's 5 m is 40 steps
@@ -47,7 +51,7 @@ class TargetsConfig(CameraFields):
         else 0.5 m).
     """
 
-    method: Literal["gsplatvnm", "itg", "no-itg", "oracle"] = "gsplatvnm"
+    method: Literal["gsplatvnm", "itg", "no-itg", "oracle", "splat-oracle"] = "gsplatvnm"
     spacing: float = 0.5
     robot_radius: float = 0.18
     grid_resolution: float = 0.05
@@ -73,6 +77,8 @@ class TargetSequence:
 def _deps(cfg: TargetsConfig) -> dict[str, Dep]:
     if cfg.method == "oracle":
         return {"scene": Dep("scene"), "episodes": Dep("episodes")}
+    if cfg.method == "splat-oracle":
+        return {"scene": Dep("scene"), "episodes": Dep("episodes"), "splat": Dep("splat"), "sfm": Dep("sfm")}
     if cfg.method in ("itg", "no-itg"):
         return {"explore": Dep("explore"), "episodes": Dep("episodes"), "vnm": Dep("vnm"), "scene": Dep("scene")}
     return {"plan": Dep("plan"), "splat": Dep("splat"), "episodes": Dep("episodes"), "localize": Dep("localize")}
@@ -95,12 +101,10 @@ def targets_stage(ctx: StageContext, cfg: TargetsConfig) -> None:
         goal_images = {int(m.frame_id.split("/")[1]): m for m in r.read_all("/episodes/goal_image",
                                                                              CompressedImage)}
     with ctx.writer() as w, ctx.progress(len(episodes), f"targets ({cfg.method})") as advance:
-        if cfg.method == "oracle":
-            from pipeline.sim.render import Renderer
-
+        if cfg.method in ("oracle", "splat-oracle"):
             scene = load_scene(ctx.input("scene"))
             grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
-            renderer = Renderer(scene, cfg.camera())
+            render_poses = _oracle_renderer(ctx, cfg, scene)
             for ep in episodes:
                 path = grid.shortest_path((ep.start.x, ep.start.y), (ep.goal.x, ep.goal.y), smooth=True)
                 if len(path) == 0:
@@ -109,8 +113,7 @@ def targets_stage(ctx: StageContext, cfg: TargetsConfig) -> None:
                     continue
                 poses = resample_path(path, cfg.spacing)[1:]  # the start view is the robot's own observation
                 _write_plan(w, ep.index, poses, True, "", cfg.method)
-                for k, (x, y, yaw) in enumerate(poses):
-                    rgb = renderer.render_pose(float(x), float(y), float(yaw)).rgb
+                for k, rgb in enumerate(render_poses(poses)):
                     w.write("/targets/images", fx.compressed_image(fx.encode_png(rgb), "png", _t(ep.index, k),
                                                                    f"episode/{ep.index}/{k}"), _t(ep.index, k))
                 _write_goal(w, ep.index, len(poses), goal_images[ep.index])
@@ -145,6 +148,31 @@ def targets_stage(ctx: StageContext, cfg: TargetsConfig) -> None:
                                                                    f"episode/{ep.index}/{k}"), _t(ep.index, k))
                 _write_goal(w, ep.index, len(poses), goal_images[ep.index])
                 advance()
+
+
+def _oracle_renderer(ctx: StageContext, cfg: TargetsConfig, scene: Any) -> Callable[[NDArray[np.float64]], Any]:
+    """World poses (M, 3) -> (M, H, W, 3) renders: the simulator's (oracle) or the splat's (splat-oracle)."""
+    if cfg.method == "oracle":
+        from pipeline.sim.render import Renderer
+
+        renderer = Renderer(scene, cfg.camera())
+        return lambda poses: [renderer.render_pose(float(x), float(y), float(a)).rgb for x, y, a in poses]
+    from pipeline.geometry import camera_pose, matrix_to_pose2d
+    from pipeline.stages.localize import splat_camera, world_from_splat
+    from pipeline.stages.splat import load_splat, to_metric
+
+    with ctx.open_input("splat") as r:
+        model = load_splat(r)
+        cam = splat_camera(r, cfg, width=cfg.width)  # the robot camera's resolution
+    with ctx.open_input("sfm") as r:
+        splat_from_world = np.linalg.inv(world_from_splat(r))  # the SfM alignment to the truth (evaluation)
+
+    def render(poses: NDArray[np.float64]) -> Any:
+        q = np.array([matrix_to_pose2d(to_metric(splat_from_world, camera_pose(x, y, a, cfg.cam_height)))
+                      for x, y, a in poses]).reshape(-1, 3)
+        return cam.render(model, q)
+
+    return render
 
 
 def _itg_targets(ctx: StageContext, cfg: TargetsConfig, w, episodes, goal_images, advance) -> None:  # type: ignore

@@ -61,6 +61,26 @@ def test_localize_plan_targets_artefacts(cache: Path, capsys: pytest.CaptureFixt
         assert np.all(steps <= 0.5 + 1e-6)
 
 
+def test_splat_oracle_renders_the_oracle_poses_in_the_splat(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "targets", *P, "-p", "method=splat-oracle", "--cache", str(cache)]) == 0
+    oracle = read_targets(McapReader(_artefact("targets", cache, [*P, "-p", "method=oracle"], capsys)))
+    splat = read_targets(McapReader(_artefact("targets", cache, [*P, "-p", "method=splat-oracle"], capsys)))
+    assert sorted(splat) == sorted(oracle)
+
+    def psnr(a: np.ndarray, b: np.ndarray) -> float:
+        return float(10 * np.log10(255.0**2 / np.mean((a.astype(float) - b.astype(float)) ** 2)))
+
+    same, other = [], []
+    for e in oracle:
+        o, s = oracle[e], splat[e]
+        assert np.array_equal(o.poses, s.poses), "the same ground-truth poses"
+        assert s.images.shape == o.images.shape
+        n = len(o.poses)  # the last image is the goal image, shared
+        same += [psnr(o.images[k], s.images[k]) for k in range(n)]
+        other += [psnr(o.images[k], s.images[(k + n // 2) % n]) for k in range(n) if n > 1]
+    assert np.mean(same) > np.mean(other) + 1.0, "splat renders look like the simulator's at the same pose"
+
+
 def test_pose_search_recovers_a_heldout_view(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """DB views the splat was not trained on are found within 0.3 m and 15 degrees (splat frame).
 

@@ -194,6 +194,23 @@ class StageContext:
     def name(self) -> str:
         return self.spec.name
 
+    @property
+    def key(self) -> str:
+        """The cache key of the artefact being built (code, config and inputs; empty outside the runner)."""
+        return str(self._meta.get("key", ""))
+
+    def run_identity(self, ignore: tuple[str, ...] = ()) -> str:
+        """sha256 of what decides this stage's result: code, inputs and the config without the ``ignore``
+        fields (settings such as where a resumable state lives, which change how it runs, not what it makes)."""
+        import dataclasses
+        import hashlib
+        import json
+
+        cfg = {k: v for k, v in dataclasses.asdict(self.config).items() if k not in ignore}
+        doc = {"stage": self.name, "config": cfg, "inputs": self._meta.get("inputs"),
+               "code": self._meta.get("code_version")}
+        return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
     def input(self, name: str) -> Artefact:
         """The input artefact called ``name`` (as declared in the stage's deps)."""
         return self.inputs[name]

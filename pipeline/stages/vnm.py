@@ -21,7 +21,7 @@ import numpy as np
 from pipeline.config import check_range
 from pipeline.core.hashing import sha256_file
 from pipeline.core.stage import Artefact, Dep, StageContext, stage
-from pipeline.errors import ConfigError, InputError
+from pipeline.errors import ConfigError, InputError, PipelineError
 from pipeline.io.mcap_io import McapReader, timestamp
 from pipeline.io.schemas import pb
 
@@ -34,6 +34,8 @@ CHECKPOINT_SIDECAR = "nomad.pt"
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CHECKPOINT = "datasets/checkpoints/nomad.pt"
 TRAIN_WORDS = ("", "none", "train")
+# How a training run is paused and resumed, not what it trains: left out of the resume state's identity.
+RESUME_FIELDS = ("resume_dir", "time_budget_s", "checkpoint_every")
 # Our simulator at full speed: v_max x dt = 0.25 m/s x 0.5 s per frame (label scale of the training data).
 SIM_METRIC_WAYPOINT_SPACING = 0.125
 # The VNT deployment scale of the official nomad.pth (MAX_V / RATE), used when a file carries no scale.
@@ -65,6 +67,11 @@ class VnmStageConfig:
         dagger_scenes training scenes (``trackdata driver=policy``, dagger_frames frames each), the expert
         labels every visited state, and training goes on from the round r-1 weights on all data so far for
         dagger_steps steps.
+    resume_dir: keep the training state in this folder (``vnm-<key>.pt``, every checkpoint_every steps) and
+        resume from it: a run longer than a session goes on where the last one stopped, to the same weights.
+    time_budget_s: with resume_dir, stop after this many seconds of training (state saved, the stage fails
+        with a message saying so; run the same command again to go on); 0: no budget.
+    checkpoint_every: steps between saves of the training state.
     seed: seed of the initialisation, sampling and noise (exploration run k uses seed k).
     checkpoint: a NoMaD checkpoint to load instead of training (ours or an official nomad.pth; relative
         paths are looked up in the working directory, then the repository root); empty or "none": train.
@@ -92,6 +99,9 @@ class VnmStageConfig:
     dagger_scenes: int = 32
     dagger_frames: int = 300
     dagger_steps: int = 2000
+    resume_dir: str = ""
+    time_budget_s: float = 0.0
+    checkpoint_every: int = 500
     seed: int = 0
     checkpoint: str = DEFAULT_CHECKPOINT
     init: str = ""
@@ -109,6 +119,10 @@ class VnmStageConfig:
         check_range("vnm", "goal_mask_prob", self.goal_mask_prob, 0.0, 1.0)
         check_range("vnm", "negative_prob", self.negative_prob, 0.0, 1.0)
         check_range("vnm", "rounds", self.rounds, 0, 100)
+        check_range("vnm", "time_budget_s", self.time_budget_s, 0.0, 1e9)
+        check_range("vnm", "checkpoint_every", self.checkpoint_every, 1, 10_000_000)
+        if self.time_budget_s and not self.resume_dir.strip():
+            raise ConfigError("vnm.time_budget_s: needs vnm.resume_dir (where the paused state is kept)")
         check_range("vnm", "dagger_scenes", self.dagger_scenes, 1, 10_000)
         check_range("vnm", "dagger_frames", self.dagger_frames, 16, 100_000)
         check_range("vnm", "dagger_steps", self.dagger_steps, 1, 10_000_000)
@@ -253,7 +267,7 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
 
     from pipeline.vnm.model import count_parameters
     from pipeline.vnm.threads import single_thread
-    from pipeline.vnm.train import TrainConfig, TrainStep, evaluate_loss, train
+    from pipeline.vnm.train import ResumeConfig, TrainConfig, TrainingPaused, TrainStep, evaluate_loss, train
 
     t0 = time.time()
     ckpt = ctx.path(CHECKPOINT_SIDECAR)
@@ -294,8 +308,20 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
         # One torch thread: the batches are small and a second thread makes a step ~3x slower on 2 cores
         # (tools/bench_vnm.py, train samples/s).
         what = f"vnm training ({cfg.model}, {cfg.data}" + (f", DAgger round {cfg.rounds})" if cfg.rounds else ")")
-        with single_thread(), ctx.progress(steps, what) as advance:
-            model, curve = train(trajs, tcfg, on_step=on_step, init=init)
+        resume = None
+        if cfg.resume_dir.strip():
+            run = ctx.run_identity(ignore=RESUME_FIELDS)
+            resume = ResumeConfig(path=Path(cfg.resume_dir).expanduser().resolve() / f"vnm-{run[:16]}.pt",
+                                  fingerprint=run, every=cfg.checkpoint_every,
+                                  stop_after_s=cfg.time_budget_s or None)
+            if resume.path.is_file():
+                ctx.log(f"resuming from {resume.path}")
+        try:
+            with single_thread(), ctx.progress(steps, what) as advance:
+                model, curve = train(trajs, tcfg, on_step=on_step, init=init, resume=resume)
+        except TrainingPaused as p:
+            raise PipelineError(f"vnm: {p} (vnm.time_budget_s={cfg.time_budget_s:g}); run the same command again "
+                                "to resume") from None
         final = evaluate_loss(model, trajs, tcfg)
         ws = tcfg.data.waypoint_spacing
         mpu = cfg.metres_per_unit or SIM_METRIC_WAYPOINT_SPACING * ws

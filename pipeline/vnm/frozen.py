@@ -43,7 +43,11 @@ class FrozenLite0Trunk:
         w, h = image_size
         key = (w, h, block)
         if key not in _TRUNKS:
-            _TRUNKS[key] = _lite0((h, w))
+            # Building the network draws its (then overwritten) random init from the global RNG: keep that
+            # draw out of the caller's stream, or a model's seeded init would depend on whether this
+            # process had built the trunk before.
+            with torch.random.fork_rng(devices=[]):
+                _TRUNKS[key] = _lite0((h, w))
         self.net = _TRUNKS[key]
         self.block = block
         self.mean = torch.tensor(IMAGENET_MEAN).reshape(1, 3, 1, 1)

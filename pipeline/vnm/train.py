@@ -14,9 +14,13 @@ left unchanged.
 from __future__ import annotations
 
 import copy
+import json
 import math
+import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -204,11 +208,43 @@ def make_dataset(data: list[Trajectory] | list[TrackSequence], cfg: TrainConfig)
     return NomadDataset(list(data), cfg.dataset_config())  # type: ignore[arg-type]
 
 
+@dataclass(frozen=True)
+class ResumeConfig:
+    """Where and when a training run keeps its state so that it can stop and resume (across sessions).
+
+    The state (weights, EMA, optimiser, scheduler, every RNG, the sample order and position, the curve so far)
+    is written atomically every ``every`` steps and when the run stops early; a run given the same file
+    continues from it and ends with the same weights as an uninterrupted run.
+
+    Attributes:
+        path: the state file.
+        fingerprint: identity of the run (config, data, code); a file of another run is refused.
+        every: steps between saves.
+        stop_after_s: wall-clock budget (s): save and raise :class:`TrainingPaused` when it is spent.
+        stop_at_step: stop (save, raise) after this many steps (tests, scripted pauses).
+    """
+
+    path: Path
+    fingerprint: str
+    every: int = 500
+    stop_after_s: float | None = None
+    stop_at_step: int | None = None
+
+
+class TrainingPaused(Exception):  # noqa: N818 - a pause, not an error of the data or config
+    """Training stopped early with its state saved; run again with the same :class:`ResumeConfig` to go on."""
+
+    def __init__(self, step: int, steps: int, path: Path) -> None:
+        super().__init__(f"training paused at step {step} of {steps}; state in {path}")
+        self.step, self.steps, self.path = step, steps, path
+
+
 def train(
     trajectories: list[Trajectory] | list[TrackSequence],
     cfg: TrainConfig,
     on_step: Callable[[TrainStep], None] | None = None,
     init: NoMaD | None = None,
+    resume: ResumeConfig | None = None,
 ) -> tuple[NoMaD, list[TrainStep]]:
     """Train NoMaD on trajectories or tracking drives.
 
@@ -217,13 +253,15 @@ def train(
         cfg: training configuration.
         on_step: called after every step with its curve row (progress bars, MCAP logging).
         init: optional model to fine-tune (e.g. an official checkpoint); its config must equal ``cfg.model``.
+        resume: keep a resumable state (and resume from it when the file exists).
 
     Returns:
         (EMA model in eval mode, training curve: one row per step).
 
     Raises:
-        VnmConfigError: ``init`` has a different config.
+        VnmConfigError: ``init`` has a different config, or the resume file is another run's.
         DatasetError: the trajectories yield no samples.
+        TrainingPaused: the resume budget ran out (the state is saved).
     """
     if init is not None and init.config != cfg.model:
         raise VnmConfigError("init: model config differs from TrainConfig.model")
@@ -242,8 +280,41 @@ def train(
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, cfg))
         ema = EMA(model, cfg.ema_power, cfg.ema_max_decay)
         order = rng.permutation(len(dataset))
-        pos = 0
-        for step in range(cfg.steps):
+        pos, first = 0, 0
+        if resume is not None and resume.path.is_file():
+            st = torch.load(str(resume.path), map_location="cpu", weights_only=True)
+            if st.get("fingerprint") != resume.fingerprint:
+                raise VnmConfigError(f"{resume.path}: resume state of another training run (fingerprint differs)")
+            model.load_state_dict(st["model"])
+            ema.averaged.load_state_dict(st["ema"])
+            ema.optimization_step = int(st["ema_step"])
+            opt.load_state_dict(st["opt"])
+            sched.load_state_dict(st["sched"])
+            rng.bit_generator.state = json.loads(st["np_rng"])
+            gen.set_state(st["gen"])
+            torch.set_rng_state(st["torch_rng"])
+            order, pos, first = st["order"].numpy(), int(st["pos"]), int(st["step"])
+            curve = [TrainStep(int(r[0]), *map(float, r[1:])) for r in st["curve"].tolist()]
+            for row in curve:
+                if on_step is not None:
+                    on_step(row)
+        t_start = time.monotonic()
+
+        def save(step: int) -> None:
+            assert resume is not None
+            resume.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = resume.path.with_suffix(".tmp")
+            torch.save({"fingerprint": resume.fingerprint, "step": step, "model": model.state_dict(),
+                        "ema": ema.averaged.state_dict(), "ema_step": ema.optimization_step,
+                        "opt": opt.state_dict(), "sched": sched.state_dict(),
+                        "np_rng": json.dumps(rng.bit_generator.state), "gen": gen.get_state(),
+                        "torch_rng": torch.get_rng_state(), "order": torch.from_numpy(np.asarray(order)),
+                        "pos": pos, "curve": torch.tensor([[r.step, r.loss, r.dist_loss, r.diffusion_loss, r.lr]
+                                                           for r in curve], dtype=torch.float64).reshape(-1, 5)},
+                       str(tmp))
+            os.replace(tmp, resume.path)  # atomic: a kill leaves the previous state or the new one
+
+        for step in range(first, cfg.steps):
             if pos + cfg.batch_size > len(order):
                 order = np.concatenate([order[pos:], rng.permutation(len(dataset))])
                 pos = 0
@@ -263,6 +334,14 @@ def train(
             curve.append(row)
             if on_step is not None:
                 on_step(row)
+            if resume is not None and step + 1 < cfg.steps:
+                out_of_time = (resume.stop_after_s is not None
+                               and time.monotonic() - t_start >= resume.stop_after_s)
+                if out_of_time or step + 1 == resume.stop_at_step:
+                    save(step + 1)
+                    raise TrainingPaused(step + 1, cfg.steps, resume.path)
+                if (step + 1) % resume.every == 0:
+                    save(step + 1)
     out: NoMaD = ema.averaged  # type: ignore[assignment]
     out.config = cfg.model
     return out.eval(), curve

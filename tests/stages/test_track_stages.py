@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 import pytest
 
 from pipeline.cli import main
@@ -102,3 +103,28 @@ def test_tracking_diagnostics() -> None:
     assert end_class(False, "navigator stopped 1.20 m from the goal (radius 0.5 m)") == "stopped early"
     assert end_class(False, "max_steps (500) without reaching") == "max_steps"
     assert end_class(False, "targets: goal unreachable") == "no targets"
+
+
+def test_vnm_training_pauses_and_resumes_across_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A training longer than a session: a budget pauses it (nothing cached), the next run resumes it and
+    ends with the weights of an uninterrupted run."""
+    from pipeline.vnm.model import load_checkpoint
+
+    steps = ["-p", "vnm.steps=4"]
+    whole = tmp_path / "whole"
+    assert main(["run", "vnm", *TRACK, *steps, "--cache", str(whole)]) == 0
+    ref = show_manifest("vnm", whole, [*TRACK, *steps], capsys)
+    state = tmp_path / "state"
+    paused = [*TRACK, *steps, "-p", f"vnm.resume_dir={state}", "-p", "vnm.time_budget_s=1e-9"]
+    cache = tmp_path / "c"
+    assert main(["run", "vnm", *paused, "--cache", str(cache)]) == 1
+    assert "paused at step 1 of 4" in capsys.readouterr().err
+    assert len(list(state.glob("vnm-*.pt"))) == 1
+    assert main(["run", "vnm", *TRACK, *steps, "-p", f"vnm.resume_dir={state}", "--cache", str(cache)]) == 0
+    assert "resuming from" in capsys.readouterr().err
+    man = show_manifest("vnm", cache, [*TRACK, *steps, "-p", f"vnm.resume_dir={state}"], capsys)
+    with McapReader(Path(ref["artefact"]), VNM_TOPICS) as r, McapReader(Path(man["artefact"]), VNM_TOPICS) as q:
+        a, b = load_checkpoint(r.sidecar("nomad.pt")).state_dict(), load_checkpoint(q.sidecar("nomad.pt")).state_dict()
+        assert [m.values["loss"] for m in r.read_all("/vnm/train", pb.Scalars)] == \
+            [m.values["loss"] for m in q.read_all("/vnm/train", pb.Scalars)]
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -261,3 +261,18 @@ def test_lite_config_accepts_images_or_cached_features(tmp_path: Path) -> None:
     with torch.no_grad():
         again = back.eval()("vision_encoder", obs_img=obs, goal_img=goal, input_goal_mask=mask)
     assert torch.equal(again, from_images)
+
+
+def test_seeded_lite_init_does_not_depend_on_the_process_history() -> None:
+    """Building the shared frozen trunk for the first time must not shift the seeded init of the heads."""
+    from pipeline.vnm import frozen
+
+    cfg = NomadConfig.lite()
+    saved = dict(frozen._TRUNKS)
+    frozen._TRUNKS.clear()
+    try:
+        first = build_model_seeded(cfg, 0).state_dict()  # builds the trunk
+        again = build_model_seeded(cfg, 0).state_dict()  # reuses it
+    finally:
+        frozen._TRUNKS.update(saved)
+    assert all(torch.equal(first[k], again[k]) for k in first)

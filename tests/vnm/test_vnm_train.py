@@ -9,7 +9,7 @@ import torch
 
 from pipeline.vnm.errors import VnmConfigError
 from pipeline.vnm.model import build_model_seeded, load_checkpoint, save_checkpoint
-from pipeline.vnm.train import EMA, TrainConfig, TrainStep, evaluate_loss, train
+from pipeline.vnm.train import EMA, ResumeConfig, TrainConfig, TrainingPaused, TrainStep, evaluate_loss, train
 
 
 @pytest.fixture(scope="module")
@@ -53,6 +53,26 @@ def test_training_is_deterministic(tiny_trajectories, cfg: TrainConfig) -> None:
     assert all(torch.equal(s1[k], s2[k]) for k in s1)
     _, c3 = train(tiny_trajectories, replace(short, seed=1))
     assert c3 != c1
+
+
+def test_training_resumes_to_the_same_weights(tiny_trajectories, cfg: TrainConfig,  # type: ignore[no-untyped-def]
+                                              tmp_path: Path) -> None:
+    """A run stopped (state saved) and resumed ends exactly where an uninterrupted run ends."""
+    whole, whole_curve = train(tiny_trajectories, cfg)
+    res = ResumeConfig(path=tmp_path / "state.pt", fingerprint="run-a", every=4, stop_at_step=7)
+    with pytest.raises(TrainingPaused) as paused:
+        train(tiny_trajectories, cfg, resume=res)
+    assert paused.value.step == 7 and res.path.is_file() and not res.path.with_suffix(".tmp").exists()
+    rows: list[TrainStep] = []
+    resumed, curve = train(tiny_trajectories, cfg, on_step=rows.append,
+                           resume=ResumeConfig(path=res.path, fingerprint="run-a", every=4))
+    assert curve == whole_curve and rows == whole_curve, "the curve goes on where it stopped"
+    a, b = whole.state_dict(), resumed.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(VnmConfigError, match="another training run"):
+        train(tiny_trajectories, cfg, resume=ResumeConfig(path=res.path, fingerprint="run-b"))
+    with pytest.raises(TrainingPaused):  # a wall-clock budget pauses too
+        train(tiny_trajectories, cfg, resume=ResumeConfig(path=tmp_path / "b.pt", fingerprint="x", stop_after_s=0.0))
 
 
 def test_ema_decay_schedule(tiny_config) -> None:  # type: ignore[no-untyped-def]

@@ -63,6 +63,8 @@ class VnmStageConfig:
         so half of them carry labels the masked goal cannot explain).
     goal_mask_prob: probability of masking the goal in a training sample (published 0.5).
     negative_prob: share of negative goals (another drive's target) with data=track.
+    degraded_prob: share of goals shown as a splat-like degraded copy with data=track (robustness to
+        GSplatVNM's rendered targets: blur, lost detail, colour shift, noise).
     rounds: DAgger rounds after the first model (data=track): round r rolls the round r-1 model out in
         dagger_scenes training scenes (``trackdata driver=policy``, dagger_frames frames each), the expert
         labels every visited state, and training goes on from the round r-1 weights on all data so far for
@@ -95,6 +97,7 @@ class VnmStageConfig:
     mask_distance_loss: bool = False
     goal_mask_prob: float = 0.5
     negative_prob: float = 0.1
+    degraded_prob: float = 0.0
     rounds: int = 0
     dagger_scenes: int = 32
     dagger_frames: int = 300
@@ -118,6 +121,7 @@ class VnmStageConfig:
         check_range("vnm", "alpha", self.alpha, 0.0, 1.0)
         check_range("vnm", "goal_mask_prob", self.goal_mask_prob, 0.0, 1.0)
         check_range("vnm", "negative_prob", self.negative_prob, 0.0, 1.0)
+        check_range("vnm", "degraded_prob", self.degraded_prob, 0.0, 1.0)
         check_range("vnm", "rounds", self.rounds, 0, 100)
         check_range("vnm", "time_budget_s", self.time_budget_s, 0.0, 1e9)
         check_range("vnm", "checkpoint_every", self.checkpoint_every, 1, 10_000_000)
@@ -279,6 +283,7 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
         tcfg = TrainConfig(model=_model_config(cfg.model), steps=steps, batch_size=cfg.batch_size,
                            lr=cfg.lr, alpha=cfg.alpha, mask_distance_loss=cfg.mask_distance_loss,
                            goal_mask_prob=cfg.goal_mask_prob, negative_prob=cfg.negative_prob,
+                           degraded_prob=cfg.degraded_prob,
                            warmup_steps=min(cfg.warmup_steps, steps - 1), seed=cfg.seed + cfg.rounds)
         every = max(1, steps // 20)
         recent: list[TrainStep] = []

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from pipeline.vnm.errors import DatasetError, VnmConfigError
-from pipeline.vnm.images import normalize_images, resize_images
+from pipeline.vnm.images import degrade_like_splat, normalize_images, resize_images
 
 
 @dataclass(frozen=True, eq=False)
@@ -400,15 +400,22 @@ class TrackDataset:
     :class:`NomadDataset`'s (``use_features``, ``batch``, ``len``), so :func:`pipeline.vnm.train.train` takes
     either.
 
+    With ``degraded_prob`` > 0 a goal is, that often, a splat-like degraded copy of the target view
+    (:func:`pipeline.vnm.images.degrade_like_splat`, one fixed copy per target, seeded by ``seed``).
+
     Args:
         tracks: the drives.
         cfg: sampling parameters (context size, horizon, image size, max_dist_cat).
         negative_prob: share of negatives.
+        degraded_prob: share of goals shown as their degraded copy.
+        seed: seed of the degradations.
     """
 
     tracks: list[TrackSequence]
     cfg: DatasetConfig = field(default_factory=DatasetConfig)
     negative_prob: float = 0.1
+    degraded_prob: float = 0.0
+    seed: int = 0
 
     def __post_init__(self) -> None:
         """Resize the frames and targets and index the states.
@@ -421,6 +428,11 @@ class TrackDataset:
         c = self.cfg
         self._frames = [resize_images(t.frames, c.image_size, c.crop_aspect) for t in self.tracks]
         self._targets = [resize_images(t.target_images, c.image_size, c.crop_aspect) for t in self.tracks]
+        self._degraded: list[torch.Tensor] = []
+        if self.degraded_prob > 0:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x5B]))
+            self._degraded = [resize_images(degrade_like_splat(t.target_images, rng), c.image_size, c.crop_aspect)
+                              for t in self.tracks]
         self.index = [(ti, t) for ti, tr in enumerate(self.tracks) for t in range(tr.frames.shape[0])]
         self._features = False
 
@@ -434,6 +446,7 @@ class TrackDataset:
 
         self._frames = [enc(f) for f in self._frames]
         self._targets = [enc(g) for g in self._targets]
+        self._degraded = [enc(g) for g in self._degraded]
         self._features = True
 
     def __len__(self) -> int:
@@ -461,7 +474,9 @@ class TrackDataset:
         k = int(near[rng.integers(0, len(near))]) if len(near) else int(np.argmin(steps))
         dist = float(min(steps[k], c.max_dist_cat))
         mask = 0.0 if tr.target_passed[t, k] else 1.0
-        return obs, self._targets[ti][k], actions, dist, mask, False
+        degraded = self._degraded and rng.random() < self.degraded_prob
+        goal = (self._degraded if degraded else self._targets)[ti][k]
+        return obs, goal, actions, dist, mask, False
 
     def batch(self, indices: NDArray[np.int64], rng: np.random.Generator) -> Batch:
         """Collate samples into a :class:`Batch`."""

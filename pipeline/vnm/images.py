@@ -71,3 +71,42 @@ def preprocess(
 ) -> torch.Tensor:
     """Resize + normalise: (N, H, W, 3) uint8 -> (N, 3, h, w) float32 network input."""
     return normalize_images(resize_images(images, image_size, crop_aspect))
+
+
+def degrade_like_splat(images: NDArray[np.uint8], rng: np.random.Generator, strength: float = 1.0) -> NDArray[np.uint8]:
+    """A random degradation of rendered views towards what a CPU-trained splat renders: lost detail (down- and
+    up-sampling, Gaussian blur), a colour and exposure shift, and sensor-like noise.
+
+    GSplatVNM's targets are splat renders, trained at low resolution and blurrier than the simulator's frames;
+    training on goal images degraded this way keeps the VNM from relying on detail the splat lacks.
+
+    Args:
+        images: (N, H, W, 3) uint8.
+        rng: the draws (one set per image).
+        strength: scales every effect (0: the images unchanged).
+
+    Returns:
+        (N, H, W, 3) uint8.
+    """
+    from PIL import Image, ImageFilter
+
+    x = np.asarray(images)
+    if x.ndim != 4 or x.shape[-1] != 3 or x.dtype != np.uint8:
+        raise InputShapeError(f"images: expected uint8 (N, H, W, 3), got {x.dtype} {x.shape}")
+    if strength <= 0:
+        return x.copy()
+    n, h, w, _ = x.shape
+    out = np.empty_like(x)
+    for i in range(n):
+        f = 1.0 + strength * float(rng.uniform(0.5, 2.0))  # detail lost: 1.5x - 3x at strength 1
+        im = Image.fromarray(x[i]).resize((max(4, round(w / f)), max(4, round(h / f))), Image.Resampling.BOX)
+        im = im.resize((w, h), Image.Resampling.BILINEAR)
+        im = im.filter(ImageFilter.GaussianBlur(radius=strength * float(rng.uniform(0.0, 1.0))))
+        a = np.asarray(im, dtype=np.float64)
+        gain = 1.0 + strength * rng.uniform(-0.07, 0.07, size=3)
+        contrast = 1.0 + strength * float(rng.uniform(-0.15, 0.1))
+        bias = strength * float(rng.uniform(-12.0, 12.0))
+        a = (a - 128.0) * contrast + 128.0 + bias
+        a = a * gain + strength * 3.0 * rng.standard_normal(a.shape)
+        out[i] = np.clip(a + 0.5, 0, 255).astype(np.uint8)
+    return out

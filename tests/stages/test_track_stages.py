@@ -7,8 +7,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 import pytest
+import torch
 
 from pipeline.cli import main
 from pipeline.core.graph import resolve, topo_order

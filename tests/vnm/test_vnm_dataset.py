@@ -19,7 +19,7 @@ from pipeline.vnm.dataset import (
     load_gnm_dataset,
     to_local,
 )
-from pipeline.vnm.errors import DatasetError
+from pipeline.vnm.errors import DatasetError, InputShapeError
 from pipeline.vnm.images import normalize_images, preprocess, resize_images
 
 
@@ -199,3 +199,32 @@ def test_track_dataset_labels_from_the_expert() -> None:
         TrackSequence(frames=np.zeros((3, 4, 4, 3), np.uint8), actions=np.zeros((2, 8, 2)),
                       target_steps=np.zeros((3, 1)), target_passed=np.zeros((3, 1), bool),
                       target_images=np.zeros((1, 4, 4, 3), np.uint8), metric_waypoint_spacing=0.125)
+
+
+def test_splat_like_degradation_and_degraded_goals() -> None:
+    from pipeline.vnm.images import degrade_like_splat
+
+    rng = np.random.default_rng(0)
+    x = np.zeros((3, 36, 64, 3), np.uint8)
+    x[:, :, ::4] = 255  # fine vertical stripes: detail a blurry render loses
+    assert np.array_equal(degrade_like_splat(x, rng, strength=0.0), x)
+    mild, strong = degrade_like_splat(x, np.random.default_rng(1), 0.3), degrade_like_splat(x, np.random.default_rng(1))
+    assert mild.shape == strong.shape == x.shape and mild.dtype == np.uint8
+
+    def err(a: np.ndarray) -> float:
+        return float(np.mean((a.astype(float) - x) ** 2))
+
+    assert 0 < err(mild) < err(strong)
+    with pytest.raises(InputShapeError):
+        degrade_like_splat(x[0], rng)
+    cfg = DatasetConfig(context_size=3, image_size=(24, 20))
+    ds = TrackDataset([_track("a"), _track("b", seed=1)], cfg, negative_prob=0.0, degraded_prob=0.5, seed=3)
+    kinds = {"clean": 0, "degraded": 0}
+    for _ in range(100):
+        i = int(rng.integers(0, len(ds)))
+        _, goal, *_ = ds.get(i, rng)
+        ti = ds.index[i][0]
+        clean = any(torch.equal(goal, g) for g in ds._targets[ti])
+        kinds["clean" if clean else "degraded"] += 1
+        assert clean or any(torch.equal(goal, g) for g in ds._degraded[ti])
+    assert kinds["clean"] > 25 and kinds["degraded"] > 25

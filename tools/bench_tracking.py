@@ -1,0 +1,120 @@
+"""Tracking benchmark: NoMaD following target sequences on validation scenes, one or more checkpoints compared.
+
+Usage::
+
+    python tools/bench_tracking.py --cache DIR [--checkpoint A.pt --checkpoint B.pt ...] [--scenes 8]
+        [--trials 5] [--envs small,medium,large] [-p key=value ...] [--md out.md] [--csv out.csv]
+
+Runs the ``tracking`` target (``pipeline run tracking``: oracle rollouts on ``val-<k>`` at the paper's
+protocol, 500 steps) once per checkpoint, on the same episodes, and prints one table: SR with its Wilson 95 %
+interval, SPL, how episodes ended (reached / stopped early = false arrival / max_steps), the share of steps
+whose closest node is within one node of the true nearest target, and the median distance of the robot to
+the target path. Each checkpoint after the first is compared with the first episode by episode (exact
+McNemar test on the discordant pairs): a difference with p >= 0.05 is noise at this sample size.
+Test envs (``--envs small,medium,large``) are for reporting a shipped checkpoint, never for tuning.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def mcnemar_exact(a: list[bool], b: list[bool]) -> tuple[int, int, float]:
+    """(a only, b only, two-sided exact p) over paired outcomes."""
+    from scipy.stats import binomtest
+
+    only_a = sum(x and not y for x, y in zip(a, b, strict=True))
+    only_b = sum(y and not x for x, y in zip(a, b, strict=True))
+    n = only_a + only_b
+    return only_a, only_b, (1.0 if n == 0 else float(binomtest(min(only_a, only_b), n, 0.5).pvalue))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cache", type=Path, required=True)
+    ap.add_argument("--checkpoint", action="append", default=[], help="vnm.checkpoint value (default: shipped)")
+    ap.add_argument("--scenes", type=int, default=8)
+    ap.add_argument("--first-scene", type=int, default=0)
+    ap.add_argument("--trials", type=int, default=5)
+    ap.add_argument("--max-steps", type=int, default=500)
+    ap.add_argument("--envs", default="", help="comma-separated envs instead of the val scenes (reporting only)")
+    ap.add_argument("--executor", default="process", choices=("local", "process"))
+    ap.add_argument("-j", "--jobs", type=int, default=2)
+    ap.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--md", type=Path, default=None)
+    ap.add_argument("--csv", type=Path, default=None)
+    args = ap.parse_args(argv)
+
+    from pipeline.config import parse_assignments
+    from pipeline.core.cache import Cache
+    from pipeline.core.executors import make_executor
+    from pipeline.core.graph import resolve
+    from pipeline.core.runner import Runner
+    from pipeline.core.stage import load_stages
+    from pipeline.io.mcap_io import McapReader
+    from pipeline.io.schemas import pb
+    from pipeline.stages.tracking import TRACKING_TOPICS
+    from pipeline.stages.vnm import DEFAULT_CHECKPOINT
+
+    load_stages()
+    base = {"tracking.scenes": str(args.scenes), "tracking.first_scene": str(args.first_scene),
+            "trials": str(args.trials), "max_steps": str(args.max_steps), **parse_assignments(args.param)}
+    if args.envs:
+        base["tracking.envs"] = args.envs
+    ckpts = args.checkpoint or [DEFAULT_CHECKPOINT]
+    cache = Cache(args.cache)
+    results = []
+    for ck in ckpts:
+        root = resolve("tracking", {**base, "vnm.checkpoint": ck})
+        ex = make_executor(args.executor, jobs=args.jobs)
+        try:
+            report = Runner(cache, ex).run(root)
+        finally:
+            ex.shutdown()
+        if report.failures:
+            for _n, err, _c in report.failures:
+                print(f"error: {err}", file=sys.stderr)
+            return 1
+        art = report.artefacts[id(root)]
+        with McapReader(art.mcap, TRACKING_TOPICS) as r:
+            rows = list(csv.DictReader(r.sidecar("episodes.csv").open(encoding="utf-8")))
+            summary = r.first("/tracking/summary", pb.Scalars).values
+        results.append((ck, rows, dict(summary)))
+
+    head = ("| checkpoint | n | SR | 95 % CI | SPL | reached | stopped early | max_steps | node +-1 | median path m "
+            "| vs first: only first / only this / McNemar p |")
+    lines = [head, "|" + "---|" * 11]
+    first = [row["success"] == "True" for row in results[0][1]]
+    for i, (ck, rows, s) in enumerate(results):
+        ok = [row["success"] == "True" for row in rows]
+        cmp = "-"
+        if i:
+            a, b, p = mcnemar_exact(first, ok)
+            cmp = f"{a} / {b} / {p:.3f}"
+        lines.append(f"| {Path(ck).name} | {int(s['episodes'])} | {s['sr']:.2f} | {s['sr_low']:.2f}-{s['sr_high']:.2f} "
+                     f"| {s['spl']:.2f} | {int(s['reached'])} | {int(s['stopped_early'])} | {int(s['max_steps'])} "
+                     f"| {s['node_within_one']:.2f} | {s['median_path_distance_m']:.2f} | {cmp} |")
+    where = args.envs or f"val-{args.first_scene}..val-{args.first_scene + args.scenes - 1}"
+    text = (f"Tracking benchmark: {where}, {args.trials} episodes each, max {args.max_steps} steps, oracle targets\n\n"
+            + "\n".join(lines) + "\n")
+    print(text)
+    if args.md:
+        args.md.write_text(text, encoding="utf-8")
+    if args.csv:
+        with args.csv.open("w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(["checkpoint", *results[0][1][0].keys()])
+            for ck, rows, _ in results:
+                for row in rows:
+                    w.writerow([Path(ck).name, *row.values()])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,21 +1,22 @@
 #!/usr/bin/env bash
-# Train the shipped NoMaD checkpoint (lite config: frozen ImageNet Lite0 trunk, trained on goal drives) with the
-# `vnm` stage and copy it, with the training MCAP, to datasets/checkpoints/; then measure its success rate
-# following ground-truth rendered targets (oracle) on held-out envs.
-# Usage: tools/train_vnm.sh [CACHE_DIR]   (default /tmp/vnm-train; ~25 min on 2 shared cores)
+# Train the shipped NoMaD checkpoint (lite config: frozen ImageNet Lite0 trunk) with the `vnm` stage: tracking
+# drives with DART noise in train-0..63, then one DAgger round (datasets/checkpoints/recipe-track-dagger.toml).
+# Copy it, with the training MCAP, to datasets/checkpoints/, then measure it with the tracking benchmark on the
+# validation scenes (val-0..7, 5 episodes each: the numbers every default is chosen on).
+# Usage: tools/train_vnm.sh [CACHE_DIR] [RESUME_DIR]   (about 75 min on 2 cores; the training state is kept in
+# RESUME_DIR, so an interrupted run goes on where it stopped when started again)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CACHE="${1:-/tmp/vnm-train}"
+RESUME="${2:-$CACHE/resume}"
 export OMP_WAIT_POLICY=PASSIVE
-TRAIN=(-p vnm.checkpoint=none -p vnm.num_scenes=64 -p vnm.traj_len=400 -p vnm.steps=6000 -p vnm.batch_size=64
-       -p vnm.alpha=0.01 -p vnm.mask_distance_loss=true)
-.venv/bin/pipeline run vnm "${TRAIN[@]}" --cache "$CACHE"
+TRAIN=(--config datasets/checkpoints/recipe-track-dagger.toml -p "vnm.resume_dir=$RESUME")
+.venv/bin/pipeline run vnm "${TRAIN[@]}" --cache "$CACHE" --executor process -j 2
 ART="$(.venv/bin/pipeline show vnm "${TRAIN[@]}" --json --cache "$CACHE" \
        | .venv/bin/python -c 'import json,sys; print(json.load(sys.stdin)["artefact"])')"
 mkdir -p datasets/checkpoints
 cp "$(dirname "$ART")/nomad.pt" datasets/checkpoints/nomad.pt
 cp "$ART" datasets/checkpoints/vnm.mcap
 ls -l datasets/checkpoints
-# Held-out evaluation (oracle targets = simulator renders along the true shortest path).
-.venv/bin/pipeline run rollout -p env=tiny -p method=oracle -p trials=10 -p max_steps=300 --cache "$CACHE"
-.venv/bin/pipeline run rollout -p env=small -p method=oracle -p trials=5 -p max_steps=500 --cache "$CACHE"
+# Validation (never the test envs small/medium/large: those are run once per shipped checkpoint, to report).
+.venv/bin/python tools/bench_tracking.py --cache "$CACHE" --checkpoint datasets/checkpoints/nomad.pt

@@ -72,7 +72,11 @@ class RolloutConfig(CameraFields):
     nav_back_radius: nodes behind the last closest node in that window (-1: nav_radius, as in NoMaD).
     close_threshold: advance the subgoal when the closest node's predicted distance is below this.
     reach_threshold, reach_patience: goal-reached rule (predicted distance to the last node, ticks).
-    lost_threshold, lost_patience: tracking-lost rule (then a global re-localisation).
+    lost_threshold, lost_patience: tracking-lost rule (then a global re-localisation). Default 100, above the
+        distance head's label range (0-20 steps): off. With the tracking-drive checkpoint a target out of view
+        (a start facing away) is 12-20 steps away by its labels, the old threshold of 15 fired, and the global
+        re-localisation jumped to far nodes in every failed episode of val-0 and val-2 (tracking benchmark,
+        datasets/results/tracking-2026-12-17).
     crop_aspect: centre-crop aspect of the network input (must match the model's training; None: none).
     mppi_samples, mppi_horizon, mppi_lambda: MPPI sampled sequences, horizon (steps) and temperature.
     seed: seed of the diffusion sampling, MPPI and odometry noise (per episode offsets).
@@ -97,7 +101,7 @@ class RolloutConfig(CameraFields):
     close_threshold: float = 3.0
     reach_threshold: float = 3.0
     reach_patience: int = 2
-    lost_threshold: float = 15.0
+    lost_threshold: float = 100.0
     lost_patience: int = 5
     crop_aspect: float | None = None
     mppi_samples: int = 512

@@ -19,12 +19,13 @@ CAM = CameraConfig(width=48, height=27)
 
 
 def _straight(grid: OccupancyGrid) -> tuple[np.ndarray, np.ndarray]:
-    """A free straight segment of the tiny room along +x, its dense path and targets 0.5 m apart."""
+    """A free straight segment of the tiny room along +x (with room 0.25 m to its left), its dense path and
+    targets 0.5 m apart."""
     rng = np.random.default_rng(3)
     for _ in range(500):
         x, y = grid.sample_free(rng, min_clearance=0.2)
         b = (x + 2.0, y)
-        if grid.segment_free((x, y), b) and grid.is_free(*b):
+        if grid.segment_free((x, y), b) and grid.is_free(*b) and grid.is_free(x + 0.3, y + 0.25):
             path = densify(np.array([[x, y], b]))
             targets = np.array([[x + 0.5 * k, y, 0.0] for k in range(1, 5)])
             return path, targets
@@ -51,8 +52,6 @@ def test_expert_labels_point_along_the_path_and_count_steps(tiny_grid: Occupancy
 def test_expert_labels_steer_back_to_the_path(tiny_grid: OccupancyGrid) -> None:
     path, targets = _straight(tiny_grid)
     left = (float(path[0, 0]) + 0.3, float(path[0, 1]) + 0.25, 0.0)  # 0.25 m left of the path, same heading
-    if not tiny_grid.is_free(left[0], left[1]):
-        pytest.skip("no room beside the sampled path")
     wp, _, _ = expert_labels(tiny_grid, RobotConfig(), path, targets, left, TrackConfig())
     assert wp[-1, 1] < -0.15, "the expert's waypoints lead back to the path (to the robot's right)"
 

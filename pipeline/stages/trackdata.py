@@ -141,6 +141,7 @@ def _save(ctx: StageContext, w: Any, episodes: list[TrackEpisode]) -> dict[str, 
        code=("pipeline.sim",), libs=("numpy", "open3d", "torch"),
        description="tracking drives in a training scene labelled by the expert (DART noise or DAgger policy)")
 def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
+    from contextlib import nullcontext
     from dataclasses import replace
 
     from pipeline.sim.render import Renderer
@@ -153,10 +154,11 @@ def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
     tcfg = TrackConfig(num_frames=cfg.num_frames, seed=cfg.seed, min_geodesic=cfg.min_geodesic,
                        max_geodesic=cfg.max_geodesic, start_offset_m=cfg.start_offset_m, noise_w=cfg.noise_w,
                        burst_prob=cfg.burst_prob)
+    from pipeline.vnm.threads import single_thread
+
     driver = None
     if cfg.driver == "policy":
         from pipeline.stages.vnm import load_vnm
-        from pipeline.vnm.threads import single_thread
 
         driver = PolicyDriver(load_vnm(ctx.input("vnm")), cfg.seed, cfg.policy_max_frames)
         tcfg = replace(tcfg, max_episode_frames=cfg.policy_max_frames + 1)
@@ -165,12 +167,9 @@ def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
             del done, total
             advance()
 
-        if driver is not None:
-            with single_thread():
-                episodes = tracking_drives(renderer, grid, RobotConfig(radius=cfg.robot_radius), tcfg, driver,
-                                           on_progress)
-        else:
-            episodes = tracking_drives(renderer, grid, RobotConfig(radius=cfg.robot_radius), tcfg, None,
+        # The learner's navigation loop runs torch single-threaded, as in rollout.
+        with single_thread() if driver is not None else nullcontext():
+            episodes = tracking_drives(renderer, grid, RobotConfig(radius=cfg.robot_radius), tcfg, driver,
                                        on_progress)
     with ctx.writer() as w:
         summary = _save(ctx, w, episodes)

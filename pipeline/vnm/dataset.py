@@ -146,6 +146,14 @@ def to_local(positions: NDArray[np.float64], origin: NDArray[np.float64], yaw: f
     return out
 
 
+def encode_features(extract: Callable[[torch.Tensor], torch.Tensor], images: torch.Tensor,
+                    chunk: int = 256) -> torch.Tensor:
+    """uint8 (N, 3, h, w) images -> float16 frozen-trunk features, ``chunk`` images per ``extract`` call."""
+    with torch.no_grad():
+        parts = [extract(normalize_images(images[i : i + chunk])) for i in range(0, len(images), chunk)]
+    return torch.cat(parts).to(torch.float16)
+
+
 @dataclass
 class NomadDataset:
     """Sampling index + resized image cache over a list of trajectories.
@@ -190,12 +198,7 @@ class NomadDataset:
             extract: (N, 3, h, w) normalised frames -> (N, C, fh, fw) features (no gradient).
             chunk: frames per ``extract`` call.
         """
-        feats = []
-        with torch.no_grad():
-            for imgs in self._images:
-                parts = [extract(normalize_images(imgs[i : i + chunk])) for i in range(0, len(imgs), chunk)]
-                feats.append(torch.cat(parts).to(torch.float16))
-        self._features = feats
+        self._features = [encode_features(extract, imgs, chunk) for imgs in self._images]
         self._images = []  # replaced: the uint8 frames are not needed any more
 
     def _frames(self, ti: int) -> torch.Tensor:
@@ -438,15 +441,9 @@ class TrackDataset:
 
     def use_features(self, extract: Callable[[torch.Tensor], torch.Tensor], chunk: int = 256) -> None:
         """Replace frames and targets by frozen-trunk features (each image encoded once)."""
-
-        def enc(imgs: torch.Tensor) -> torch.Tensor:
-            with torch.no_grad():
-                parts = [extract(normalize_images(imgs[i : i + chunk])) for i in range(0, len(imgs), chunk)]
-            return torch.cat(parts).to(torch.float16)
-
-        self._frames = [enc(f) for f in self._frames]
-        self._targets = [enc(g) for g in self._targets]
-        self._degraded = [enc(g) for g in self._degraded]
+        self._frames = [encode_features(extract, f, chunk) for f in self._frames]
+        self._targets = [encode_features(extract, g, chunk) for g in self._targets]
+        self._degraded = [encode_features(extract, g, chunk) for g in self._degraded]
         self._features = True
 
     def __len__(self) -> int:

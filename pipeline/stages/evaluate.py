@@ -7,23 +7,24 @@ goal image) counts an episode when the navigator's goal-reached rule fired or th
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.io.mcap_io import McapReader, timestamp
 from pipeline.io.schemas import pb
+from pipeline.stages.targets import METHOD
+
+SPLAT_METHODS = ("gsplatvnm", "splat-oracle", "gsplatvnm-replan")  # the splat is their map (storage)
 
 EVALUATE_TOPICS = {"/evaluate/rows": "gsplatvnm.EvaluationRow", "/evaluate/summary": "gsplatvnm.Scalars"}
-METHOD = Literal["gsplatvnm", "itg", "no-itg", "oracle", "splat-oracle"]
 
 
 @dataclass(frozen=True)
 class EvaluateConfig:
     """Args:
-    method: gsplatvnm | itg | no-itg | oracle | splat-oracle (must match the targets' method: set the global
-        `method`).
+    method: gsplatvnm | itg | no-itg | oracle | splat-oracle | gsplatvnm-replan (must match the targets'
+        method: set the global `method`).
     """
 
     method: METHOD = "gsplatvnm"
@@ -31,14 +32,14 @@ class EvaluateConfig:
 
 def _deps(cfg: EvaluateConfig) -> dict[str, Dep]:
     deps = {"rollout": Dep("rollout"), "targets": Dep("targets"), "scene": Dep("scene"), "explore": Dep("explore")}
-    if cfg.method in ("gsplatvnm", "splat-oracle"):
+    if cfg.method in SPLAT_METHODS:
         deps["splat"] = Dep("splat")
     return deps
 
 
 def storage_bytes(ctx: StageContext, method: str) -> int:
     """Bytes of the map representation the method needs at run time (the paper's Table II)."""
-    if method in ("gsplatvnm", "splat-oracle"):
+    if method in SPLAT_METHODS:
         with ctx.open_input("splat") as r:
             return int(r.first("/splat/info", pb.SplatInfo).ply_bytes)
     if method == "oracle":

@@ -191,19 +191,9 @@ def _external(cfg: LocalizeConfig) -> dict[str, str]:
 def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
-    from pipeline.nav.posesearch import (
-        PoseSearchConfig,
-        build_coarse_bank,
-        make_collision_fn,
-        pose_error,
-        search_pose,
-    )
+    from pipeline.nav.posesearch import pose_error
     from pipeline.stages.explore import read_explore
 
-    with ctx.open_input("splat") as r:
-        model = load_splat(r)
-        cam = splat_camera(r, cfg, cfg.render_scale)
-        t_db, T_db = splat_cameras(r)
     with ctx.open_input("sfm") as r:
         W_from_S = world_from_splat(r)
     with ctx.open_input("explore") as r:
@@ -214,46 +204,19 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
                          for m in r.read_all(f"/episodes/{role}_image", CompressedImage)}
                   for role in ("start", "goal")}
     radius = success_radius(ctx, cfg.success_radius)
-    metric = _metric(cfg)
-    idx = {int(t): i for i, t in enumerate(ex["t_ns"])}
-    db_rgb = np.stack([resize_rgb(ex["rgb"][idx[int(t)]], cam.width, cam.height) for t in t_db])
-    db_poses = np.array([matrix_to_pose2d(T) for T in T_db])
-    from pipeline.nav.perceptual import EfficientNetPerceptual
-
-    desc_model = metric if isinstance(metric, EfficientNetPerceptual) else EfficientNetPerceptual()
-    db_desc = np.concatenate([desc_model.descriptor(db_rgb[i:i + 16]) for i in range(0, len(db_rgb), 16)])
-    ells = ellipsoids(model, cfg.confidence_scale, cfg.opacity_min)
-    collide = make_collision_fn(ells.in_band(0.1, 1.2), cam.rig.height, cfg.robot_radius)
-    scfg = PoseSearchConfig(n_trials=cfg.n_trials, batch_size=cfg.batch_size, seed=cfg.seed, n_seeds=cfg.n_seeds,
-                            refine_fraction=cfg.refine_fraction, grid_spacing=cfg.grid_spacing,
-                            grid_yaws=cfg.grid_yaws, grid_keep=cfg.grid_keep)
-    from pipeline.nav.perceptual import PerceptualConfig
-
-    coarse_metric = EfficientNetPerceptual(PerceptualConfig(size=(cfg.coarse_height, cfg.coarse_width)))
-    with ctx.open_input("splat") as r:
-        coarse_cam = splat_camera(r, cfg, cfg.coarse_scale)
-    act = model.activated()
     queries = [(ep, role) for ep in episodes for role in ("start", "goal")]
-
-    def coarse_render(q: np.ndarray) -> np.ndarray:
-        return coarse_cam.render(act, q, 2 * cfg.batch_size)
-
-    bank = None
-    if cfg.grid_spacing > 0 and queries:
-        # The coarse lattice is the same for every query: render and encode it once.
-        t0 = time.perf_counter()
-        bank = build_coarse_bank(coarse_render, coarse_metric, collide, db_poses, scfg)
-        took = time.perf_counter() - t0
-        ctx.record_timing("coarse_bank_s", took)
-        ctx.log(f"coarse lattice: {len(bank.poses)} poses, {bank.nbytes / 2**20:.0f} MiB of features, {took:.1f} s")
+    with ctx.open_input("splat") as r:
+        searcher = pose_searcher(r, ex, cfg, coarse=bool(queries))
+    if searcher.bank is not None:
+        ctx.record_timing("coarse_bank_s", searcher.bank_seconds)
+        ctx.log(f"coarse lattice: {len(searcher.bank.poses)} poses, {searcher.bank.nbytes / 2**20:.0f} MiB of "
+                f"features, {searcher.bank_seconds:.1f} s")
+    cam, act = searcher.cam, searcher.act
     t_total = 0.0
     with ctx.writer() as w, ctx.progress(len(queries), "localize") as advance:
         for k, (ep, role) in enumerate(queries):
-            target = resize_rgb(images[role][ep.index], cam.width, cam.height)
             t0 = time.perf_counter()
-            est = search_pose(target, lambda q: cam.render(act, q, cfg.batch_size), collide, db_poses, db_desc,
-                              scfg, metric=metric, descriptor_model=desc_model,
-                              coarse_render_fn=coarse_render, coarse_metric=coarse_metric, coarse_bank=bank)
+            est = searcher.search(images[role][ep.index])
             t_total += time.perf_counter() - t0
             T_world = to_metric(W_from_S, cam.rig.T_world_cam(np.array([[est.x, est.y, est.yaw]]))[0])
             world = matrix_to_pose2d(T_world)
@@ -270,6 +233,83 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
                                                             f"episode/{ep.index}/{role}"), t)
             advance()
     ctx.record_timing("search_s_per_query", t_total / max(1, len(queries)))
+
+
+@dataclass
+class PoseSearcher:
+    """The pose search over one splat, set up once for any number of query images: the fine and coarse
+    renderers, the perceptual metrics, the DB descriptors (retrieval seeds), the collision test and the coarse
+    lattice (:func:`pipeline.nav.posesearch.build_coarse_bank`). Used by ``localize`` for the episodes' start
+    and goal images and by the ``gsplatvnm-replan`` rollouts to re-localise the robot's current view."""
+
+    cam: SplatCamera
+    coarse_cam: SplatCamera
+    act: Any  # the activated splat
+    metric: Any
+    desc_model: Any
+    coarse_metric: Any
+    collide: Any
+    db_poses: NDArray[np.float64]
+    db_desc: NDArray[np.float64]
+    scfg: Any  # PoseSearchConfig
+    batch_size: int
+    bank: Any = None  # CoarseBank | None
+    bank_seconds: float = 0.0
+
+    def search(self, rgb: NDArray[np.uint8], seed: int | None = None) -> Any:
+        """The :class:`pipeline.nav.posesearch.PoseEstimate` (splat frame) of one (H, W, 3) image, searched
+        with the localize settings (``seed`` replaces their sampler seed)."""
+        from dataclasses import replace
+
+        from pipeline.nav.posesearch import search_pose
+
+        target = resize_rgb(rgb, self.cam.width, self.cam.height)
+        scfg = self.scfg if seed is None else replace(self.scfg, seed=int(seed))
+        return search_pose(target, lambda q: self.cam.render(self.act, q, self.batch_size), self.collide,
+                           self.db_poses, self.db_desc, scfg, metric=self.metric, descriptor_model=self.desc_model,
+                           coarse_render_fn=self._coarse_render, coarse_metric=self.coarse_metric,
+                           coarse_bank=self.bank)
+
+    def _coarse_render(self, q: NDArray[np.float64]) -> NDArray[np.uint8]:
+        return self.coarse_cam.render(self.act, q, 2 * self.batch_size)
+
+
+def pose_searcher(splat: McapReader, explore: dict[str, Any], cfg: LocalizeConfig, coarse: bool = True) -> PoseSearcher:
+    """Set up the pose search of ``cfg`` over a splat artefact and its exploration DB.
+
+    Args:
+        splat: the open splat artefact.
+        explore: :func:`pipeline.stages.explore.read_explore` of the DB the splat was trained on.
+        cfg: the localize settings.
+        coarse: build the coarse lattice now (when ``cfg.grid_spacing`` > 0).
+    """
+    from pipeline.nav.perceptual import EfficientNetPerceptual, PerceptualConfig
+    from pipeline.nav.posesearch import PoseSearchConfig, build_coarse_bank, make_collision_fn
+
+    model = load_splat(splat)
+    cam = splat_camera(splat, cfg, cfg.render_scale)
+    coarse_cam = splat_camera(splat, cfg, cfg.coarse_scale)
+    t_db, T_db = splat_cameras(splat)
+    metric = _metric(cfg)
+    idx = {int(t): i for i, t in enumerate(explore["t_ns"])}
+    db_rgb = np.stack([resize_rgb(explore["rgb"][idx[int(t)]], cam.width, cam.height) for t in t_db])
+    db_poses = np.array([matrix_to_pose2d(T) for T in T_db])
+    desc_model = metric if isinstance(metric, EfficientNetPerceptual) else EfficientNetPerceptual()
+    db_desc = np.concatenate([desc_model.descriptor(db_rgb[i:i + 16]) for i in range(0, len(db_rgb), 16)])
+    ells = ellipsoids(model, cfg.confidence_scale, cfg.opacity_min)
+    collide = make_collision_fn(ells.in_band(0.1, 1.2), cam.rig.height, cfg.robot_radius)
+    scfg = PoseSearchConfig(n_trials=cfg.n_trials, batch_size=cfg.batch_size, seed=cfg.seed, n_seeds=cfg.n_seeds,
+                            refine_fraction=cfg.refine_fraction, grid_spacing=cfg.grid_spacing,
+                            grid_yaws=cfg.grid_yaws, grid_keep=cfg.grid_keep)
+    coarse_metric = EfficientNetPerceptual(PerceptualConfig(size=(cfg.coarse_height, cfg.coarse_width)))
+    out = PoseSearcher(cam=cam, coarse_cam=coarse_cam, act=model.activated(), metric=metric, desc_model=desc_model,
+                       coarse_metric=coarse_metric, collide=collide, db_poses=db_poses, db_desc=db_desc, scfg=scfg,
+                       batch_size=cfg.batch_size)
+    if coarse and cfg.grid_spacing > 0:  # the coarse lattice is the same for every query: render it once
+        t0 = time.perf_counter()
+        out.bank = build_coarse_bank(out._coarse_render, coarse_metric, collide, db_poses, scfg)
+        out.bank_seconds = time.perf_counter() - t0
+    return out
 
 
 def scene_name(ctx: StageContext) -> str:

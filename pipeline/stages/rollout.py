@@ -33,12 +33,15 @@ from numpy.typing import NDArray
 
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
+from pipeline.errors import ConfigError
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapWriter, seconds_to_ns, timestamp
 from pipeline.io.schemas import pb
 from pipeline.stages.common import CameraFields, load_scene, scene_grid
+from pipeline.stages.targets import METHOD
 
 if TYPE_CHECKING:
+    from pipeline.nav.replan import ReplanConfig, Replanner
     from pipeline.sim.occupancy import OccupancyGrid
     from pipeline.sim.render import Renderer
     from pipeline.stages.targets import TargetSequence
@@ -56,6 +59,13 @@ DEFAULT_RADIUS = 0.5
 @dataclass(frozen=True)
 class RolloutConfig(CameraFields):
     """Args:
+    method: the targets' method (set the global ``method``: it must match theirs). ``gsplatvnm-replan``
+        follows the gsplatvnm targets and re-plans when stuck (:mod:`pipeline.nav.replan`): it also needs the
+        splat, the DB, the localize and plan artefacts (their settings are reused), and the SfM alignment, only
+        to score each re-localisation against the truth.
+    replan_patience: gsplatvnm-replan: ticks without the navigator's closest node passing its furthest so far
+        before a re-plan (0: only when the navigator reports lost).
+    replan_max: gsplatvnm-replan: re-plans per episode at most (each is one pose search in the splat).
     max_steps: control steps (0.5 s each) before an episode is abandoned (paper: 500).
     success_radius: success radius around the goal (m); None: 1.0 m on env `large`, else 0.5 m.
     success_rule: reach (success as soon as the robot is within the radius; the episode ends there) or stop
@@ -86,6 +96,9 @@ class RolloutConfig(CameraFields):
         rounding) but not on the other episodes; 1 runs them one by one. ``tools/bench_vnm.py --lanes``.
     """
 
+    method: METHOD = "gsplatvnm"
+    replan_patience: int = 60
+    replan_max: int = 3
     max_steps: int = 500
     success_radius: float | None = None
     success_rule: Literal["reach", "stop"] = "reach"
@@ -112,6 +125,8 @@ class RolloutConfig(CameraFields):
 
     def __post_init__(self) -> None:
         check_range("rollout", "lanes", self.lanes, 1, 1024)
+        check_range("rollout", "replan_patience", self.replan_patience, 0, 1_000_000)
+        check_range("rollout", "replan_max", self.replan_max, 0, 1000)
         check_range("rollout", "max_steps", self.max_steps, 1, 1_000_000)
         if self.success_radius is not None:
             check_range("rollout", "success_radius", self.success_radius, 0.01, 100.0)
@@ -178,6 +193,53 @@ def navigator_config(cfg: RolloutConfig, vnm: LoadedVnm, episode: int) -> Any:
 
 
 @dataclass
+class Recovery:
+    """The gsplatvnm-replan recovery of :func:`run_episodes`: when to re-plan and how.
+
+    Attributes:
+        replanner: builds the new targets (splat frame).
+        cfg: patience and the re-plan budget per episode.
+        to_world: splat-frame planar pose (3,) -> world pose (3,) by the SfM alignment, only to score each
+            re-localisation against the truth (the navigation never sees it).
+        method: the method name written in the ``/rollout/replan`` records.
+    """
+
+    replanner: Replanner
+    cfg: ReplanConfig
+    to_world: Callable[[NDArray[np.float64]], NDArray[np.float64]]
+    method: str = "gsplatvnm-replan"
+    count: int = 0
+    seconds: float = 0.0  # wall clock, for the log only
+
+    def run(self, lane: _Lane, obs: NDArray[np.uint8], pose: Sequence[float], t: int, seed: int,
+            radius: float) -> None:
+        """Re-localise ``obs``, re-plan and hand the new targets to the lane's navigator (when a path exists)."""
+        from pipeline.nav.posesearch import pose_error
+
+        c0 = time.perf_counter()
+        rp = self.replanner.replan(lane.index, obs, seed)
+        self.seconds += time.perf_counter() - c0
+        self.count += 1
+        est = rp.estimate
+        world = self.to_world(np.array([est.x, est.y, est.yaw]))
+        pos_err, yaw_err = pose_error([float(v) for v in world], (pose[0], pose[1], pose[2]))
+        i = lane.index
+        lane.buf.append(("/rollout/relocalization", pb.PoseEstimate(
+            timestamp=timestamp(t), episode=i, role="replan", estimate=pb.Pose2D(x=est.x, y=est.y, yaw=est.yaw),
+            truth=pb.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]), loss=est.loss, confidence=est.confidence,
+            position_error_m=pos_err, yaw_error_deg=yaw_err, trials=est.trials,
+            pe_success=bool(pos_err <= radius and yaw_err <= 30.0)), t))
+        poses = rp.poses
+        length = float(np.sum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1))) if len(poses) > 1 else 0.0
+        lane.buf.append(("/rollout/replan", pb.Plan(
+            timestamp=timestamp(t), episode=i, ok=rp.ok, reason=rp.reason, method=self.method, length_m=length,
+            poses=[pb.Pose2D(x=float(x), y=float(y), yaw=float(a)) for x, y, a in poses]), t))
+        if rp.ok:
+            lane.nav.set_targets(rp.images)
+            lane.images = rp.images
+
+
+@dataclass
 class _Lane:
     """One running episode of :func:`run_episodes`."""
 
@@ -194,6 +256,8 @@ class _Lane:
     ctl: float = 0.0
     ticks: int = 0
     reached_by_navigator: bool = False
+    images: Any = None  # the target images followed now (replaced by a re-plan)
+    monitor: Any = None  # pipeline.nav.replan.StallMonitor (gsplatvnm-replan)
 
     @property
     def index(self) -> int:
@@ -212,6 +276,7 @@ def run_episodes(
     radius: float,
     method: str,
     on_done: Callable[[EpisodeResult], None] | None = None,
+    recovery: Recovery | None = None,
 ) -> list[EpisodeResult]:
     """Run episodes in closed loop, ``cfg.lanes`` at a time, and write their steps, images and outcomes.
 
@@ -234,6 +299,8 @@ def run_episodes(
         radius: success radius (m).
         method: the targets' method name (for the outcome records).
         on_done: called with each result once written (progress).
+        recovery: re-plan when stuck (gsplatvnm-replan): each re-plan writes ``/rollout/relocalization``
+            (the pose search's estimate, scored against the true pose) and ``/rollout/replan`` (the new plan).
 
     Returns:
         The results, in the order of ``episodes``.
@@ -278,6 +345,8 @@ def run_episodes(
             reason = f"max_steps ({cfg.max_steps}) without reaching"
         if reach and success:
             reason = f"reached: within {radius} m of the goal"
+        if lane.monitor is not None and lane.monitor.replans:
+            reason += f" (after {lane.monitor.replans} re-plans)"
         record(lane.episode, lane.buf, lane.t0, success, lane.ticks, lane.length, lane.dist, lane.closest, reason,
                1000.0 * lane.ctl / max(1, lane.ticks))
 
@@ -300,7 +369,13 @@ def run_episodes(
             robot = RobotSim(grid, RobotConfig(radius=cfg.robot_radius, odom_noise_v=cfg.odom_noise_v,
                                                odom_noise_w=cfg.odom_noise_w),
                              start, np.random.default_rng([cfg.seed, i]))
-            return _Lane(ep, nav, robot, goal, i * block, t0, start_dist, start_dist)
+            monitor = None
+            if recovery is not None:
+                from pipeline.nav.replan import StallMonitor
+
+                monitor = StallMonitor(recovery.cfg)
+            return _Lane(ep, nav, robot, goal, i * block, t0, start_dist, start_dist, images=tg.images,
+                         monitor=monitor)
         return None
 
     n_lanes = cfg.lanes
@@ -345,13 +420,15 @@ def run_episodes(
                 lost=out.lost), t))
             lane.buf.append(("/rollout/observation",
                              fx.compressed_image(fx.encode_jpeg(obs, 90), "jpeg", t, f"episode/{i}"), t))
-            sub = targets[i].images[out.subgoal_idx]  # type: ignore[union-attr]
+            sub = lane.images[out.subgoal_idx]
             lane.buf.append(("/rollout/subgoal",
                              fx.compressed_image(fx.encode_jpeg(sub, 90), "jpeg", t, f"episode/{i}/subgoal"), t))
             lane.ticks += 1
             if out.reached:
                 lane.reached_by_navigator = True
                 continue
+            if recovery is not None and lane.monitor.update(out.closest_node, out.lost):
+                recovery.run(lane, obs, pose, t, cfg.seed * 1_000_003 + i * 10_007 + lane.monitor.replans, radius)
             lane.length += lane.robot.step(out.v, out.w).moved
             lane.dist = float(np.hypot(*(np.array(lane.robot.pose[:2]) - lane.goal)))
             lane.closest = min(lane.closest, lane.dist)
@@ -359,7 +436,58 @@ def run_episodes(
 
 
 def _deps(cfg: RolloutConfig) -> dict[str, Dep]:
-    return {"scene": Dep("scene"), "episodes": Dep("episodes"), "targets": Dep("targets"), "vnm": Dep("vnm")}
+    deps = {"scene": Dep("scene"), "episodes": Dep("episodes"), "targets": Dep("targets"), "vnm": Dep("vnm")}
+    if cfg.method == "gsplatvnm-replan":
+        deps.update({name: Dep(name) for name in ("splat", "explore", "localize", "plan", "sfm")})
+    return deps
+
+
+def _recovery(ctx: StageContext, cfg: RolloutConfig, targets: Mapping[int, TargetSequence]) -> Recovery:
+    """The gsplatvnm-replan recovery over this rollout's splat, with the localize and plan stages' settings."""
+    from pipeline.geometry import matrix_to_pose2d
+    from pipeline.nav.astar import plan_path
+    from pipeline.nav.replan import ReplanConfig, Replanner
+    from pipeline.stages.explore import read_explore
+    from pipeline.stages.localize import (
+        LocalizeConfig,
+        pose_searcher,
+        read_estimates,
+        splat_camera,
+        splat_cameras,
+        world_from_splat,
+    )
+    from pipeline.stages.plan import PlanConfig, clearance_map, planner_config
+    from pipeline.stages.splat import load_splat, to_metric
+
+    lcfg = LocalizeConfig(**ctx.input("localize").manifest["components"]["config"])
+    plcfg = PlanConfig(**ctx.input("plan").manifest["components"]["config"])
+    with ctx.open_input("explore") as r:
+        ex = read_explore(r)
+    with ctx.open_input("localize") as r:
+        est = read_estimates(r)
+    with ctx.open_input("splat") as r:
+        searcher = pose_searcher(r, ex, lcfg)
+        model = load_splat(r)
+        _, T_db = splat_cameras(r)
+        cam = splat_camera(r, cfg, width=cfg.width)  # the targets stage's camera (the robot's resolution)
+    with ctx.open_input("sfm") as r:
+        W_from_S = world_from_splat(r)
+    cmap = clearance_map(model, T_db, [(m.estimate.x, m.estimate.y) for m in est.values()], plcfg)
+    pcfg = planner_config(plcfg)
+    goals = {e: np.array([m.estimate.x, m.estimate.y, m.estimate.yaw]) for (e, role), m in est.items()
+             if role == "goal"}
+
+    def plan(start: NDArray[np.float64], goal: NDArray[np.float64]) -> NDArray[np.float64]:
+        return plan_path(cmap, (float(start[0]), float(start[1]), float(start[2])),
+                         (float(goal[0]), float(goal[1]), float(goal[2])), pcfg).poses
+
+    def to_world(q: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.asarray(matrix_to_pose2d(to_metric(W_from_S, searcher.cam.rig.T_world_cam(q[None])[0])))
+
+    replanner = Replanner(localize=lambda rgb, seed: searcher.search(rgb, seed),
+                          plan=plan, render=lambda poses: cam.render(model, poses), goals=goals,
+                          goal_images={e: t.images[-1] for e, t in targets.items() if t.ok})
+    return Recovery(replanner, ReplanConfig(patience=cfg.replan_patience, max_replans=cfg.replan_max), to_world)
 
 
 @stage("rollout", config=RolloutConfig, deps=_deps, topics=ROLLOUT_TOPICS,
@@ -379,15 +507,20 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
     with ctx.open_input("targets") as r:
         targets = read_targets(r)
     method = str(ctx.input("targets").manifest.get("components", {}).get("config", {}).get("method", ""))
+    if method != cfg.method:
+        raise ConfigError(f"rollout.method: {cfg.method!r}, but the targets are {method!r}'s: set the global "
+                          f"`method` (-p method={method}) so that both agree")
     vnm = load_vnm(ctx.input("vnm"))
     grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
     renderer = Renderer(scene, cfg.camera())
     radius = success_radius_for(env_name, cfg.success_radius)
+    recovery = _recovery(ctx, cfg, targets) if cfg.method == "gsplatvnm-replan" else None
     with single_thread(), ctx.writer() as w, ctx.progress(len(episodes), f"rollout ({method or 'targets'})") as advance:
         w.write("/camera/calibration",
                 fx.camera_calibration(renderer.K, cfg.width, cfg.height, 0, "camera"), 0)
         results = run_episodes(w, episodes, {int(ep.index): targets.get(int(ep.index)) for ep in episodes}, vnm,
-                               renderer, grid, cfg, radius, method, on_done=lambda _res: advance())
+                               renderer, grid, cfg, radius, method, on_done=lambda _res: advance(),
+                               recovery=recovery)
         n = max(1, len(results))
         ran = [r for r in results if r.steps > 0]
         summary = {
@@ -404,6 +537,8 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
                                           "metres_per_unit": vnm.metres_per_unit, **summary})
     ctx.log(f"{env_name}/{method}: SR {summary['success_rate']:.2f}, SPL {summary['spl']:.2f} over "
             f"{len(results)} episodes, control step (VNM + MPPI) {control_ms:.0f} ms")
+    if recovery is not None:
+        ctx.log(f"{recovery.count} re-plans, {recovery.seconds / max(1, recovery.count):.1f} s each")
 
 
 def read_outcomes(reader: Any) -> list[Any]:

@@ -43,7 +43,7 @@ class SweepConfig:
     """Args:
     envs: environments.
     db_sizes: DB sizes per env as env:size/size/... (the paper's by default).
-    methods: any of gsplatvnm, itg, no-itg, oracle, splat-oracle (default: all but splat-oracle).
+    methods: any of gsplatvnm, itg, no-itg, oracle, splat-oracle, gsplatvnm-replan (default: the first four).
     trials: episodes per cell.
     max_steps: control steps per episode.
     global_mapper_above: DBs with more images than this are mapped with the global mapper (GLOMAP; COLMAP's

@@ -9,7 +9,9 @@ Methods:
 * ``oracle``: images rendered by the simulator along the ground-truth shortest path (an upper bound that
   separates VNM tracking from localisation and planning);
 * ``splat-oracle``: images rendered by the splat at those same ground-truth poses (mapped into the splat's
-  frame by the SfM alignment): rendering is measured apart from localisation and planning.
+  frame by the SfM alignment): rendering is measured apart from localisation and planning;
+* ``gsplatvnm-replan``: the gsplatvnm targets; its rollouts re-localise, re-plan and re-render them when the
+  robot is stuck (:mod:`pipeline.nav.replan`, the paper's future work), so ``gsplatvnm`` stays the paper's.
 
 Every method also writes ``/targets/localization`` (where it believes start and goal are, scored against the
 truth for PE-SR): the pose search for gsplatvnm, the chosen DB nodes' poses for the ITG baselines.
@@ -19,7 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,7 +35,8 @@ from pipeline.stages.common import CameraFields, load_scene, scene_grid
 
 TARGET_TOPICS = {"/targets/plan": "gsplatvnm.Plan", "/targets/images": "foxglove.CompressedImage",
                  "/targets/localization": "gsplatvnm.PoseEstimate"}
-METHODS = ("gsplatvnm", "itg", "no-itg", "oracle", "splat-oracle")
+METHOD = Literal["gsplatvnm", "itg", "no-itg", "oracle", "splat-oracle", "gsplatvnm-replan"]
+METHODS: tuple[str, ...] = get_args(METHOD)
 PAPER_METHODS = METHODS[:4]  # the sweep's and demo's default: the paper's method, its baselines and the oracle
 
 
@@ -41,7 +44,8 @@ PAPER_METHODS = METHODS[:4]  # the sweep's and demo's default: the paper's metho
 class TargetsConfig(CameraFields):
     """Args:
     method: gsplatvnm (splat renders along the plan) | itg | no-itg (DB images) | oracle (simulator renders
-        along the true shortest path) | splat-oracle (splat renders along the true shortest path).
+        along the true shortest path) | splat-oracle (splat renders along the true shortest path) |
+        gsplatvnm-replan (the gsplatvnm targets; the rollout re-plans from them when stuck).
     spacing: distance between consecutive target views (m) for gsplatvnm/oracle.
     robot_radius: robot radius (m) of the oracle's traversability grid.
     itg_threshold: ITG edge threshold in the distance head's units (steps of 0.5 s; the paper's 5 m is 40 steps
@@ -51,7 +55,7 @@ class TargetsConfig(CameraFields):
         else 0.5 m).
     """
 
-    method: Literal["gsplatvnm", "itg", "no-itg", "oracle", "splat-oracle"] = "gsplatvnm"
+    method: METHOD = "gsplatvnm"
     spacing: float = 0.5
     robot_radius: float = 0.18
     grid_resolution: float = 0.05

@@ -206,6 +206,29 @@ class Navigator:
         self.relocalize_next = False
         self.mppi.reset()
 
+    def set_targets(self, targets: NDArray[np.uint8], start_node: int = 0) -> None:
+        """Follow a new target sequence (after a re-plan) from ``start_node``.
+
+        The context queue (the robot's own recent frames) and the MPPI warm start stay; the closest node and the
+        goal-reached and lost counters start over.
+
+        Raises:
+            InputShapeError: targets not (N, H, W, 3) uint8 with N >= 1.
+            VnmConfigError: start_node out of range.
+        """
+        t = np.asarray(targets)
+        if t.ndim != 4 or t.shape[-1] != 3 or t.dtype != np.uint8 or t.shape[0] < 1:
+            raise InputShapeError(f"targets: expected uint8 (N, H, W, 3), got {t.dtype} {t.shape}")
+        if not 0 <= start_node < t.shape[0]:
+            raise VnmConfigError(f"start_node: {start_node} outside [0, {t.shape[0]})")
+        with torch.inference_mode():
+            self.targets = self.model.vision_encoder.features(
+                preprocess(t, self.mcfg.image_size, self.cfg.crop_aspect))
+        self.closest = start_node
+        self.reach_count = 0
+        self.lost_count = 0
+        self.relocalize_next = False
+
     def relocalize(self) -> None:
         """Search all targets on the next tick (e.g. after the caller re-planned)."""
         self.relocalize_next = True

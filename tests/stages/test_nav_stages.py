@@ -120,3 +120,51 @@ def test_pose_search_recovers_a_heldout_view(cache: Path, capsys: pytest.Capture
                           PoseSearchConfig(n_trials=300, seed=k), metric=metric)
         pos, yaw = pose_error(est, poses[k])
         assert pos <= 0.3 and yaw <= 15.0, f"held-out view {k}: {pos:.2f} m, {yaw:.1f} deg"
+
+
+REPLAN = [*P, "-p", "method=gsplatvnm-replan", "-p", "max_steps=12", "-p", "replan_patience=2", "-p", "replan_max=2"]
+
+
+def test_gsplatvnm_replan_relocalises_replans_and_follows_the_new_targets(
+        cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The recovery method on the tiny splat: a stalled navigator is re-localised in the splat (the localize
+    stage's search), A* runs from that estimate to the goal estimate and the navigator follows the new renders."""
+    from pipeline.stages.localize import read_estimates
+    from pipeline.stages.rollout import ROLLOUT_TOPICS
+
+    assert main(["run", "evaluate", *REPLAN, "--cache", str(cache)]) == 0
+    with McapReader(_artefact("localize", cache, P, capsys)) as r:
+        goals = {e: m.estimate for (e, role), m in read_estimates(r).items() if role == "goal"}
+    with McapReader(_artefact("rollout", cache, REPLAN, capsys), ROLLOUT_TOPICS) as r:
+        relocs = r.read_all("/rollout/relocalization", pb.PoseEstimate)
+        replans = r.read_all("/rollout/replan", pb.Plan)
+        steps = r.read_all("/rollout/steps", pb.RolloutStep)
+        outs = r.read_all("/rollout/outcome", pb.RolloutOutcome)
+        subgoals = [m.data for m in r.read_all("/rollout/subgoal", CompressedImage)]
+    assert replans and len(relocs) == len(replans), "a stalled navigator (patience 2 ticks) re-plans"
+    assert all(o.method == "gsplatvnm-replan" for o in outs)
+    for e in {p.episode for p in replans}:
+        mine = [p for p in replans if p.episode == e]
+        assert len(mine) <= 2, "at most replan_max re-plans per episode"
+        assert any(o.episode == e and f"after {len(mine)} re-plans" in o.reason for o in outs)
+    for loc, plan in zip(relocs, replans, strict=True):
+        assert loc.role == "replan" and loc.trials == 48 and np.isfinite(loc.position_error_m)
+        step = next(s for s in steps if s.episode == loc.episode and s.timestamp == loc.timestamp)
+        assert (loc.truth.x, loc.truth.y) == (step.pose_gt.x, step.pose_gt.y), "scored at the robot's true pose"
+        if plan.ok:  # A* from the new estimate to the goal estimate, in the splat's frame
+            assert (plan.poses[0].x, plan.poses[0].y) == pytest.approx((loc.estimate.x, loc.estimate.y), abs=0.05)
+            g = goals[plan.episode]
+            assert (plan.poses[-1].x, plan.poses[-1].y) == pytest.approx((g.x, g.y), abs=0.05)
+        else:
+            assert plan.reason
+    assert len(set(subgoals)) > 1
+    with McapReader(_artefact("evaluate", cache, REPLAN, capsys)) as r:
+        rows = r.read_all("/evaluate/rows", pb.EvaluationRow)
+        assert {m.method for m in rows} == {"gsplatvnm-replan"} and all(m.storage_bytes > 0 for m in rows)
+
+
+def test_rollout_method_must_match_the_targets(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    capsys.readouterr()
+    code = main(["run", "rollout", *P, "-p", "targets.method=oracle", "-p", "max_steps=2", "--cache", str(cache)])
+    err = capsys.readouterr().err
+    assert code == 2 and "rollout.method" in err and "-p method=oracle" in err

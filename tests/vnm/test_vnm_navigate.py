@@ -144,3 +144,23 @@ def test_sample_lanes_batches_episodes_without_coupling_them(model: NoMaD, tiny_
     np.testing.assert_array_equal(same[0], same[1])
     with pytest.raises(VnmConfigError, match="2 seeds for 3"):
         sample_lanes(model, nav.scheduler, conds, [1, 2], 4, nav.cfg.metres_per_unit)
+
+
+def test_set_targets_follows_a_new_sequence_and_keeps_the_context(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    frames = tiny_trajectories[0].images
+    nav = Navigator(model, frames[::3], NavigatorConfig(radius=1, num_samples=2), start_node=6)
+    for k in range(3):
+        nav.step(frames[k])
+    queue = list(nav.queue)
+    new = frames[1::4][:5]  # a different, shorter sequence (as a re-plan renders it)
+    nav.set_targets(new)
+    assert nav.num_nodes == 5 and nav.closest == 0
+    assert all(a is b for a, b in zip(nav.queue, queue, strict=True)), "the robot's own frames stay as context"
+    out = nav.step(frames[3])
+    assert out.window_start == 0 and out.distances.shape == (2,)  # the window is now [0, 1] of the new sequence
+    fresh = Navigator(model, new, NavigatorConfig(radius=1, num_samples=2))
+    torch.testing.assert_close(nav.targets, fresh.targets)
+    with pytest.raises(InputShapeError):
+        nav.set_targets(new[0])
+    with pytest.raises(VnmConfigError):
+        nav.set_targets(new, start_node=5)

@@ -66,6 +66,9 @@ class RolloutConfig(CameraFields):
     replan_patience: gsplatvnm-replan: ticks without the navigator's closest node passing its furthest so far
         before a re-plan (0: only when the navigator reports lost).
     replan_max: gsplatvnm-replan: re-plans per episode at most (each is one pose search in the splat).
+    localization: vnm (the distance head picks the closest node, as deployed) | truth (a diagnostic for the
+        world-frame targets of oracle / splat-oracle: the closest node is the target nearest the robot's true
+        position and the subgoal the one after it, so that the action head is measured alone).
     max_steps: control steps (0.5 s each) before an episode is abandoned (paper: 500).
     success_radius: success radius around the goal (m); None: 1.0 m on env `large`, else 0.5 m.
     success_rule: reach (success as soon as the robot is within the radius; the episode ends there) or stop
@@ -99,6 +102,7 @@ class RolloutConfig(CameraFields):
     method: METHOD = "gsplatvnm"
     replan_patience: int = 60
     replan_max: int = 3
+    localization: Literal["vnm", "truth"] = "vnm"
     max_steps: int = 500
     success_radius: float | None = None
     success_rule: Literal["reach", "stop"] = "reach"
@@ -258,6 +262,7 @@ class _Lane:
     reached_by_navigator: bool = False
     images: Any = None  # the target images followed now (replaced by a re-plan)
     monitor: Any = None  # pipeline.nav.replan.StallMonitor (gsplatvnm-replan)
+    nodes: Any = None  # (N, 2) world positions of the target nodes (localization=truth)
 
     @property
     def index(self) -> int:
@@ -374,8 +379,9 @@ def run_episodes(
                 from pipeline.nav.replan import StallMonitor
 
                 monitor = StallMonitor(recovery.cfg)
+            nodes = np.concatenate([tg.poses[:, :2], goal[None]]) if cfg.localization == "truth" else None
             return _Lane(ep, nav, robot, goal, i * block, t0, start_dist, start_dist, images=tg.images,
-                         monitor=monitor)
+                         monitor=monitor, nodes=nodes)
         return None
 
     n_lanes = cfg.lanes
@@ -395,7 +401,10 @@ def run_episodes(
             pose, odom = lane.robot.pose, lane.robot.odom
             obs = renderer.render_pose(*pose).rgb
             c0 = time.perf_counter()
-            begun.append((pose, odom, obs, lane.nav.begin(obs)))
+            closest = None
+            if lane.nodes is not None:  # localization=truth: the target nearest the true position
+                closest = int(np.argmin(np.linalg.norm(lane.nodes - np.array(pose[:2]), axis=1)))
+            begun.append((pose, odom, obs, lane.nav.begin(obs, closest)))
             lane.ctl += time.perf_counter() - c0
         c0 = time.perf_counter()
         pad = n_lanes - len(live)  # a fixed batch shape: a lane's numbers do not depend on how many are live
@@ -514,6 +523,9 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
     grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
     renderer = Renderer(scene, cfg.camera())
     radius = success_radius_for(env_name, cfg.success_radius)
+    if cfg.localization == "truth" and method not in ("oracle", "splat-oracle"):
+        raise ConfigError(f"rollout.localization=truth: needs targets at world poses (method oracle or "
+                          f"splat-oracle), not {method}")
     recovery = _recovery(ctx, cfg, targets) if cfg.method == "gsplatvnm-replan" else None
     with single_thread(), ctx.writer() as w, ctx.progress(len(episodes), f"rollout ({method or 'targets'})") as advance:
         w.write("/camera/calibration",

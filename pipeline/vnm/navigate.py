@@ -283,7 +283,7 @@ class Navigator:
         tick = self.begin(obs_rgb)
         return self.finish(tick, self.sample_waypoints(tick.cond, tick.seed))
 
-    def begin(self, obs_rgb: NDArray[np.uint8]) -> PendingTick:
+    def begin(self, obs_rgb: NDArray[np.uint8], closest: int | None = None) -> PendingTick:
         """First half of a tick: context queue and localisation, up to the subgoal's context vector.
 
         Several navigators (lanes) can then sample their waypoints in one batch with :func:`sample_lanes`
@@ -291,6 +291,8 @@ class Navigator:
 
         Args:
             obs_rgb: (H, W, 3) uint8 current camera image.
+            closest: a diagnostic: the closest node given from outside (the truth), instead of the distance
+                head's; the subgoal is then the node after it (the goal at the end).
 
         Returns:
             The tick's state before sampling.
@@ -311,6 +313,15 @@ class Navigator:
         self.tokens.extend([token] * reps)
         obs = torch.cat(list(self.queue), dim=0)[None]
         n = self.num_nodes
+        if closest is not None:
+            if not 0 <= closest < n:
+                raise VnmConfigError(f"closest: {closest} outside [0, {n})")
+            start, end = closest, min(closest + 2, n)
+            conds, dists_t = self._distances(obs, start, end)
+            dists = dists_t.double().numpy()
+            self.closest = closest
+            return PendingTick(cond=conds[end - start - 1], seed=cfg.seed + self.tick, start=start,
+                               sg=end - start - 1, d_min=float(dists[0]), distances=dists, relocalized=False)
         relocalized = self.relocalize_next
         if relocalized:
             start, end = 0, n

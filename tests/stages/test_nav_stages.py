@@ -168,3 +168,7 @@ def test_rollout_method_must_match_the_targets(cache: Path, capsys: pytest.Captu
     code = main(["run", "rollout", *P, "-p", "targets.method=oracle", "-p", "max_steps=2", "--cache", str(cache)])
     err = capsys.readouterr().err
     assert code == 2 and "rollout.method" in err and "-p method=oracle" in err
+    # the truth-localisation diagnostic needs targets at world poses, not the splat frame's
+    code = main(["run", "rollout", *P, "-p", "localization=truth", "-p", "max_steps=2", "--cache", str(cache)])
+    err = capsys.readouterr().err
+    assert code == 2 and "rollout.localization=truth" in err and "gsplatvnm" in err

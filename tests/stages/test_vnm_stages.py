@@ -210,3 +210,26 @@ def test_rollout_lanes_batch_episodes_without_coupling_them(tmp_path: Path,
     assert outs3[0] == outs1[0]
     # the other episodes moved too (they were not idle padding)
     assert all(o.steps > 0 for o in outs3)
+
+
+def test_rollout_truth_localization_puts_the_closest_node_at_the_true_nearest_target(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The diagnostic `localization=truth`: every step's closest node is the target nearest the robot's true
+    position (plan poses, then the goal) and the subgoal the next one."""
+    from pipeline.stages.targets import read_targets
+
+    cache = tmp_path / "c"
+    args = [*TINY_ORACLE, "-p", "trials=2", "-p", "max_steps=25", "-p", "localization=truth"]
+    assert main(["run", "rollout", *args, "--cache", str(cache)]) == 0
+    with McapReader(Path(_show("rollout", cache, args, capsys)["artefact"]), ROLLOUT_TOPICS) as r:
+        steps = r.read_all("/rollout/steps", pb.RolloutStep)
+        outs = read_outcomes(r)
+    with McapReader(Path(_show("targets", cache, args, capsys)["artefact"])) as r:
+        targets = read_targets(r)
+    with McapReader(Path(_show("episodes", cache, args, capsys)["artefact"])) as r:
+        goals = {e.index: (e.goal.x, e.goal.y) for e in r.read_all("/episodes", pb.Episode)}
+    assert len(outs) == 2 and steps
+    for s in steps:
+        nodes = np.concatenate([targets[s.episode].poses[:, :2], [goals[s.episode]]])
+        near = int(np.argmin(np.linalg.norm(nodes - [s.pose_gt.x, s.pose_gt.y], axis=1)))
+        assert s.closest_node == near and s.subgoal == min(near + 1, len(nodes) - 1)

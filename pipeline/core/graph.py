@@ -31,7 +31,7 @@ class Node:
 
 
 def _recipe(spec: StageSpec, cfg: Any, inputs: Mapping[str, Node]) -> str:
-    doc = {"stage": spec.name, "config": config_to_dict(cfg), "inputs": {k: n.recipe for k, n in inputs.items()}}
+    doc = {"stage": spec.name, "config": spec.key_config(cfg), "inputs": {k: n.recipe for k, n in inputs.items()}}
     return hashlib.sha256(canonical_json(doc).encode()).hexdigest()
 
 

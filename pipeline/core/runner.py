@@ -39,7 +39,7 @@ def key_components(spec: StageSpec, cfg: Any, inputs: Mapping[str, Artefact]) ->
         "stage": spec.name,
         "version": spec.version,
         "code": code_closure(tuple(sorted(set(spec.code)))),
-        "config": config_to_dict(cfg),
+        "config": spec.key_config(cfg),
         "inputs": {name: inputs[name].digest for name in sorted(inputs)},
         "libs": {lib: library_version(lib) for lib in sorted(set(spec.libs))},
     }

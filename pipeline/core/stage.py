@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.config import config_to_dict
 from pipeline.core import progress as _progress
 from pipeline.errors import UsageError
 from pipeline.io.mcap_io import McapReader, McapWriter
@@ -50,6 +51,9 @@ class StageSpec:
         description: one line for ``pipeline ls``/``--help``.
         external: digests of files outside the cache that the config points at (e.g. a user's mesh), as a
             function of the config; part of the cache key so that editing such a file reruns the stage.
+        operational: config fields that change how the stage runs, not what it makes (where a resumable
+            training state lives, a time budget): left out of the cache key, so a run that sets them finds the
+            artefact of one that did not. The stage must make the same bytes whatever their values.
     """
 
     name: str
@@ -62,6 +66,11 @@ class StageSpec:
     topics: Mapping[str, str]
     description: str
     external: Callable[[Any], Mapping[str, str]] | None = None
+    operational: tuple[str, ...] = ()
+
+    def key_config(self, cfg: Any) -> dict[str, Any]:
+        """The config as it enters the cache key: every field but the ``operational`` ones."""
+        return {k: v for k, v in config_to_dict(cfg).items() if k not in self.operational}
 
     @property
     def artefact_name(self) -> str:
@@ -82,14 +91,18 @@ def stage(
     topics: Mapping[str, str] | None = None,
     description: str = "",
     external: Callable[[Any], Mapping[str, str]] | None = None,
+    operational: tuple[str, ...] = (),
 ) -> Callable[[Callable[[StageContext, Any], None]], Callable[[StageContext, Any], None]]:
     """Register a stage function (decorator).
 
     Raises:
-        TypeError: ``config`` is not a frozen dataclass.
+        TypeError: ``config`` is not a frozen dataclass, or ``operational`` names a field it does not have.
     """
     if not (dataclasses.is_dataclass(config) and config.__dataclass_params__.frozen):  # type: ignore[attr-defined]
         raise TypeError(f"stage {name}: config must be a frozen dataclass")
+    unknown = set(operational) - {f.name for f in dataclasses.fields(config)}
+    if unknown:
+        raise TypeError(f"stage {name}: operational fields {sorted(unknown)} are not fields of its config")
     if deps is None:
         deps_fn: DepsFn = lambda cfg: {}  # noqa: E731
     elif callable(deps):
@@ -110,6 +123,7 @@ def stage(
             topics=dict(topics or {}),
             description=description or _first_line(fn.__doc__),
             external=external,
+            operational=tuple(operational),
         )
         return fn
 

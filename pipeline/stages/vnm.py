@@ -264,7 +264,7 @@ def _trajectories(ctx: StageContext, cfg: VnmStageConfig) -> list[Any]:
 
 
 @stage("vnm", config=VnmStageConfig, deps=_deps, topics=VNM_TOPICS, external=_external,
-       code=("pipeline.vnm",), libs=("numpy", "torch"),
+       code=("pipeline.vnm",), libs=("numpy", "torch"), operational=RESUME_FIELDS,
        description="NoMaD trained on training-scene exploration runs (or a given checkpoint), nomad.pt")
 def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
     import torch

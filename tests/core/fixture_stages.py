@@ -115,6 +115,7 @@ def fx_pair(ctx: StageContext, cfg: PairConfig) -> None:
 class ChainConfig:
     depth: int = 0
     loop: bool = False
+    note: str = ""  # operational: not part of the key
 
 
 def _chain_deps(cfg: ChainConfig) -> dict[str, Dep]:
@@ -124,6 +125,7 @@ def _chain_deps(cfg: ChainConfig) -> dict[str, Dep]:
 
 
 @stage("fx_chain", config=ChainConfig, deps=_chain_deps, topics={"/fx/values": "gsplatvnm.Scalars"},
+       operational=("note",),
        description="fixture: depends on itself with depth - 1 (as a DAgger round on the previous round)")
 def fx_chain(ctx: StageContext, cfg: ChainConfig) -> None:
     total = float(cfg.depth)

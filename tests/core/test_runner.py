@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -358,3 +359,31 @@ def test_a_stage_may_depend_on_itself_with_another_config(tmp_path: Path) -> Non
         assert [m.values["v"] for _, m in r.messages("/fx/values")] == [6.0]  # 3 + 2 + 1 + 0
     with pytest.raises(UsageError, match="dependency cycle: fx_chain -> fx_chain"):
         resolve("fx_chain", {"fx_chain.loop": "true"})
+
+
+def test_operational_fields_stay_out_of_the_key(tmp_path: Path) -> None:
+    """A field that changes how a stage runs, not what it makes (vnm.resume_dir): setting it finds the
+    artefact of a run without it; an unknown operational field is refused at registration."""
+    import tests.core.fixture_stages  # noqa: F401  (registers the fixture stages)
+    from pipeline.core.executors import make_executor
+    from pipeline.core.graph import resolve
+    from pipeline.core.runner import Runner
+    from pipeline.core.stage import stage
+
+    cache = Cache(tmp_path / "c")
+    first = Runner(cache, make_executor("local")).run(resolve("fx_chain", {"fx_chain.depth": "1"}))
+    again = Runner(cache, make_executor("local")).run(resolve("fx_chain", {"fx_chain.depth": "1",
+                                                                           "fx_chain.note": "elsewhere"}))
+    assert first.executed and again.executed == [] and len(again.hits) == 2
+    keys = [{a.key for a in r.artefacts.values()} for r in (first, again)]
+    assert keys[0] == keys[1]
+    assert all("note" not in a.manifest["components"]["config"] for a in again.artefacts.values())
+    other = Runner(cache, make_executor("local")).run(resolve("fx_chain", {"fx_chain.depth": "2"}))
+    assert len(other.executed) == 1, "a field that is not operational still changes the key"
+
+    @dataclasses.dataclass(frozen=True)
+    class Cfg:
+        x: int = 0
+
+    with pytest.raises(TypeError, match="operational fields"):
+        stage("fx_bad_operational", config=Cfg, operational=("y",))

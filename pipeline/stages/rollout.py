@@ -66,6 +66,9 @@ class RolloutConfig(CameraFields):
     replan_patience: gsplatvnm-replan: ticks without the navigator's closest node passing its furthest so far
         before a re-plan (0: only when the navigator reports lost).
     replan_max: gsplatvnm-replan: re-plans per episode at most (each is one pose search in the splat).
+    advance_min_m: odometry gate of the closest node (:class:`pipeline.vnm.navigate.NavigatorConfig`): it
+        moves forward only after the robot has driven this far by its wheel odometry since it last did
+        (0: off, NoMaD's rule).
     localization: vnm (the distance head picks the closest node, as deployed) | truth (a diagnostic for the
         world-frame targets of oracle / splat-oracle: the closest node is the target nearest the robot's true
         position and the subgoal the one after it, so that the action head is measured alone).
@@ -102,6 +105,7 @@ class RolloutConfig(CameraFields):
     method: METHOD = "gsplatvnm"
     replan_patience: int = 60
     replan_max: int = 3
+    advance_min_m: float = 0.0
     localization: Literal["vnm", "truth"] = "vnm"
     max_steps: int = 500
     success_radius: float | None = None
@@ -131,6 +135,7 @@ class RolloutConfig(CameraFields):
         check_range("rollout", "lanes", self.lanes, 1, 1024)
         check_range("rollout", "replan_patience", self.replan_patience, 0, 1_000_000)
         check_range("rollout", "replan_max", self.replan_max, 0, 1000)
+        check_range("rollout", "advance_min_m", self.advance_min_m, 0.0, 100.0)
         check_range("rollout", "max_steps", self.max_steps, 1, 1_000_000)
         if self.success_radius is not None:
             check_range("rollout", "success_radius", self.success_radius, 0.01, 100.0)
@@ -190,7 +195,7 @@ def navigator_config(cfg: RolloutConfig, vnm: LoadedVnm, episode: int) -> Any:
         selection=cfg.selection, metres_per_unit=vnm.metres_per_unit, waypoint_dt=0.5,
         controller=cfg.controller, reach_threshold=cfg.reach_threshold, reach_patience=cfg.reach_patience,
         lost_threshold=cfg.lost_threshold, lost_patience=cfg.lost_patience, crop_aspect=cfg.crop_aspect,
-        seed=ep_seed,
+        advance_min_m=cfg.advance_min_m, seed=ep_seed,
         mppi=MPPIConfig(horizon=cfg.mppi_horizon, num_samples=cfg.mppi_samples, dt=0.5,
                         lambda_=cfg.mppi_lambda, seed=ep_seed),
     )
@@ -263,6 +268,7 @@ class _Lane:
     images: Any = None  # the target images followed now (replaced by a re-plan)
     monitor: Any = None  # pipeline.nav.replan.StallMonitor (gsplatvnm-replan)
     nodes: Any = None  # (N, 2) world positions of the target nodes (localization=truth)
+    last_odom: Any = None  # the odometry pose of the previous tick
 
     @property
     def index(self) -> int:
@@ -404,7 +410,10 @@ def run_episodes(
             closest = None
             if lane.nodes is not None:  # localization=truth: the target nearest the true position
                 closest = int(np.argmin(np.linalg.norm(lane.nodes - np.array(pose[:2]), axis=1)))
-            begun.append((pose, odom, obs, lane.nav.begin(obs, closest)))
+            moved = 0.0 if lane.last_odom is None else float(np.hypot(odom[0] - lane.last_odom[0],
+                                                                         odom[1] - lane.last_odom[1]))
+            lane.last_odom = odom
+            begun.append((pose, odom, obs, lane.nav.begin(obs, closest, moved)))
             lane.ctl += time.perf_counter() - c0
         c0 = time.perf_counter()
         pad = n_lanes - len(live)  # a fixed batch shape: a lane's numbers do not depend on how many are live

@@ -57,6 +57,10 @@ class NavigatorConfig:
         lost_patience: consecutive lost ticks before ``lost`` is reported and a global re-localisation runs.
         batch_nodes: targets encoded per forward pass (bounds memory during global re-localisation).
         crop_aspect: centre-crop aspect before resizing (must match training).
+        advance_min_m: odometry gate: the closest node may move forward only after the robot has driven this
+            far (m, by the odometry passed to :meth:`begin`) since it last moved forward; 0: off (NoMaD).
+            Targets are 0.5 m apart and the robot drives at most 0.125 m a tick, but the window lets the
+            closest node move a node (0.5 m) a tick, so a noisy distance head runs ahead of the robot.
         seed: seed of the diffusion sampling (tick t uses seed + t).
         mppi: MPPI parameters.
     """
@@ -76,6 +80,7 @@ class NavigatorConfig:
     lost_patience: int = 5
     batch_nodes: int = 16
     crop_aspect: float | None = None
+    advance_min_m: float = 0.0
     seed: int = 0
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
 
@@ -97,6 +102,8 @@ class NavigatorConfig:
             )
         if self.back_radius is not None and self.back_radius < 0:
             raise VnmConfigError(f"NavigatorConfig.back_radius must be >= 0, got {self.back_radius}")
+        if not self.advance_min_m >= 0:
+            raise VnmConfigError(f"NavigatorConfig.advance_min_m must be >= 0, got {self.advance_min_m}")
         if self.reach_patience < 1 or self.lost_patience < 1:
             raise VnmConfigError("NavigatorConfig.reach_patience and lost_patience must be >= 1")
 
@@ -204,6 +211,7 @@ class Navigator:
         self.reach_count = 0
         self.lost_count = 0
         self.relocalize_next = False
+        self.travelled = 0.0  # odometry distance since the closest node last moved forward
         self.mppi.reset()
 
     def set_targets(self, targets: NDArray[np.uint8], start_node: int = 0) -> None:
@@ -228,6 +236,7 @@ class Navigator:
         self.reach_count = 0
         self.lost_count = 0
         self.relocalize_next = False
+        self.travelled = 0.0
 
     def relocalize(self) -> None:
         """Search all targets on the next tick (e.g. after the caller re-planned)."""
@@ -283,7 +292,7 @@ class Navigator:
         tick = self.begin(obs_rgb)
         return self.finish(tick, self.sample_waypoints(tick.cond, tick.seed))
 
-    def begin(self, obs_rgb: NDArray[np.uint8], closest: int | None = None) -> PendingTick:
+    def begin(self, obs_rgb: NDArray[np.uint8], closest: int | None = None, moved: float = 0.0) -> PendingTick:
         """First half of a tick: context queue and localisation, up to the subgoal's context vector.
 
         Several navigators (lanes) can then sample their waypoints in one batch with :func:`sample_lanes`
@@ -293,6 +302,7 @@ class Navigator:
             obs_rgb: (H, W, 3) uint8 current camera image.
             closest: a diagnostic: the closest node given from outside (the truth), instead of the distance
                 head's; the subgoal is then the node after it (the goal at the end).
+            moved: odometry distance (m) driven since the previous tick (the ``advance_min_m`` gate).
 
         Returns:
             The tick's state before sampling.
@@ -331,8 +341,14 @@ class Navigator:
             start, end = max(self.closest - back, 0), min(self.closest + cfg.radius + 1, n)
         conds, dists_t = self._distances(obs, start, end)
         dists = dists_t.double().numpy()
-        min_idx = int(np.argmin(dists))
+        self.travelled += max(0.0, float(moved))
+        allowed = dists
+        if cfg.advance_min_m > 0 and not relocalized and self.travelled < cfg.advance_min_m:
+            allowed = np.where(np.arange(start, end) > self.closest, np.inf, dists)  # not forward yet
+        min_idx = int(np.argmin(allowed))
         d_min = float(dists[min_idx])
+        if start + min_idx > self.closest:
+            self.travelled = 0.0
         self.closest = start + min_idx
         sg = min(min_idx + int(d_min < cfg.close_threshold), end - start - 1)
         return PendingTick(cond=conds[sg], seed=cfg.seed + self.tick, start=start, sg=sg, d_min=d_min,

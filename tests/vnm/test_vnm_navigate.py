@@ -164,3 +164,26 @@ def test_set_targets_follows_a_new_sequence_and_keeps_the_context(model: NoMaD, 
         nav.set_targets(new[0])
     with pytest.raises(VnmConfigError):
         nav.set_targets(new, start_node=5)
+
+
+def test_odometry_gate_holds_the_closest_node_until_the_robot_has_driven(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    """advance_min_m: without odometry progress the closest node never moves forward; with enough of it the
+    navigator localises exactly as the ungated one (NoMaD's rule)."""
+    frames = tiny_trajectories[0].images
+    targets = frames[::3]
+
+    def closest_nodes(gate: float, moved: float) -> list[int]:
+        nav = Navigator(model, targets, NavigatorConfig(radius=2, num_samples=2, advance_min_m=gate), start_node=2)
+        out = []
+        for k in range(12):
+            nav.finish(tick := nav.begin(frames[2 * k], moved=moved), nav.sample_waypoints(tick.cond, tick.seed))
+            out.append(nav.closest)
+        return out
+
+    free = closest_nodes(0.0, 0.0)
+    assert max(free) > 2, "the frames run along the sequence: the ungated closest node moves forward"
+    held = closest_nodes(0.3, 0.0)
+    assert all(c <= 2 for c in held), "no odometry progress: never forward of the start node"
+    assert closest_nodes(0.3, 1.0) == free, "driving more than the gate each tick: the ungated behaviour"
+    with pytest.raises(VnmConfigError):
+        NavigatorConfig(advance_min_m=-1.0)

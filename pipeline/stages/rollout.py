@@ -15,8 +15,10 @@ about 4x slower on the 2-core CPU (``tools/bench_vnm.py --threads 1`` vs ``2``).
 
 Output ``rollout.mcap``: ``/rollout/steps`` (RolloutStep per step), ``/rollout/outcome`` (RolloutOutcome per
 episode), ``/rollout/observation`` and ``/rollout/subgoal`` (jpeg, frame ids ``episode/<i>`` and
-``episode/<i>/subgoal``), ``/rollout/summary`` (success rate, mean SPL). Wall-clock times (control-step
-time) only go to the log: artefacts are deterministic.
+``episode/<i>/subgoal``), ``/rollout/summary`` (success rate, mean SPL); with ``method=gsplatvnm-replan`` also
+``/rollout/relocalization`` (PoseEstimate: each re-localisation in the splat, scored against the true pose) and
+``/rollout/replan`` (Plan: the new path, splat frame). Wall-clock times (control-step time) only go to the log:
+artefacts are deterministic.
 """
 
 from __future__ import annotations

@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save", type=Path, default=None, help="write the .rrd here (default: <target>.rrd)")
     p.add_argument("--spawn", action="store_true", help="open the native Rerun viewer on it")
     p.add_argument("--serve", action="store_true", help="serve it to the Rerun web viewer (port 9090)")
+    p.add_argument("--bind", default="127.0.0.1", metavar="ADDR",
+                   help="address --serve listens on (default 127.0.0.1: this machine only; 0.0.0.0 for all)")
+    p.add_argument("--port", type=int, default=9090, help="web viewer port of --serve (its data port: +1)")
     p.add_argument("--no-inputs", action="store_true", help="only the target's own artefact")
     _common(p)
 
@@ -310,7 +313,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     entities = build_recording(items, out)
     log(f"replay: {out} ({len(items)} artefacts, {len(entities)} entities)")
     if args.spawn or args.serve:
-        return open_viewer(out, serve=args.serve)
+        return open_viewer(out, serve=args.serve, port=args.port, bind=args.bind)
     return 0
 
 

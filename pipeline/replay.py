@@ -272,9 +272,45 @@ def rerun_exe() -> str:
     return str(exe) if exe.exists() else (shutil.which("rerun") or "rerun")
 
 
-def open_viewer(rrd: Path, serve: bool = False, port: int = 9090) -> int:
-    """Open the native viewer on ``rrd`` or serve it to a browser (``--serve``); blocks until it exits."""
+def viewer_command(rrd: Path, serve: bool = False, port: int = 9090, bind: str = "127.0.0.1") -> list[str]:
+    """The ``rerun`` command line for ``rrd``: the native viewer, or (``serve``) the web viewer on ``port`` and its
+    gRPC data server on ``port + 1``, both listening on ``bind`` only (Rerun's own default is 0.0.0.0)."""
     args = [rerun_exe(), str(rrd)]
     if serve:
-        args += ["--serve-web", "--web-viewer-port", str(port)]
-    return subprocess.call(args)
+        args += ["--serve-web", "--web-viewer-port", str(port), "--port", str(port + 1), "--bind", bind]
+    return args
+
+
+def is_loopback(addr: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost``."""
+    import ipaddress
+
+    if addr == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(addr).is_loopback
+    except ValueError:
+        return False
+
+
+def open_viewer(rrd: Path, serve: bool = False, port: int = 9090, bind: str = "127.0.0.1") -> int:
+    """Open the native viewer on ``rrd`` or serve it to a browser (``--serve``); blocks until it exits.
+
+    Raises:
+        UsageError: ``bind`` is not an IP address (or ``localhost``).
+    """
+    import ipaddress
+
+    from pipeline.core.progress import log
+    from pipeline.errors import UsageError
+
+    if serve:
+        if bind != "localhost":
+            try:
+                ipaddress.ip_address(bind)
+            except ValueError:
+                raise UsageError(f"replay --bind: {bind!r} is not an IP address") from None
+        if not is_loopback(bind):
+            log(f"replay: serving on {bind}:{port} and :{port + 1}, reachable from other hosts "
+                "(the default 127.0.0.1 is this machine only)")
+    return subprocess.call(viewer_command(rrd, serve, port, bind))

@@ -83,3 +83,50 @@ def test_rollout_paths_are_one_strip_per_episode_complete_and_decimated(tmp_path
         assert len(strips[-1]) == n, "the last strip logged is the whole episode"
         assert all(abs(y - ep) < 1e-9 for _, y, _ in strips[-1]), "episodes are not joined"
         assert len(strips) <= n // TRAIL_EVERY + 2
+
+
+def _listening(ports: set[int]) -> dict[int, str]:
+    """{port: local IPv4 address} of the TCP sockets listening on ``ports`` (from /proc/net/tcp)."""
+    out = {}
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        addr_hex, port_hex = local.split(":")
+        if state == "0A" and int(port_hex, 16) in ports:  # 0A: LISTEN
+            out[int(port_hex, 16)] = ".".join(str(int(addr_hex[i:i + 2], 16)) for i in (6, 4, 2, 0))
+    return out
+
+
+def test_serve_listens_on_localhost_only_unless_told(tmp_path: Path) -> None:
+    """`pipeline replay --serve`: the web viewer and its data port listen on 127.0.0.1 (Rerun's own default is
+    0.0.0.0, every host on the network); --bind opts in, with a notice, and a bad address is refused."""
+    import os
+    import signal
+    import socket
+    import sys
+    import time
+
+    from pipeline.replay import viewer_command
+
+    with socket.socket() as s:  # a free port pair
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    port = port if port < 65000 else 40000
+    src = _artefact(tmp_path / "explore.mcap")
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "replay", str(src), "--save", str(tmp_path / "x.rrd"),
+                             "--serve", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)  # its own process group: rerun and its viewer die with it
+    try:
+        seen: dict[int, str] = {}
+        for _ in range(120):
+            seen = _listening({port, port + 1})
+            if len(seen) == 2 or proc.poll() is not None:
+                break
+            time.sleep(0.5)
+        assert seen == {port: "127.0.0.1", port + 1: "127.0.0.1"}, seen
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    cmd = viewer_command(src, serve=True, port=port, bind="0.0.0.0")
+    assert cmd[cmd.index("--bind") + 1] == "0.0.0.0" and cmd[cmd.index("--port") + 1] == str(port + 1)
+    assert "--bind" not in viewer_command(src)  # the native viewer serves nothing
+    assert main(["replay", str(src), "--save", str(tmp_path / "y.rrd"), "--serve", "--bind", "all"]) == 2

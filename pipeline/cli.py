@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--executor", choices=("local", "process", "ray"), default="local")
     p.add_argument("-j", "--jobs", type=int, default=2, help="workers of the process/ray executor")
     p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
+    p.add_argument("--verify", action="store_true",
+                   help="hash every cached file used instead of trusting its size+mtime memo")
 
     p = sub.add_parser("show", help="print the manifest of a cached target")
     _params(p)
@@ -59,6 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("status", help="summary of the cache")
     _common(p)
+
+    p = sub.add_parser("verify", help="hash every cache entry against its manifest (like git fsck); exit 1 on damage")
+    _common(p)
+    p.add_argument("--repair", action="store_true",
+                   help="quarantine damaged entries (the next run recomputes them) and remove leftover staging")
 
     p = sub.add_parser("ls", help="list cached artefacts")
     _common(p)
@@ -133,7 +140,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     executor = make_executor(args.executor, jobs=args.jobs, address=args.address)
     t0 = time.time()
     try:
-        runner = Runner(cache, executor, force=set(args.force), keep_going=args.keep_going, plugins=plugins)
+        runner = Runner(cache, executor, force=set(args.force), keep_going=args.keep_going, plugins=plugins,
+                        verify=args.verify)
         report = runner.run(root)
     finally:
         executor.shutdown()
@@ -190,7 +198,48 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(f"  {stage_name:10s} {n:4d} artefacts {b / 1e6:10.1f} MB")
     stale = cache.stale_staging()
     print(f"  {len(stale)} leftover staging folders (interrupted runs){'; run `pipeline gc`' if stale else ''}")
+    quarantined = cache.quarantined()
+    where = f" in {cache.quarantine_root}" if quarantined else ""
+    print(f"  {len(quarantined)} quarantined entries (failed verification){where}")
     return 0
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    """Hash every file of every entry against its manifest; with --repair, quarantine the damaged ones."""
+    import shutil
+
+    cache = _cache(args)
+    n = damaged = 0
+    for mf in sorted(cache.objects.glob("*/*/manifest.json")):
+        key = mf.parent.name
+        art = cache.lookup(key)
+        if art is None:
+            continue
+        n += 1
+        why = cache.problem(art, full=True)
+        if why is None:
+            continue
+        damaged += 1
+        if args.repair:
+            print(f"quarantined {art.stage} {key[:12]}: {why} -> {cache.quarantine(key, why)}")
+        else:
+            print(f"damaged {art.stage} {key[:12]}: {why}")
+    for d in cache.objects.glob("*/*"):  # a folder without a manifest is never used, but say so
+        if d.is_dir() and not (d / "manifest.json").is_file():
+            damaged += 1
+            if args.repair:
+                print(f"quarantined {d.name[:12]}: no manifest.json -> {cache.quarantine(d.name, 'no manifest')}")
+            else:
+                print(f"damaged {d.name[:12]}: no manifest.json")
+    stale = cache.stale_staging()
+    if args.repair:
+        for d in stale:
+            shutil.rmtree(d, ignore_errors=True)
+    q = len(cache.quarantined())
+    print(f"{n} entries verified, {damaged} damaged{' (quarantined)' if args.repair and damaged else ''}, "
+          f"{len(stale)} leftover staging folders{' removed' if args.repair and stale else ''}, "
+          f"{q} in quarantine")
+    return 0 if damaged == 0 or args.repair else 1
 
 
 def cmd_ls(args: argparse.Namespace) -> int:
@@ -331,7 +380,7 @@ def cmd_stages(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "show": cmd_show, "status": cmd_status, "ls": cmd_ls, "gc": cmd_gc,
+COMMANDS = {"run": cmd_run, "show": cmd_show, "status": cmd_status, "verify": cmd_verify, "ls": cmd_ls, "gc": cmd_gc,
             "diff": cmd_diff, "replay": cmd_replay, "stages": cmd_stages}
 
 

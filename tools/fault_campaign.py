@@ -10,7 +10,8 @@ A pristine cache of the tiny env (scene, explore, episodes, oracle targets at 64
 * **mutations**: per artefact kind (``scene``, ``explore``, ``episodes``), ``--cases`` seeded mutations of its
   cached files (bit flips, truncations, dropped, duplicated or swapped MCAP records and chunks, sidecar flips and
   truncations; a mutation that leaves the bytes unchanged is drawn again). Each goes through ``pipeline diff``
-  (mutated against pristine) and, for kinds with a cheap consumer (``scene`` -> ``episodes``, ``episodes`` ->
+  (mutated against pristine), once inside the cache and once copied out of it (no manifest to check against),
+  and, for kinds with a cheap consumer (``scene`` -> ``episodes``, ``episodes`` ->
   oracle ``targets``), ``--stage-cases`` of them through ``pipeline run CONSUMER --force CONSUMER``. Outcomes:
 
   - *clean*: ``diff`` exits 2 with one line naming the file; a run either exits 2 with one line naming the file
@@ -193,6 +194,14 @@ def one_line_naming(err: str, names: list[str]) -> bool:
     return len(lines) == 1 and "Traceback" not in err and any(n in lines[0] for n in names)
 
 
+def _diff_outcome(rc: int | None, err: str, names: list[str]) -> str:
+    if rc is None or "Traceback" in err:
+        return "traceback"
+    if rc == 2:
+        return "clean" if one_line_naming(err, names) else "crash"
+    return "accepted" if rc in (0, 1) else "crash"
+
+
 def build_pristine(work: Path) -> Path:
     p = work / "pristine"
     if not (p / "objects").is_dir() or len(objects(p)) < 4:
@@ -214,7 +223,7 @@ def run_mutations(work: Path, pristine: Path, cases: int, stage_cases: int, seed
     for kind in KINDS:
         src = pobj[kind]
         mcap_name = f"{kind}.mcap"
-        counts: dict[str, Counter[str]] = {"diff": Counter(), "stage": Counter()}
+        counts: dict[str, Counter[str]] = {"diff": Counter(), "loose": Counter(), "stage": Counter()}
         by_mut: dict[str, Counter[str]] = {}
         examples: dict[str, str] = {}
         wc = work / "w"
@@ -226,18 +235,22 @@ def run_mutations(work: Path, pristine: Path, cases: int, stage_cases: int, seed
             d = wc / src.relative_to(pristine)
             (d / name).write_bytes(new)
             rc, _out, err = cli(["diff", str(d / mcap_name), str(src / mcap_name), "--cache", str(wc)])
-            if rc is None or "Traceback" in err:
-                oc = "traceback"
-            elif rc == 2:
-                oc = "clean" if one_line_naming(err, [str(d), d.name, mcap_name]) else "crash"
-            elif rc in (0, 1):
-                oc = "accepted"
-            else:
-                oc = "crash"
+            oc = _diff_outcome(rc, err, [str(d), d.name, mcap_name])
             counts["diff"][oc] += 1
             by_mut.setdefault(m, Counter())[f"diff:{oc}"] += 1
             if oc != "clean":
                 examples.setdefault(f"diff:{oc}", f"{m} {name}: rc={rc} {err.strip().splitlines()[-1:] }")
+            # the same file outside any cache (no manifest: only the MCAP's own CRCs and the sidecar digests)
+            loose = work / "loose"
+            shutil.rmtree(loose, ignore_errors=True)
+            shutil.copytree(d, loose)
+            (loose / "manifest.json").unlink()
+            rc, _out, err = cli(["diff", str(loose / mcap_name), str(src / mcap_name)])
+            oc = _diff_outcome(rc, err, [str(loose), mcap_name, name])
+            counts["loose"][oc] += 1
+            by_mut[m][f"loose:{oc}"] += 1
+            if oc != "clean":
+                examples.setdefault(f"loose:{oc}", f"{m} {name}: rc={rc} {err.strip().splitlines()[-1:] }")
             if kind not in CONSUMER or case >= stage_cases:
                 continue
             # stage: the consumer forced to run on the (cached, corrupt) input
@@ -263,10 +276,12 @@ def run_mutations(work: Path, pristine: Path, cases: int, stage_cases: int, seed
             by_mut[m][f"stage:{oc}"] += 1
             if oc != "clean":
                 examples.setdefault(f"stage:{oc}", f"{m} {name}: rc={rc} {err.strip().splitlines()[-1:]}")
-        for path in ("diff", "stage"):
+        for path in ("diff", "loose", "stage"):
             c = counts[path]
             if sum(c.values()):
-                rows.append({"part": f"mutations/{path}", "kind": kind, "tried": sum(c.values()),
+                part = {"diff": "diff (in the cache)", "loose": "diff (file outside a cache)",
+                        "stage": f"run {CONSUMER.get(kind, ('',))[0]} --force"}[path]
+                rows.append({"part": part, "kind": kind, "tried": sum(c.values()),
                              **{o: c[o] for o in OUTCOMES}})
         print(f"[{kind}] by mutation: " + json.dumps({k: dict(v) for k, v in sorted(by_mut.items())}),
               file=sys.stderr)

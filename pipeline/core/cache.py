@@ -6,9 +6,13 @@ Layout under the cache root (default ``.pipeline/``, or ``--cache DIR`` / ``GSPL
     staging/<key>.<pid>.<rand>/   work in progress; never read; removed on failure, swept by ``gc``
     locks/<key>.lock              per-key file lock (a concurrent run of the same stage waits)
     refs/<stage>.json             key components of the latest run of each stage (for ``--dry-run`` reasons)
+    verified/<key>.json           size and mtime of each file when it last matched its manifest (verify-on-read)
+    quarantine/<key>.<time>/      entries that failed verification, moved aside with a ``reason.txt``
 
 An artefact directory becomes visible only by an atomic ``rename`` of a complete staging directory whose
-manifest is already inside, so a killed process never leaves a visible half-written artefact.
+manifest is already inside, so a killed process never leaves a visible half-written artefact. An entry is
+checked against its manifest whenever it is used (:meth:`Cache.lookup_verified`); one that fails is quarantined
+and the runner computes it again.
 """
 
 from __future__ import annotations
@@ -17,12 +21,14 @@ import json
 import os
 import secrets
 import shutil
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from filelock import FileLock
 
+from pipeline.core import integrity
 from pipeline.core.stage import Artefact
 
 MANIFEST = "manifest.json"
@@ -50,6 +56,7 @@ class Cache:
         self.staging_root = self.root / "staging"
         self.locks = self.root / "locks"
         self.refs = self.root / "refs"
+        self.quarantine_root = self.root / "quarantine"
         for d in (self.objects, self.staging_root, self.locks, self.refs):
             d.mkdir(parents=True, exist_ok=True)
 
@@ -62,8 +69,54 @@ class Cache:
         mf = d / MANIFEST
         if not mf.is_file():
             return None
-        manifest = json.loads(mf.read_text())
-        return Artefact(stage=manifest["stage"], key=key, dir=d, manifest=manifest)
+        try:
+            manifest = json.loads(mf.read_text())
+            return Artefact(stage=manifest["stage"], key=key, dir=d, manifest=manifest)
+        except (OSError, ValueError, KeyError, TypeError):
+            return Artefact(stage="?", key=key, dir=d, manifest={"files": None})
+
+    def problem(self, art: Artefact, full: bool = False) -> str | None:
+        """Why a published entry cannot be used (its files against its manifest), or None when it verifies."""
+        files = art.manifest.get("files")
+        if not isinstance(files, dict) or "artefact_name" not in art.manifest:
+            return "manifest.json is unreadable or incomplete"
+        return integrity.check_files(art.dir, files, full=full)
+
+    def lookup_verified(self, key: str, full: bool = False) -> tuple[Artefact | None, str | None]:
+        """The published artefact of ``key`` if it verifies; a failing one is quarantined.
+
+        Returns:
+            ``(artefact, None)``, ``(None, None)`` when not cached, or ``(None, message)`` when the entry was
+            corrupt and has been moved to ``quarantine/`` (the message says which file and where it went).
+        """
+        art = self.lookup(key)
+        if art is None:
+            return None, None
+        why = self.problem(art, full=full)
+        if why is None:
+            return art, None
+        dest = self.quarantine(key, why)
+        return None, f"cache entry {art.stage} {key[:12]} is corrupt ({why}); quarantined to {dest}"
+
+    def quarantine(self, key: str, reason: str) -> Path:
+        """Move a published entry aside (``quarantine/<key>.<time>/`` with ``reason.txt``); returns where."""
+        d = self.object_dir(key)
+        self.quarantine_root.mkdir(parents=True, exist_ok=True)
+        dest = self.quarantine_root / f"{key}.{time.strftime('%Y%m%dT%H%M%S')}.{secrets.token_hex(2)}"
+        try:
+            os.rename(d, dest)
+        except FileNotFoundError:  # another process quarantined or replaced it first
+            return dest
+        integrity.forget(d)
+        (dest / "reason.txt").write_text(reason + "\n")
+        _fsync_dir(d.parent)
+        return dest
+
+    def quarantined(self) -> list[Path]:
+        """Quarantined entries, oldest first."""
+        if not self.quarantine_root.is_dir():
+            return []
+        return sorted((p for p in self.quarantine_root.iterdir() if p.is_dir()), key=lambda p: p.stat().st_mtime)
 
     def lock(self, key: str) -> FileLock:
         return FileLock(str(self.locks / f"{key}.lock"))
@@ -89,6 +142,7 @@ class Cache:
             shutil.rmtree(trash, ignore_errors=True)
         os.rename(staging, final)
         _fsync_dir(final.parent)
+        integrity.remember(final, manifest.get("files", {}))
         return Artefact(stage=manifest["stage"], key=key, dir=final, manifest=manifest)
 
     def discard(self, staging: Path) -> None:
@@ -111,6 +165,7 @@ class Cache:
 
     def remove(self, key: str) -> None:
         d = self.object_dir(key)
+        integrity.forget(d)
         if d.exists():
             trash = self.staging_root / f"trash.{key}.{secrets.token_hex(4)}"
             os.rename(d, trash)

@@ -74,6 +74,8 @@ class RayExecutor:
             if address:
                 kwargs["address"] = address
             else:
+                # No dashboard. Ray's own gRPC ports cannot be bound to loopback (Ray resolves 127.0.0.1 to the
+                # node's address); Ray 2.61 protects them with token authentication, which stays on.
                 kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
             ray.init(**kwargs)
         self._cpus = cpus_per_stage

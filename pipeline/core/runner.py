@@ -86,14 +86,20 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
     Returns:
         ``{"ok": True, "key", "hit", "seconds"}`` or ``{"ok": False, "error", "exit_code", "traceback"}``.
     """
+    inputs: dict[str, Artefact] = {}
+    cache: Cache | None = None
     try:
         load_stages(tuple(job.get("plugins", ())))
         cache = Cache(job["cache"])
         spec = get_stage(job["stage"])
         cfg, _ = build_config(spec.config, spec.name, job["config"])
-        inputs: dict[str, Artefact] = {}
+        full = bool(job.get("verify"))
         for name, key in job["inputs"].items():
-            art = cache.lookup(key)
+            art, why = cache.lookup_verified(key, full=full)
+            if why is not None:
+                log(f"warning: {why}")
+                return {"ok": False, "error": f"stage '{job['stage']}': input '{name}': {why}", "exit_code": 2,
+                        "requeue": [name], "traceback": ""}
             if art is None:
                 raise InputError(f"input '{name}' ({key[:12]}) vanished from the cache {cache.root}")
             inputs[name] = art
@@ -101,7 +107,9 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
         key = cache_key(comps)
         with cache.lock(key):
             if not job.get("force"):
-                hit = cache.lookup(key)
+                hit, why = cache.lookup_verified(key, full=full)
+                if why is not None:
+                    log(f"warning: {why}; computing it again")
                 if hit is not None:
                     return {"ok": True, "key": key, "hit": True, "seconds": 0.0}
             t0 = time.time()
@@ -158,7 +166,12 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
     except PipelineError as e:
         code = e.exit_code
         msg = str(e) if isinstance(e, StageFailed) else f"stage '{job['stage']}': {e}"
-        return {"ok": False, "error": msg, "exit_code": code, "traceback": traceback.format_exc()}
+        out = {"ok": False, "error": msg, "exit_code": code, "traceback": traceback.format_exc()}
+        if isinstance(e, InputError):
+            bad = _corrupt_inputs(cache, inputs, str(e))
+            if bad:
+                out["requeue"] = bad
+        return out
     except ValueError as e:
         # Our libraries raise ValueError subclasses for bad input or impossible settings: exit code 2.
         own = type(e).__module__.startswith("pipeline.")
@@ -175,6 +188,19 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
             "exit_code": 1,
             "traceback": traceback.format_exc(),
         }
+
+
+def _corrupt_inputs(cache: Cache | None, inputs: Mapping[str, Artefact], error: str) -> list[str]:
+    """Inputs named in a stage's read error whose files no longer match their manifests (bit rot that kept size
+    and mtime: the reader's CRCs caught it); they are quarantined so that the runner recomputes them."""
+    bad = []
+    for name, art in inputs.items():
+        if cache is not None and (str(art.dir) in error or art.key in error) and cache.problem(art, full=True):
+            why = cache.problem(art, full=True) or ""
+            log(f"warning: input '{name}' {art.stage} {art.key[:12]} is corrupt ({why}); quarantined to "
+                f"{cache.quarantine(art.key, why)}")
+            bad.append(name)
+    return bad
 
 
 @dataclass
@@ -207,6 +233,7 @@ class Runner:
         force: stage names to recompute even when cached.
         keep_going: after a failure, go on with the branches that do not depend on it.
         plugins: plugin modules the workers must import.
+        verify: hash every file of every entry used (instead of trusting the size+mtime memo).
     """
 
     def __init__(
@@ -217,7 +244,9 @@ class Runner:
         keep_going: bool = False,
         plugins: tuple[str, ...] = (),
         verbose: bool = True,
+        verify: bool = False,
     ) -> None:
+        self.verify = verify
         self.cache = cache
         self.executor = executor
         self.force = set(force or ())
@@ -233,6 +262,7 @@ class Runner:
             "inputs": {name: done[id(child)].key for name, child in node.inputs.items()},
             "force": node.name in self.force,
             "plugins": list(self.plugins),
+            "verify": self.verify,
         }
 
     def plan(self, root: Node) -> list[PlanItem]:
@@ -271,6 +301,7 @@ class Runner:
         pending = list(order)
         running: dict[Future[dict[str, Any]], Node] = {}
         blocked: set[int] = set()
+        requeued: set[int] = set()
         while pending or running:
             for node in list(pending):
                 if id(node) in blocked:
@@ -296,6 +327,15 @@ class Runner:
                     else:
                         report.executed.append(node.name)
                         self._say(f"[done]   {node.name} {res['key'][:12]} ({res['seconds']:.1f} s)")
+                elif res.get("requeue") and id(node) not in requeued:
+                    # A corrupt input was quarantined: compute it again, then this node.
+                    requeued.add(id(node))
+                    for name in res["requeue"]:
+                        child = node.inputs[name]
+                        done.pop(id(child), None)
+                        if all(n is not child for n in pending):
+                            pending.insert(0, child)
+                    pending.append(node)
                 else:
                     report.failures.append((node.name, res["error"], int(res["exit_code"])))
                     if os.environ.get("GSPLATVNM_TRACEBACK"):

@@ -7,27 +7,31 @@ Rerun decode them without our code), zstd-compressed chunks, and metadata record
 * ``sidecar.<name>``: a large blob stored next to the MCAP (``path`` relative to the MCAP's folder, ``sha256``,
   ``bytes``, ``media_type``).
 
-Readers validate on open: the file must be a complete MCAP, the required topics present with the expected
-schema names; otherwise :class:`~pipeline.errors.InputError` names the file and topic.
+Readers validate on open: a file inside a published cache entry must match its manifest (size and sha256, see
+:mod:`pipeline.core.integrity`); the file must be a complete MCAP whose summary CRC and data-section CRC hold;
+the required topics must be present with the expected schema names. Messages are read with chunk CRCs checked.
+Any failure, whatever the decoder raised (zstd, lz4, CRC, protobuf, a damaged record), is one
+:class:`~pipeline.errors.InputError` that names the file and topic.
 """
 
 from __future__ import annotations
 
 import json
 import struct
+import zlib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, TypeVar
 
-from google.protobuf.message import DecodeError, Message
+from google.protobuf.message import Message
 from google.protobuf.timestamp_pb2 import Timestamp
-from mcap.exceptions import McapError
 from mcap.reader import McapReader as _RawReader
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from pipeline.core.hashing import sha256_file
+from pipeline.core.integrity import check_path
 from pipeline.errors import InputError
 from pipeline.io.schemas import file_descriptor_set, message_class
 
@@ -35,6 +39,9 @@ M = TypeVar("M", bound=Message)
 
 ARTEFACT_METADATA = "gsplatvnm.artefact"
 SIDECAR_PREFIX = "sidecar."
+_FOOTER_BYTES = 1 + 8 + 8 + 8 + 4 + 8  # footer record (opcode, length, 2 offsets, crc) + closing magic
+_DATA_END_BYTES = 1 + 8 + 4  # DataEnd record: opcode, length, data-section crc
+_OP_FOOTER, _OP_DATA_END = 0x02, 0x0F
 
 
 def timestamp(t_ns: int) -> Timestamp:
@@ -63,7 +70,8 @@ class McapWriter:
     def __init__(self, path: Path, metadata: Mapping[str, Any] | None = None, chunk_size: int = 1 << 20) -> None:
         self.path = Path(path)
         self._f: IO[bytes] = open(self.path, "wb")
-        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_crcs=True,
+                         enable_data_crcs=True)
         self._w.start(profile="", library="gsplatvnm")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}
@@ -169,13 +177,17 @@ class McapReader:
         self.path = Path(path)
         if not self.path.is_file():
             raise InputError(f"{self.path}: file not found")
+        why = check_path(self.path)
+        if why is not None:
+            raise InputError(f"{self.path}: corrupt cache entry: {why} (`pipeline verify --repair` quarantines it)")
         self._f: IO[bytes] = open(self.path, "rb")
         try:
-            self._r: _RawReader = make_reader(self._f)
+            _check_crcs(self._f)
+            self._r: _RawReader = make_reader(self._f, validate_crcs=True)
             summary = self._r.get_summary()
-        except (McapError, struct.error, ValueError, EOFError, OSError) as e:
+        except Exception as e:  # noqa: BLE001 - whatever the decoder raised: one line naming the file
             self._f.close()
-            raise InputError(f"{self.path}: truncated or corrupt MCAP ({type(e).__name__}: {e})") from None
+            raise InputError(f"{self.path}: truncated or corrupt MCAP ({_why(e)})") from None
         if summary is None:
             self._f.close()
             raise InputError(f"{self.path}: truncated or incomplete MCAP (no summary section)")
@@ -219,8 +231,10 @@ class McapReader:
                 msg = cls()
                 msg.ParseFromString(m.data)
                 yield m.log_time, msg
-        except (McapError, DecodeError, struct.error, ValueError, EOFError) as e:
-            raise InputError(f"{self.path}: topic '{topic}': corrupt data ({type(e).__name__}: {e})") from None
+        except InputError:
+            raise
+        except Exception as e:  # noqa: BLE001 - zstd/lz4, CRC, protobuf, a damaged record: one line
+            raise InputError(f"{self.path}: topic '{topic}': corrupt data ({_why(e)})") from None
 
     def read_all(self, topic: str, cls: type[M]) -> list[M]:
         """All messages of a topic as a list, checked to be of class ``cls``."""
@@ -241,8 +255,8 @@ class McapReader:
         """All metadata records by name."""
         try:
             return {rec.name: dict(rec.metadata) for rec in self._r.iter_metadata()}
-        except (McapError, struct.error, ValueError) as e:
-            raise InputError(f"{self.path}: corrupt metadata ({e})") from None
+        except Exception as e:  # noqa: BLE001 - one line naming the file
+            raise InputError(f"{self.path}: corrupt metadata ({_why(e)})") from None
 
     def artefact_info(self) -> dict[str, Any]:
         """The decoded ``gsplatvnm.artefact`` record (JSON values decoded)."""
@@ -275,4 +289,57 @@ class McapReader:
         return p
 
     def attachments(self) -> dict[str, bytes]:
-        return {a.name: a.data for a in self._r.iter_attachments()}
+        try:
+            return {a.name: a.data for a in self._r.iter_attachments()}
+        except Exception as e:  # noqa: BLE001 - one line naming the file
+            raise InputError(f"{self.path}: corrupt attachment ({_why(e)})") from None
+
+
+def _why(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
+
+
+def _check_crcs(f: IO[bytes]) -> None:
+    """Check the footer's summary CRC and the DataEnd record's data-section CRC (where written, i.e. non-zero).
+
+    Chunk CRCs only cover the messages; these two cover everything else (schemas, channels, indexes, statistics,
+    metadata records with the sidecar digests). Raises ValueError on a mismatch or a malformed tail.
+    """
+    f.seek(0, 2)
+    size = f.tell()
+    if size < 8 + _FOOTER_BYTES:
+        raise ValueError(f"{size} B is too short for an MCAP file")
+    footer_at = size - _FOOTER_BYTES
+    f.seek(footer_at)
+    tail = f.read(_FOOTER_BYTES)
+    if tail[0] != _OP_FOOTER:
+        raise ValueError("no footer record at the end of the file")
+    summary_start, _offsets, summary_crc = struct.unpack_from("<QQI", tail, 9)
+    if not 8 <= summary_start <= footer_at and summary_start != 0:
+        raise ValueError(f"footer points at summary offset {summary_start} outside the file")
+    crc_end = footer_at + 1 + 8 + 8 + 8  # up to and including summary_offset_start
+    if summary_crc != 0 and summary_start != 0:
+        f.seek(summary_start)
+        if zlib.crc32(f.read(crc_end - summary_start)) != summary_crc:
+            raise ValueError("summary section CRC mismatch")
+    data_end_at = (summary_start if summary_start else footer_at) - _DATA_END_BYTES
+    if data_end_at < 8:
+        raise ValueError("no DataEnd record")
+    f.seek(data_end_at)
+    rec = f.read(_DATA_END_BYTES)
+    if rec[0] != _OP_DATA_END:
+        raise ValueError("no DataEnd record before the summary section")
+    (data_crc,) = struct.unpack_from("<I", rec, 9)
+    if data_crc != 0:
+        f.seek(0)
+        crc, left = 0, data_end_at
+        while left > 0:
+            block = f.read(min(left, 1 << 20))
+            if not block:
+                raise ValueError("file ends inside the data section")
+            crc = zlib.crc32(block, crc)
+            left -= len(block)
+        if crc != data_crc:
+            raise ValueError("data section CRC mismatch")
+    f.seek(0)

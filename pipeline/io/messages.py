@@ -23,6 +23,7 @@ from foxglove_schemas_protobuf.Vector2_pb2 import Vector2
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from numpy.typing import NDArray
 
+from pipeline.errors import InputError
 from pipeline.geometry import matrix_from_quat_xyzw, quat_xyzw_from_matrix
 from pipeline.io.mcap_io import timestamp
 
@@ -45,11 +46,19 @@ def encode_jpeg(rgb: NDArray[np.uint8], quality: int = 95) -> bytes:
 
 
 def decode_image(msg: CompressedImage) -> NDArray[np.uint8]:
-    """(H, W, 3) uint8 RGB of a CompressedImage (png or jpeg)."""
+    """(H, W, 3) uint8 RGB of a CompressedImage (png or jpeg).
+
+    Raises:
+        InputError: the bytes do not decode as an image (names the frame and format).
+    """
     from PIL import Image
 
-    with Image.open(io.BytesIO(msg.data)) as im:
-        return np.array(im.convert("RGB"))
+    try:
+        with Image.open(io.BytesIO(msg.data)) as im:
+            return np.array(im.convert("RGB"))
+    except Exception as e:  # noqa: BLE001 - PIL raises many kinds on damaged data: one line
+        raise InputError(f"image {msg.frame_id!r} ({msg.format or 'no format'}, {len(msg.data)} B) does not decode: "
+                         f"{type(e).__name__}: {str(e).strip()[:120]}") from None
 
 
 def compressed_image(data: bytes, fmt: str, t_ns: int, frame_id: str) -> CompressedImage:
@@ -66,7 +75,9 @@ def raw_depth(depth: NDArray[np.float32], t_ns: int, frame_id: str) -> RawImage:
 
 def decode_depth(msg: RawImage) -> NDArray[np.float32]:
     if msg.encoding != "32FC1":
-        raise ValueError(f"depth image encoding {msg.encoding!r}, expected 32FC1")
+        raise InputError(f"depth image {msg.frame_id!r}: encoding {msg.encoding!r}, expected 32FC1")
+    if len(msg.data) != 4 * msg.width * msg.height:
+        raise InputError(f"depth image {msg.frame_id!r}: {len(msg.data)} B for {msg.width}x{msg.height} 32FC1")
     return np.frombuffer(msg.data, dtype="<f4").reshape(msg.height, msg.width).copy()
 
 

@@ -70,7 +70,7 @@ class RolloutConfig(CameraFields):
     replan_max: gsplatvnm-replan: re-plans per episode at most (each is one pose search in the splat).
     advance_min_m: odometry gate of the closest node (:class:`pipeline.vnm.navigate.NavigatorConfig`): it
         moves forward only after the robot has driven this far by its wheel odometry since it last did
-        (0: off, NoMaD's rule).
+        (0: off, NoMaD's rule; 0.25 lowered val SR from 0.70 to 0.42, datasets/results/dagger-2026-12-17).
     localization: vnm (the distance head picks the closest node, as deployed) | truth (a diagnostic for the
         world-frame targets of oracle / splat-oracle: the closest node is the target nearest the robot's true
         position and the subgoal the one after it, so that the action head is measured alone).

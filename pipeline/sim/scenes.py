@@ -384,7 +384,8 @@ def _rect_poly(r: tuple[float, float, float, float]) -> list[list[float]]:
     return [[x0, y0], [x1, y0], [x1, y1], [x0, y1]]
 
 
-def build_scene(env: str, seed: int | None = None, definitions_dir: Path | None = None) -> Scene:
+def build_scene(env: str, seed: int | None = None, definitions_dir: Path | None = None,
+                floor_z: float | None = None, up_axis: str = "auto") -> Scene:
     """Build a scene from an env name or a mesh path.
 
     Args:
@@ -392,6 +393,7 @@ def build_scene(env: str, seed: int | None = None, definitions_dir: Path | None 
         seed: overrides the definition's seed (furniture and textures change, the room layout does not,
             except for ``train-<k>`` whose layout also derives from its seed base). Ignored for meshes.
         definitions_dir: folder of the TOML definitions (default ``datasets/scenes``).
+        floor_z, up_axis: meshes only (:func:`load_mesh_scene`).
 
     Returns:
         The scene; the same (env, seed) always gives identical arrays.
@@ -401,7 +403,7 @@ def build_scene(env: str, seed: int | None = None, definitions_dir: Path | None 
         SceneFileError: unreadable mesh file.
     """
     if env.lower().endswith(MESH_SUFFIXES):
-        return load_mesh_scene(Path(env))
+        return load_mesh_scene(Path(env), floor_z=floor_z, up_axis=up_axis)
     d = load_definition(env, definitions_dir)
     s = d.seed if seed is None else int(seed)
     rooms = {r.name: r for r in d.rooms}
@@ -515,23 +517,84 @@ def _ensure_connected(
 
 
 # ---------------------------------------------------------------------- user meshes
-def load_mesh_scene(path: Path) -> Scene:
+UP_AXES = ("auto", "z", "y")
+FLOOR_BIN_M = 0.05
+
+
+def find_floor(V: NDArray[np.float64], T: NDArray[np.int32], min_headroom: float = 0.5
+               ) -> tuple[float, float, list[str]]:
+    """The height of the surface a robot stands on, in a z-up mesh.
+
+    Candidates are upward-facing triangles, grouped in 5 cm height bins by area. Only area with free space of at
+    least ``min_headroom`` above it counts (a ray cast straight up from the triangle), so the top of a wall or
+    the top of a slab under another slab is never a floor; the floor is the **lowest** bin whose free area is at
+    least a quarter of the largest one. A closed-box flat (floor slab, walls, ceiling slab, as CAD and BIM exports
+    come) thus stands on its floor slab's top, not on the ceiling's top, although the ceiling's top plus the
+    walls' tops is the larger area.
+
+    Args:
+        V: (N, 3) vertices, z up.
+        T: (M, 3) triangles.
+        min_headroom: free height (m) above a floor.
+
+    Returns:
+        (floor z, floor area m2, warnings) - the warnings say when no surface qualified.
+    """
+    import open3d as o3d
+
+    p = V[T]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    area = 0.5 * np.linalg.norm(n, axis=1)
+    up = n[:, 2] > 0.9 * 2 * np.maximum(area, 1e-12)
+    if not up.any():
+        return float(V[:, 2].min()), 0.0, ["no upward-facing surface: the floor is put at the lowest vertex"]
+    zc = p[:, :, 2].mean(axis=1)
+    idx = np.flatnonzero(up)
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.core.Tensor.from_numpy(np.ascontiguousarray(V, np.float32)),
+                     o3d.core.Tensor.from_numpy(np.ascontiguousarray(T, np.uint32)))
+    origin = p[idx].mean(axis=1) + np.array([0.0, 0.0, 1e-3])
+    rays = np.concatenate([origin, np.tile([0.0, 0.0, 1.0], (len(idx), 1))], axis=1).astype(np.float32)
+    t_hit = rs.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy()
+    free = t_hit >= min_headroom  # inf where nothing is above
+    warnings: list[str] = []
+    z0 = float(zc[idx].min())
+    bins = np.floor((zc[idx] - z0) / FLOOR_BIN_M).astype(np.int64)
+    if not (area[idx] * free).any():
+        warnings.append(f"no upward-facing surface has {min_headroom} m of free space above it; the floor is "
+                        "the largest upward-facing area")
+        free = np.ones_like(free)
+    w_free = np.bincount(bins, weights=area[idx] * free)
+    b = int(np.flatnonzero(w_free >= 0.25 * w_free.max())[0])
+    sel = idx[(bins == b) & free]
+    floor_z = float(np.average(zc[sel], weights=area[sel] + 1e-12))
+    return floor_z, float(area[sel].sum()), warnings
+
+
+def load_mesh_scene(path: Path, floor_z: float | None = None, up_axis: str = "auto") -> Scene:
     """Load a user mesh (``.glb/.gltf/.obj/.ply``, vertex colours and/or textures) as a scene.
 
-    glTF files are rotated from y-up to z-up. The floor (largest upward-facing area, by height) is moved to
-    z = 0. Textures of several materials are stacked into one atlas; texture coordinates wrap.
+    The mesh is turned z-up (``up_axis``: ``auto`` is y-up for glTF, z-up otherwise) and its floor
+    (:func:`find_floor`, or ``floor_z`` in the turned mesh's frame) moved to z = 0. Textures of several materials
+    are stacked into one atlas; texture coordinates wrap. ``info['warnings']`` lists what looks wrong (no floor
+    found, nothing above the camera).
 
     Args:
         path: the mesh file.
+        floor_z: the floor's height (m, after turning z-up) instead of finding it.
+        up_axis: ``auto`` | ``z`` | ``y``.
 
     Returns:
         The scene (``info['source'] = 'mesh:<file name>'``).
 
     Raises:
         SceneFileError: missing/unreadable file or a mesh without triangles.
+        ValueError: an unknown ``up_axis``.
     """
     import open3d as o3d
 
+    if up_axis not in UP_AXES:
+        raise ValueError(f"up_axis must be one of {', '.join(UP_AXES)}, got {up_axis!r}")
     if not path.is_file():
         raise SceneFileError(f"{path}: mesh file not found")
     mesh = o3d.io.read_triangle_mesh(path, enable_post_processing=False)
@@ -539,24 +602,20 @@ def load_mesh_scene(path: Path) -> Scene:
         raise SceneFileError(f"{path}: no triangles (unsupported or corrupt mesh)")
     V = np.asarray(mesh.vertices, dtype=np.float64)
     T = np.asarray(mesh.triangles, dtype=np.int32)
-    if path.suffix.lower() in (".glb", ".gltf"):
+    y_up = up_axis == "y" or (up_axis == "auto" and path.suffix.lower() in (".glb", ".gltf"))
+    if y_up:
         V = np.stack([V[:, 0], -V[:, 2], V[:, 1]], axis=1)
-    # Floor height: area-weighted histogram of upward-facing triangle heights, take the heaviest 5 cm bin.
-    p = V[T]
-    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    area = 0.5 * np.linalg.norm(n, axis=1)
-    up = n[:, 2] > 0.9 * 2 * np.maximum(area, 1e-12)
-    zc = p[:, :, 2].mean(axis=1)
-    if up.any():
-        bins = np.floor((zc[up] - zc[up].min()) / 0.05).astype(np.int64)
-        w = np.bincount(bins, weights=area[up])
-        floor_z = float(zc[up].min() + (np.argmax(w) + 0.5) * 0.05)
-        floor_sel = up & (np.abs(zc - floor_z) < 0.05)
-        floor_z = float(np.average(zc[floor_sel], weights=area[floor_sel] + 1e-12))
-        floor_area = float(area[floor_sel].sum())
+    if floor_z is None:
+        floor_z, floor_area, warnings = find_floor(V, T)
     else:
-        floor_z, floor_area = float(V[:, 2].min()), 0.0
+        near = np.abs(V[T][:, :, 2].mean(axis=1) - floor_z) < FLOOR_BIN_M
+        pt = V[T[near]]
+        floor_area = float(0.5 * np.linalg.norm(np.cross(pt[:, 1] - pt[:, 0], pt[:, 2] - pt[:, 0]), axis=1).sum())
+        warnings = []
     V[:, 2] -= floor_z
+    if V[:, 2].max() < 0.5:
+        warnings.append(f"nothing rises more than {V[:, 2].max():.2f} m above the floor: the camera would see "
+                        "no walls (wrong up axis or floor? set scene.up_axis / scene.floor_z)")
     nT = len(T)
     vcol = (
         np.clip(np.asarray(mesh.vertex_colors) * 255.0 + 0.5, 0, 255).astype(np.uint8)
@@ -620,6 +679,7 @@ def load_mesh_scene(path: Path) -> Scene:
         "furniture": [],
         "no_explore": [],
         "wall_height": round(float(V[:, 2].max()), 6),
+        "warnings": warnings,
     }
     return Scene(path.stem, V.astype(np.float32), T, tri_uv, tri_chart, charts, atlas, vcol, True, info)
 

@@ -96,6 +96,9 @@ def explore_stage(ctx: StageContext, cfg: ExploreStageConfig) -> None:
                              ExploreConfig(db_size=cfg.db_size, seed=cfg.seed, initial_spin=cfg.initial_spin))
         for fr in frames:
             t = seconds_to_ns(fr.t)
+            if fr.index == 0 and not np.isfinite(fr.depth[: fr.depth.shape[0] // 2]).any():
+                ctx.log(f"warning: scene {scene.name}: no wall in the first frame (nothing above the horizon is "
+                        "hit: the camera is above the scene; for a mesh check scene.up_axis / scene.floor_z)")
             w.write("/camera/image", fx.compressed_image(encode(fr.rgb), cfg.image_format, t, "camera"), t)
             if cfg.depth:
                 w.write("/camera/depth", fx.raw_depth(fr.depth, t, "camera"), t)

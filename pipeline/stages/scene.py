@@ -21,16 +21,27 @@ class SceneConfig:
     scene_seed: overrides the definition's seed (furniture and textures); None keeps it.
     robot_radius: robot radius (m) the traversability grid is inflated by.
     grid_resolution: cell size of the grid (m).
+    floor_z: meshes: the floor's height (m, in the mesh's frame once turned z-up) instead of finding it (the
+        lowest large upward-facing surface with free space above it).
+    up_axis: meshes: auto (y for glTF, z otherwise) | z | y.
     """
 
     env: str = "small"
     scene_seed: int | None = None
     robot_radius: float = 0.18
     grid_resolution: float = 0.05
+    floor_z: float | None = None
+    up_axis: str = "auto"
 
     def __post_init__(self) -> None:
+        from pipeline.sim.scenes import UP_AXES
+
         check_range("scene", "robot_radius", self.robot_radius, 0.01, 1.0)
         check_range("scene", "grid_resolution", self.grid_resolution, 0.005, 0.5)
+        if self.up_axis not in UP_AXES:
+            raise ConfigError(f"scene.up_axis: {self.up_axis!r} is not one of {', '.join(UP_AXES)}")
+        if (self.floor_z is not None or self.up_axis != "auto") and not is_mesh_path(self.env):
+            raise ConfigError(f"scene.floor_z / scene.up_axis apply to mesh files only, not env {self.env!r}")
         if not is_mesh_path(self.env):
             from pipeline.sim.scenes import load_definition
 
@@ -46,7 +57,9 @@ class SceneConfig:
 def scene_stage(ctx: StageContext, cfg: SceneConfig) -> None:
     from pipeline.sim.scenes import build_scene
 
-    scene = build_scene(cfg.env, cfg.scene_seed)
+    scene = build_scene(cfg.env, cfg.scene_seed, floor_z=cfg.floor_z, up_axis=cfg.up_axis)
+    for warning in scene.info.get("warnings", []):
+        ctx.log(f"warning: {cfg.env}: {warning}")
     paths = scene.save(ctx.path("scene/x").parent)
     grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
     meta = scene.metadata()

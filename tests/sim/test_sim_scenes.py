@@ -148,3 +148,53 @@ def test_user_mesh_textured_obj_orientation(tmp_path: Path) -> None:
 def test_missing_mesh_file_raises(tmp_path: Path) -> None:
     with pytest.raises(SceneFileError, match="not found"):
         build_scene(str(tmp_path / "nope.glb"))
+
+
+def _closed_box_flat() -> o3d.geometry.TriangleMesh:
+    """An L-shaped flat built of closed boxes, as CAD/BIM exports come: floor slab (top at z = 0), a ceiling slab
+    (2.5 .. 2.7 m) between walls that rise to its top; every box's normals point outwards. The ceiling's top plus
+    the walls' tops (2.7 m) is more upward-facing area than the floor's top."""
+    def box(x0: float, y0: float, z0: float, x1: float, y1: float, z1: float) -> o3d.geometry.TriangleMesh:
+        b = o3d.geometry.TriangleMesh.create_box(x1 - x0, y1 - y0, z1 - z0)
+        return b.translate((x0, y0, z0))
+
+    flat = o3d.geometry.TriangleMesh()
+    for z0, z1 in ((-0.2, 0.0), (2.5, 2.7)):  # floor and ceiling slabs over the L
+        flat += box(0, 0, z0, 6, 3, z1)
+        flat += box(0, 3, z0, 3, 6, z1)
+    t = 0.1
+    for w in ((0, 0, 6, t), (6 - t, 0, 6, 3), (3, 3 - t, 6, 3), (3 - t, 3, 3, 6), (0, 6 - t, 3, 6), (0, 0, t, 6)):
+        flat += box(w[0], w[1], 0.0, w[2], w[3], 2.7)
+    return flat
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply", ".gltf"])  # open3d cannot read back its own .glb
+def test_closed_box_flat_stands_on_its_floor_not_on_the_ceiling(tmp_path: Path, suffix: str) -> None:
+    flat = _closed_box_flat()
+    if suffix == ".gltf":  # glTF is y-up: write (x, z, -y) so that the loader's y-up turn gives the flat back
+        v = np.asarray(flat.vertices)
+        flat.vertices = o3d.utility.Vector3dVector(np.stack([v[:, 0], v[:, 2], -v[:, 1]], axis=1))
+    path = tmp_path / f"flat{suffix}"
+    assert o3d.io.write_triangle_mesh(str(path), flat)
+    scene = build_scene(str(path))
+    z = scene.vertices[:, 2]
+    assert z.min() == pytest.approx(-0.2, abs=1e-4) and z.max() == pytest.approx(2.7, abs=1e-4), (
+        f"floor put at the wrong slab: z range {z.min():.2f} .. {z.max():.2f}")
+    assert scene.metadata()["warnings"] == []
+    # The camera at 0.4 m sees a wall straight ahead, inside the flat (not the ceiling slab from above).
+    out = Renderer(scene, CameraConfig(width=32, height=18)).render_pose(1.5, 1.5, 0.0)
+    assert out.depth[9, 16] == pytest.approx(6 - 0.1 - 1.5, abs=1e-3)
+    # An explicit floor override and a wrong up axis are honoured, the latter with a warning.
+    moved = build_scene(str(path), floor_z=2.7)
+    assert moved.vertices[:, 2].max() == pytest.approx(0.0, abs=1e-4)
+    assert any("rises" in w for w in moved.metadata()["warnings"])
+
+
+def test_scene_overrides_are_checked() -> None:
+    from pipeline.errors import ConfigError
+    from pipeline.stages.scene import SceneConfig
+
+    with pytest.raises(ConfigError, match="scene.up_axis"):
+        SceneConfig(env="room.glb", up_axis="x")
+    with pytest.raises(ConfigError, match="mesh files only"):
+        SceneConfig(env="small", floor_z=0.3)

@@ -109,3 +109,20 @@ def test_user_mesh_as_env_and_its_content_in_the_key(tmp_path: Path, capsys: pyt
     assert main(["run", "explore", *args, "-n", "--cache", str(cache)]) == 0
     plan = capsys.readouterr().out
     assert "an external input file changed" in plan and plan.count("run ") == 2
+
+
+def test_a_mesh_standing_on_its_ceiling_warns_in_one_line_each(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    import open3d as o3d
+
+    from tests.sim.test_sim_scenes import _closed_box_flat
+
+    mesh = tmp_path / "flat.ply"
+    assert o3d.io.write_triangle_mesh(str(mesh), _closed_box_flat())
+    common = ["-p", f"env={mesh}", "-p", "db_size=2", "-p", "width=32", "-p", "height=18"]
+    assert main(["run", "explore", *common, "--cache", str(tmp_path / "a")]) == 0
+    assert "warning" not in capsys.readouterr().err, "the right way up, nothing to warn about"
+    # Forced onto the ceiling slab's top (as the old floor rule put it): both checks speak up.
+    assert main(["run", "explore", *common, "-p", "floor_z=2.7", "--cache", str(tmp_path / "b")]) == 0
+    warnings = [ln for ln in capsys.readouterr().err.splitlines() if "warning:" in ln]
+    assert any("rises" in w for w in warnings) and any("no wall in the first frame" in w for w in warnings)

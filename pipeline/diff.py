@@ -300,6 +300,13 @@ def diff_files(a: Path, b: Path, tol: Tolerance | None = None, max_messages: int
     except InputError:
         ra.close()
         raise
+    try:  # a sidecar is compared by its recorded digest: the file itself must match it
+        ra.verify_sidecars()
+        rb.verify_sidecars()
+    except InputError:
+        ra.close()
+        rb.close()
+        raise
     sa, sb = _schemas(ra), _schemas(rb)
     rows = []
     worst_frames = []

@@ -122,8 +122,8 @@ MUTATIONS = ("flip", "flip3", "truncate", "drop_record", "dup_record", "swap_rec
 def plan_mutation(art_dir: Path, mcap_name: str, case: int, seed: int) -> tuple[str, str, bytes]:
     """``(mutation, file name, new bytes)`` for case ``case``; never the unchanged bytes."""
     rng = np.random.default_rng([seed, case])
-    sidecars = sorted(p.name for p in art_dir.iterdir() if p.is_file() and p.name not in (mcap_name,
-                                                                                           "manifest.json"))
+    sidecars = sorted(p.relative_to(art_dir).as_posix() for p in art_dir.rglob("*")
+                      if p.is_file() and p.name not in (mcap_name, "manifest.json"))
     kinds = [m for m in MUTATIONS if sidecars or not m.startswith("sidecar")]
     for attempt in range(100):
         m = kinds[(case + attempt) % len(kinds)]
@@ -203,13 +203,13 @@ def _diff_outcome(rc: int | None, err: str, names: list[str]) -> str:
 
 
 def build_pristine(work: Path) -> Path:
+    """A fresh cache of the tiny chain with this code (never reused: its keys would be another code's)."""
     p = work / "pristine"
-    if not (p / "objects").is_dir() or len(objects(p)) < 4:
-        shutil.rmtree(p, ignore_errors=True)
-        for argv in (["run", "targets", *TARGETS], ["run", "explore", *TINY]):
-            rc, _, err = cli([*argv, "--cache", str(p)])
-            if rc != 0:
-                raise SystemExit(f"building the pristine cache failed: {err}")
+    shutil.rmtree(p, ignore_errors=True)
+    for argv in (["run", "targets", *TARGETS], ["run", "explore", *TINY]):
+        rc, _, err = cli([*argv, "--cache", str(p)])
+        if rc != 0:
+            raise SystemExit(f"building the pristine cache failed: {err}")
     return p
 
 
@@ -217,10 +217,11 @@ def build_pristine(work: Path) -> Path:
 # Parts of the campaign
 
 
-def run_mutations(work: Path, pristine: Path, cases: int, stage_cases: int, seed: int) -> list[dict[str, Any]]:
+def run_mutations(work: Path, pristine: Path, cases: int, stage_cases: int, seed: int,
+                  kinds: tuple[str, ...] = KINDS) -> list[dict[str, Any]]:
     rows = []
     pobj = objects(pristine)
-    for kind in KINDS:
+    for kind in kinds:
         src = pobj[kind]
         mcap_name = f"{kind}.mcap"
         counts: dict[str, Counter[str]] = {"diff": Counter(), "loose": Counter(), "stage": Counter()}
@@ -432,6 +433,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kills", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", default="mutations,kill,concurrent,enospc,ray")
+    ap.add_argument("--kinds", default=",".join(KINDS), help="artefact kinds to mutate")
     ap.add_argument("--work", type=Path, default=None, help="work folder (default: a temporary one)")
     ap.add_argument("--md", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -444,7 +446,8 @@ def main(argv: list[str] | None = None) -> int:
     pristine = build_pristine(work)
     rows: list[dict[str, Any]] = []
     if "mutations" in parts:
-        rows += run_mutations(work, pristine, args.cases, args.stage_cases, args.seed)
+        rows += run_mutations(work, pristine, args.cases, args.stage_cases, args.seed,
+                              tuple(args.kinds.split(",")))
     if "kill" in parts:
         rows += run_kills(work, pristine, args.kills, args.seed)
     if "concurrent" in parts:

@@ -124,11 +124,12 @@ def manifest_of(path: Path) -> dict[str, Any] | None:
 
 
 def check_path(path: Path, full: bool = False) -> str | None:
-    """Verify one file that sits in a published entry; None when it verifies or is not in an entry."""
+    """Verify the published entry a file sits in (all its files: the MCAP and its sidecars); None when it
+    verifies or the file is not in an entry."""
     man = manifest_of(path)
     if man is None:
         return None
     files = man.get("files")
     if not isinstance(files, dict) or path.name not in files:
         return f"{path.name}: its entry's manifest is unreadable or does not list it"
-    return check_files(path.parent, files, only=path.name, full=full)
+    return check_files(path.parent, files, full=full)

@@ -288,6 +288,15 @@ class McapReader:
             raise InputError(f"{self.path}: sidecar '{name}' ({p}) does not match its sha256")
         return p
 
+    def verify_sidecars(self) -> None:
+        """Check every sidecar file against the sha256 its metadata record gives.
+
+        Raises:
+            InputError: a sidecar missing or changed (named).
+        """
+        for name in sorted(self.sidecars()):
+            self.sidecar(name, verify=True)
+
     def attachments(self) -> dict[str, bytes]:
         try:
             return {a.name: a.data for a in self._r.iter_attachments()}

@@ -154,3 +154,21 @@ def test_diff_of_a_corrupt_cache_file_is_exit_2_naming_it(tmp_path: Path, capsys
     assert main(["diff", str(src), str(ref), "--cache", str(cache)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(src) in err[0] and "manifest" in err[0]
+
+
+def test_diff_checks_sidecar_files_against_their_digests(tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+        blob = tmp_path / d / "blob.bin"
+        blob.write_bytes(bytes(range(256)) * 4)
+        with McapWriter(tmp_path / d / "x.mcap") as w:
+            w.write("/fx/values", pb.Scalars(timestamp=timestamp(0), values={"v": 1.0}), 0)
+            w.add_sidecar("blob.bin", blob)
+    a, b = tmp_path / "a" / "x.mcap", tmp_path / "b" / "x.mcap"
+    assert main(["diff", str(a), str(b)]) == 0
+    _flip(tmp_path / "a" / "blob.bin", 100)  # the MCAP still records the old digest
+    capsys.readouterr()
+    assert main(["diff", str(a), str(b)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sidecar 'blob.bin'" in err[0] and "sha256" in err[0]

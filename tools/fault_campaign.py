@@ -11,8 +11,8 @@ A pristine cache of the tiny env (scene, explore, episodes, oracle targets at 64
   cached files (bit flips, truncations, dropped, duplicated or swapped MCAP records and chunks, sidecar flips and
   truncations; a mutation that leaves the bytes unchanged is drawn again). Each goes through ``pipeline diff``
   (mutated against pristine), once inside the cache and once copied out of it (no manifest to check against),
-  and, for kinds with a cheap consumer (``scene`` -> ``episodes``, ``episodes`` ->
-  oracle ``targets``), ``--stage-cases`` of them through ``pipeline run CONSUMER --force CONSUMER``. Outcomes:
+  and ``--stage-cases`` of them through ``pipeline run CONSUMER --force CONSUMER`` (``scene`` -> ``episodes``,
+  ``episodes`` -> oracle ``targets``, ``explore`` -> no-itg ``targets``, which reads the DB images). Outcomes:
 
   - *clean*: ``diff`` exits 2 with one line naming the file; a run either exits 2 with one line naming the file
     (nothing cached, no staging left) or exits 0 after recomputing the corrupt entry, its consumer's output equal
@@ -56,7 +56,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["-p", "env=tiny", "-p", "db_size=12", "-p", "width=64", "-p", "height=36", "-p", "trials=2"]
 TARGETS = [*TINY, "-p", "method=oracle"]
-CONSUMER = {"scene": ("episodes", TINY), "episodes": ("targets", TARGETS)}
+NOITG = [*TINY, "-p", "method=no-itg"]  # reads explore's images (the DB) with the shipped VNM
+CONSUMER = {"scene": ("episodes", TINY), "episodes": ("targets", TARGETS), "explore": ("targets", NOITG)}
 KINDS = ("scene", "explore", "episodes")
 MAGIC = b"\x89MCAP0\r\n"
 CHUNK_OPCODE = 0x06
@@ -202,11 +203,11 @@ def _diff_outcome(rc: int | None, err: str, names: list[str]) -> str:
     return "accepted" if rc in (0, 1) else "crash"
 
 
-def build_pristine(work: Path) -> Path:
+def build_pristine(work: Path, name: str = "pristine", argvs: list[list[str]] | None = None) -> Path:
     """A fresh cache of the tiny chain with this code (never reused: its keys would be another code's)."""
-    p = work / "pristine"
+    p = work / name
     shutil.rmtree(p, ignore_errors=True)
-    for argv in (["run", "targets", *TARGETS], ["run", "explore", *TINY]):
+    for argv in argvs or (["run", "targets", *TARGETS], ["run", "explore", *TINY]):
         rc, _, err = cli([*argv, "--cache", str(p)])
         if rc != 0:
             raise SystemExit(f"building the pristine cache failed: {err}")
@@ -220,8 +221,12 @@ def build_pristine(work: Path) -> Path:
 def run_mutations(work: Path, pristine: Path, cases: int, stage_cases: int, seed: int,
                   kinds: tuple[str, ...] = KINDS) -> list[dict[str, Any]]:
     rows = []
-    pobj = objects(pristine)
+    main_pristine = pristine
     for kind in kinds:
+        # explore's consumer (no-itg targets) gets a cache of its own: one artefact per stage in each
+        pristine = (main_pristine if kind != "explore" or stage_cases == 0
+                    else build_pristine(work, "pristine-explore", [["run", "targets", *NOITG]]))
+        pobj = objects(pristine)
         src = pobj[kind]
         mcap_name = f"{kind}.mcap"
         counts: dict[str, Counter[str]] = {"diff": Counter(), "loose": Counter(), "stage": Counter()}

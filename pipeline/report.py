@@ -201,8 +201,9 @@ def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes:
           "`reach`, the paper's rule, ends the episode on entering the radius; `stop` asks the robot to stop "
           "inside it). SPL: success weighted by path length (geodesic "
           "shortest path from the simulator). PE-SR: start and goal poses both within the success radius and "
-          "30 deg (checked automatically against ground truth). VF-SR: NoMaD reached the final target node "
-          "(its stop rule fired, or the robot reached the goal, which is the final node). "
+          "30 deg (checked automatically against ground truth). VF-SR: the robot came within the success radius "
+          "of the last target view's pose (world frame: where the method's views end, not necessarily the goal); "
+          "NoMaD's own \"arrived\" does not count. "
           "SR 95% CI: Wilson score interval over the cell's episodes.", "", *coverage, "",
           "![SR](sr.png)", "",
           "## How episodes ended", "",

@@ -1,11 +1,15 @@
 """``evaluate``: SR, SPL, PE-SR, VF-SR, path length, steps and storage of one (env, DB size, method) cell.
 
-VF-SR (the paper's target-following success: NoMaD reached the final node of its target sequence, which is the
-goal image) counts an episode when the navigator's goal-reached rule fired or the robot reached the goal region.
+VF-SR is the paper's target-following success ("whether NoMaD successfully reaches the final node in the sequence
+of target point-of-view images"): the robot came within the success radius of the **pose of the last target view**
+(``/targets/plan_world``: where the method's rendered or DB views end, which is not the goal when localisation
+was wrong), by its true trajectory. The navigator's own "arrived" claim does not count. The goal image that
+follows the target views is not a node with a pose of the method's: reaching the goal is SR.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,12 +62,18 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
     with ctx.open_input("scene") as r:
         env = r.first("/scene/info", pb.SceneInfo).name
     db_size = int(ctx.input("explore").manifest["components"]["config"]["db_size"])
+    with ctx.open_input("targets") as r:  # the final target node's world pose, per episode with targets
+        final = {p.episode: (p.poses[-1].x, p.poses[-1].y)
+                 for p in r.read_all("/targets/plan_world", pb.Plan) if p.ok and len(p.poses)}
     with ctx.open_input("rollout") as r:
         outcomes = sorted(r.read_all("/rollout/outcome", pb.RolloutOutcome), key=lambda o: o.episode)
-        reached: dict[int, bool] = {}
+        radius = float(r.first("/rollout/summary", pb.Scalars).values["success_radius_m"])
+        followed: dict[int, bool] = {}
         steps = r.read_all("/rollout/steps", pb.RolloutStep) if "/rollout/steps" in r.topics else []
         for m in steps:  # absent when no episode had targets to follow
-            reached[m.episode] = reached.get(m.episode, False) or m.reached
+            if m.episode in final and not followed.get(m.episode, False):
+                fx_, fy_ = final[m.episode]
+                followed[m.episode] = math.hypot(m.pose_gt.x - fx_, m.pose_gt.y - fy_) <= radius
     pe: dict[int, bool] = {}
     with ctx.open_input("targets") as r:  # where the method believed start and goal were
         for m in r.read_all("/targets/localization", pb.PoseEstimate):
@@ -76,7 +86,7 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
                 timestamp=timestamp(o.episode * 1_000_000_000), env=env, db_size=db_size, method=cfg.method,
                 episode=o.episode, success=o.success, spl=o.spl,
                 pe_success=pe.get(o.episode, cfg.method in ("oracle", "splat-oracle")),
-                vf_success=reached.get(o.episode, False) or o.success,
+                vf_success=followed.get(o.episode, False),
                 path_length_m=o.path_length_m, steps=o.steps, sim_time_s=0.5 * o.steps, storage_bytes=storage,
                 final_distance_m=o.final_distance_m, reason=o.reason, min_distance_m=o.min_distance_m)
             rows.append(row)

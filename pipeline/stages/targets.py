@@ -14,7 +14,10 @@ Methods:
   robot is stuck (:mod:`pipeline.nav.replan`, the paper's future work), so ``gsplatvnm`` stays the paper's.
 
 Every method also writes ``/targets/localization`` (where it believes start and goal are, scored against the
-truth for PE-SR): the pose search for gsplatvnm, the chosen DB nodes' poses for the ITG baselines.
+truth for PE-SR): the pose search for gsplatvnm, the chosen DB nodes' poses for the ITG baselines; and
+``/targets/plan_world``, the target poses in the simulator's world frame (for gsplatvnm mapped from the splat's
+frame by the SfM alignment to the truth, an evaluation-only input), whose last pose is the final target node that
+VF-SR measures.
 """
 
 from __future__ import annotations
@@ -33,8 +36,8 @@ from pipeline.io.mcap_io import McapReader, timestamp
 from pipeline.io.schemas import pb
 from pipeline.stages.common import CameraFields, load_scene, scene_grid
 
-TARGET_TOPICS = {"/targets/plan": "gsplatvnm.Plan", "/targets/images": "foxglove.CompressedImage",
-                 "/targets/localization": "gsplatvnm.PoseEstimate"}
+TARGET_TOPICS = {"/targets/plan": "gsplatvnm.Plan", "/targets/plan_world": "gsplatvnm.Plan",
+                 "/targets/images": "foxglove.CompressedImage", "/targets/localization": "gsplatvnm.PoseEstimate"}
 METHOD = Literal["gsplatvnm", "itg", "no-itg", "oracle", "splat-oracle", "gsplatvnm-replan"]
 METHODS: tuple[str, ...] = get_args(METHOD)
 PAPER_METHODS = METHODS[:4]  # the sweep's and demo's default: the paper's method, its baselines and the oracle
@@ -85,7 +88,8 @@ def _deps(cfg: TargetsConfig) -> dict[str, Dep]:
         return {"scene": Dep("scene"), "episodes": Dep("episodes"), "splat": Dep("splat"), "sfm": Dep("sfm")}
     if cfg.method in ("itg", "no-itg"):
         return {"explore": Dep("explore"), "episodes": Dep("episodes"), "vnm": Dep("vnm"), "scene": Dep("scene")}
-    return {"plan": Dep("plan"), "splat": Dep("splat"), "episodes": Dep("episodes"), "localize": Dep("localize")}
+    return {"plan": Dep("plan"), "splat": Dep("splat"), "episodes": Dep("episodes"), "localize": Dep("localize"),
+            "sfm": Dep("sfm")}  # sfm: the world-frame target poses, for evaluation only
 
 
 def _t(episode: int, k: int) -> int:
@@ -125,9 +129,10 @@ def targets_stage(ctx: StageContext, cfg: TargetsConfig) -> None:
         elif cfg.method in ("itg", "no-itg"):
             _itg_targets(ctx, cfg, w, episodes, goal_images, advance)
         else:
-            from pipeline.stages.localize import splat_camera
+            from pipeline.geometry import matrix_to_pose2d
+            from pipeline.stages.localize import splat_camera, world_from_splat
             from pipeline.stages.plan import read_plans
-            from pipeline.stages.splat import load_splat
+            from pipeline.stages.splat import load_splat, to_metric
 
             with ctx.open_input("plan") as r:
                 plans = read_plans(r)
@@ -137,6 +142,8 @@ def targets_stage(ctx: StageContext, cfg: TargetsConfig) -> None:
             with ctx.open_input("splat") as r:
                 model = load_splat(r)
                 cam = splat_camera(r, cfg, width=cfg.width)  # the robot camera's resolution
+            with ctx.open_input("sfm") as r:
+                world_from_s = world_from_splat(r)
             for ep in episodes:
                 plan = plans.get(ep.index)
                 if plan is None or not plan.ok:
@@ -145,7 +152,9 @@ def targets_stage(ctx: StageContext, cfg: TargetsConfig) -> None:
                     advance()
                     continue
                 poses = plan.poses[1:]
-                _write_plan(w, ep.index, poses, True, "", cfg.method)
+                world = np.array([matrix_to_pose2d(to_metric(world_from_s, cam.rig.T_world_cam(p[None])[0]))
+                                  for p in poses]).reshape(-1, 3)
+                _write_plan(w, ep.index, poses, True, "", cfg.method, world=world)
                 images = cam.render(model, poses)
                 for k, rgb in enumerate(images):
                     w.write("/targets/images", fx.compressed_image(fx.encode_png(rgb), "png", _t(ep.index, k),
@@ -234,11 +243,14 @@ def _itg_targets(ctx: StageContext, cfg: TargetsConfig, w, episodes, goal_images
         advance()
 
 
-def _write_plan(w, episode: int, poses: np.ndarray, ok: bool, reason: str, method: str) -> None:  # type: ignore
-    length = float(np.sum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1))) if len(poses) > 1 else 0.0
-    msg = pb.Plan(timestamp=timestamp(_t(episode, 0)), episode=episode, ok=ok, reason=reason, method=method,
-                  length_m=length, poses=[pb.Pose2D(x=float(x), y=float(y), yaw=float(a)) for x, y, a in poses])
-    w.write("/targets/plan", msg, _t(episode, 0))
+def _write_plan(w, episode: int, poses: np.ndarray, ok: bool, reason: str, method: str,  # type: ignore
+                world: np.ndarray | None = None) -> None:
+    """``/targets/plan`` (the method's own frame) and ``/targets/plan_world`` (``world``, default the same)."""
+    for topic, p in (("/targets/plan", poses), ("/targets/plan_world", poses if world is None else world)):
+        length = float(np.sum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))) if len(p) > 1 else 0.0
+        msg = pb.Plan(timestamp=timestamp(_t(episode, 0)), episode=episode, ok=ok, reason=reason, method=method,
+                      length_m=length, poses=[pb.Pose2D(x=float(x), y=float(y), yaw=float(a)) for x, y, a in p])
+        w.write(topic, msg, _t(episode, 0))
 
 
 def _write_goal(w, episode: int, k: int, goal_msg) -> None:  # type: ignore[no-untyped-def]

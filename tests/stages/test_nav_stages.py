@@ -54,6 +54,21 @@ def test_localize_plan_targets_artefacts(cache: Path, capsys: pytest.CaptureFixt
             if s.ok:
                 assert len(s.images) == len(s.poses) + 1, "targets = plan views + the goal image"
                 assert last[e] == goals[e], "the last target is the episode's goal image"
+    # plan_world: the target poses in the world frame. The splat's plan ends at the goal estimate, so its world
+    # end lies as far from the true goal as the pose search erred (A* snaps the end to a free cell: 0.1 m).
+    with McapReader(_artefact("localize", cache, P, capsys)) as r:
+        goal_err = {m.episode: m.position_error_m for m in r.read_all("/localize/estimates", pb.PoseEstimate)
+                    if m.role == "goal"}
+    with McapReader(_artefact("episodes", cache, P, capsys)) as r:
+        truth = {e.index: e.goal for e in r.read_all("/episodes", pb.Episode)}
+    with McapReader(_artefact("targets", cache, P, capsys)) as r:
+        for pw in r.read_all("/targets/plan_world", pb.Plan):
+            if pw.ok:
+                end, g = pw.poses[-1], truth[pw.episode]
+                assert abs(np.hypot(end.x - g.x, end.y - g.y) - goal_err[pw.episode]) < 0.1
+    with McapReader(_artefact("targets", cache, [*P, "-p", "method=oracle"], capsys)) as r:
+        assert [list(p.poses) for p in r.read_all("/targets/plan", pb.Plan)] == \
+            [list(p.poses) for p in r.read_all("/targets/plan_world", pb.Plan)], "oracle poses are world poses"
     oracle = read_targets(McapReader(_artefact("targets", cache, [*P, "-p", "method=oracle"], capsys)))
     assert all(s.ok for s in oracle.values()), "the oracle reaches every sampled goal"
     for s in oracle.values():
@@ -161,6 +176,14 @@ def test_gsplatvnm_replan_relocalises_replans_and_follows_the_new_targets(
     with McapReader(_artefact("evaluate", cache, REPLAN, capsys)) as r:
         rows = r.read_all("/evaluate/rows", pb.EvaluationRow)
         assert {m.method for m in rows} == {"gsplatvnm-replan"} and all(m.storage_bytes > 0 for m in rows)
+    # VF-SR: the true trajectory came within the success radius of the last target view's world pose.
+    with McapReader(_artefact("targets", cache, REPLAN, capsys)) as r:
+        final = {p.episode: p.poses[-1] for p in r.read_all("/targets/plan_world", pb.Plan) if p.ok}
+    for row in rows:
+        f = final.get(row.episode)
+        near = f is not None and any(np.hypot(s.pose_gt.x - f.x, s.pose_gt.y - f.y) <= 0.5
+                                     for s in steps if s.episode == row.episode)
+        assert row.vf_success == near
 
 
 def test_rollout_method_must_match_the_targets(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -300,9 +300,9 @@ def diff_files(a: Path, b: Path, tol: Tolerance | None = None, max_messages: int
     except InputError:
         ra.close()
         raise
-    try:  # a sidecar is compared by its recorded digest: the file itself must match it
-        ra.verify_sidecars()
-        rb.verify_sidecars()
+    try:  # a sidecar is compared by its recorded digest: a file that is there must match it
+        ra.verify_sidecars(missing_ok=True)
+        rb.verify_sidecars(missing_ok=True)
     except InputError:
         ra.close()
         rb.close()

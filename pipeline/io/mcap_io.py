@@ -288,13 +288,19 @@ class McapReader:
             raise InputError(f"{self.path}: sidecar '{name}' ({p}) does not match its sha256")
         return p
 
-    def verify_sidecars(self) -> None:
+    def verify_sidecars(self, missing_ok: bool = False) -> None:
         """Check every sidecar file against the sha256 its metadata record gives.
 
+        Args:
+            missing_ok: skip sidecars whose file is absent (an MCAP copied alone, e.g. a golden copy, is still
+                compared by the digests it records).
+
         Raises:
-            InputError: a sidecar missing or changed (named).
+            InputError: a sidecar changed, or missing unless ``missing_ok`` (named).
         """
-        for name in sorted(self.sidecars()):
+        for name, rec in sorted(self.sidecars().items()):
+            if missing_ok and not (self.path.parent / rec["path"]).is_file():
+                continue
             self.sidecar(name, verify=True)
 
     def attachments(self) -> dict[str, bytes]:

@@ -45,11 +45,15 @@ def encode_jpeg(rgb: NDArray[np.uint8], quality: int = 95) -> bytes:
     return buf.getvalue()
 
 
-def decode_image(msg: CompressedImage) -> NDArray[np.uint8]:
+def decode_image(msg: CompressedImage, source: str = "") -> NDArray[np.uint8]:
     """(H, W, 3) uint8 RGB of a CompressedImage (png or jpeg).
 
+    Args:
+        msg: the message.
+        source: where it came from, for the error (e.g. ``"<file>: topic '/camera/image'"``).
+
     Raises:
-        InputError: the bytes do not decode as an image (names the frame and format).
+        InputError: the bytes do not decode as an image (names the source, frame and format).
     """
     from PIL import Image
 
@@ -57,8 +61,9 @@ def decode_image(msg: CompressedImage) -> NDArray[np.uint8]:
         with Image.open(io.BytesIO(msg.data)) as im:
             return np.array(im.convert("RGB"))
     except Exception as e:  # noqa: BLE001 - PIL raises many kinds on damaged data: one line
-        raise InputError(f"image {msg.frame_id!r} ({msg.format or 'no format'}, {len(msg.data)} B) does not decode: "
-                         f"{type(e).__name__}: {str(e).strip()[:120]}") from None
+        where = f"{source}: " if source else ""
+        raise InputError(f"{where}image {msg.frame_id!r} ({msg.format or 'no format'}, {len(msg.data)} B) does not "
+                         f"decode: {type(e).__name__}: {str(e).strip()[:120]}") from None
 
 
 def compressed_image(data: bytes, fmt: str, t_ns: int, frame_id: str) -> CompressedImage:

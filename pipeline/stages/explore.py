@@ -130,7 +130,8 @@ def read_explore(reader, with_images: bool = True):  # type: ignore[no-untyped-d
     states = reader.read_all("/robot", pb.RobotState)
     rgb = None
     if with_images:
-        rgb = np.stack([fx.decode_image(m) for _, m in reader.messages("/camera/image")])
+        rgb = np.stack([fx.decode_image(m, f"{reader.path}: topic '/camera/image'")
+                        for _, m in reader.messages("/camera/image")])
     return {
         "rgb": rgb,
         "T_world_cam": np.stack([fx.frame_transform_to_matrix(m) for m in tfs]),

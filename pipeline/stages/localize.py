@@ -200,7 +200,7 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
         ex = read_explore(r)
     with ctx.open_input("episodes") as r:
         episodes = r.read_all("/episodes", pb.Episode)
-        images = {role: {int(m.frame_id.split("/")[1]): fx.decode_image(m)
+        images = {role: {int(m.frame_id.split("/")[1]): fx.decode_image(m, f"{r.path}: topic '/episodes/{role}_image'")
                          for m in r.read_all(f"/episodes/{role}_image", CompressedImage)}
                   for role in ("start", "goal")}
     radius = success_radius(ctx, cfg.success_radius)

@@ -203,7 +203,7 @@ def _itg_targets(ctx: StageContext, cfg: TargetsConfig, w, episodes, goal_images
         ex = read_explore(r)
         db_msgs = [m for _, m in r.messages("/camera/image")]
     with ctx.open_input("episodes") as r:
-        starts = {int(m.frame_id.split("/")[1]): fx.decode_image(m)
+        starts = {int(m.frame_id.split("/")[1]): fx.decode_image(m, f"{r.path}: topic '/episodes/start_image'")
                   for m in r.read_all("/episodes/start_image", CompressedImage)}
     icfg = ItgConfig(threshold_units=cfg.itg_threshold, knn=cfg.itg_knn, metres_per_unit=vnm.metres_per_unit)
     if cfg.method == "itg":
@@ -217,7 +217,8 @@ def _itg_targets(ctx: StageContext, cfg: TargetsConfig, w, episodes, goal_images
     radius = success_radius(ctx, cfg.success_radius)
     for ep in episodes:
         s_node, _ = locate(vnm.model, itg, starts[ep.index], direction="to_node")
-        g_node, _ = locate(vnm.model, itg, fx.decode_image(goal_images[ep.index]), direction="from_node")
+        goal = fx.decode_image(goal_images[ep.index], f"{ctx.input('episodes').mcap}: topic '/episodes/goal_image'")
+        g_node, _ = locate(vnm.model, itg, goal, direction="from_node")
         for role, node, truth in (("start", s_node, ep.start), ("goal", g_node, ep.goal)):
             x, y, yaw = (float(v) for v in ex["pose_gt"][node])
             pos, yaw_err = pose_error((x, y, yaw), (truth.x, truth.y, truth.yaw))
@@ -267,7 +268,7 @@ def read_targets(reader: McapReader) -> dict[int, TargetSequence]:
     images: dict[int, list[NDArray[np.uint8]]] = {e: [] for e in plans}
     for m in reader.read_all("/targets/images", CompressedImage):
         e = int(m.frame_id.split("/")[1])
-        images.setdefault(e, []).append(fx.decode_image(m))
+        images.setdefault(e, []).append(fx.decode_image(m, f"{reader.path}: topic '/targets/images'"))
     out = {}
     for e, p in plans.items():
         poses = np.array([[q.x, q.y, q.yaw] for q in p.poses], dtype=np.float64).reshape(-1, 3)

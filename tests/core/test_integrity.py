@@ -75,6 +75,8 @@ def test_a_damaged_image_is_an_input_error() -> None:
     bad = compressed_image(b"\xff\xd8 not a jpeg", "jpeg", 0, "frame/3")
     with pytest.raises(InputError, match="image 'frame/3'.*does not decode"):
         decode_image(bad)
+    with pytest.raises(InputError, match=r"^x.mcap: topic '/camera/image': image 'frame/3'"):
+        decode_image(bad, "x.mcap: topic '/camera/image'")
 
 
 def _run(cache: Path, *args: str) -> int:

@@ -11,10 +11,14 @@ import polars as pl
 from pipeline.io.schemas import pb
 
 PAPER_GRID = {"small": (300, 500, 1000), "medium": (500, 800, 1000), "large": (300, 1000, 2000, 3000)}
-PAPER = {  # GSplatVNM paper, Table I (SR / PE-SR / VF-SR), for reference in the report
+PAPER: dict[tuple[str, str], tuple[float, float | None, float | None]] = {
+    # GSplatVNM paper, Table I (SR / PE-SR / VF-SR), whole, for reference in the report. Our small / medium / large
+    # stand for its Greigsville / Ribera / skokloster-castle.
     ("gsplatvnm", "small"): (0.55, 0.39, 0.38), ("gsplatvnm", "medium"): (0.40, 0.47, 0.33),
-    ("gsplatvnm", "large"): (0.59, 0.62, 0.37), ("itg", "small"): (0.42, None, None),
-    ("itg", "medium"): (0.27, None, None), ("itg", "large"): (0.39, None, None),
+    ("gsplatvnm", "large"): (0.59, 0.62, 0.37),
+    ("itg", "small"): (0.42, 0.27, 0.48), ("itg", "medium"): (0.27, 0.34, 0.51), ("itg", "large"): (0.39, 0.20, 0.59),
+    ("no-itg", "small"): (0.47, 0.27, 0.22), ("no-itg", "medium"): (0.30, 0.34, 0.05),
+    ("no-itg", "large"): (0.34, 0.20, 0.18),
 }
 
 
@@ -99,12 +103,22 @@ def paired_table(df: pl.DataFrame, reference: str = "gsplatvnm") -> pl.DataFrame
                                                           pl.col("success").alias("ref"))
     other = df.filter(pl.col("method") != reference).select("env", "db_size", "method", "episode", "success")
     joined = other.join(ref, on=["env", "db_size", "episode"], how="inner")
-    return (joined.group_by(["env", "db_size", "method"], maintain_order=True)
-            .agg(pl.len().alias("n"), (pl.col("ref") & ~pl.col("success")).sum().alias(f"only {reference}"),
-                 (~pl.col("ref") & pl.col("success")).sum().alias("only method"),
-                 (pl.col("ref") & pl.col("success")).sum().alias("both"),
-                 (~pl.col("ref") & ~pl.col("success")).sum().alias("neither"))
-            .sort(["env", "db_size", "method"]))
+    table = (joined.group_by(["env", "db_size", "method"], maintain_order=True)
+             .agg(pl.len().alias("n"), (pl.col("ref") & ~pl.col("success")).sum().alias(f"only {reference}"),
+                  (~pl.col("ref") & pl.col("success")).sum().alias("only method"),
+                  (pl.col("ref") & pl.col("success")).sum().alias("both"),
+                  (~pl.col("ref") & ~pl.col("success")).sum().alias("neither"))
+             .sort(["env", "db_size", "method"]))
+    p = [mcnemar_p(int(a), int(b)) for a, b in zip(table[f"only {reference}"], table["only method"], strict=True)]
+    return table.with_columns(pl.Series("McNemar p", p, dtype=pl.Float64).round(3))
+
+
+def mcnemar_p(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value from the discordant pairs (a binomial test at 1/2; 1.0 without any)."""
+    from scipy.stats import binomtest
+
+    n = only_a + only_b
+    return 1.0 if n == 0 else float(binomtest(min(only_a, only_b), n, 0.5).pvalue)
 
 
 def missing_cells(df: pl.DataFrame) -> list[str]:
@@ -212,7 +226,9 @@ def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes:
           "nothing to follow (e.g. no plan).", "",
           _md(outcome_table(df)), "",
           "## Episode by episode against gsplatvnm", "",
-          "Every method of a cell runs the same episodes (same start, goal and goal image).", "",
+          "Every method of a cell runs the same episodes (same start, goal and goal image). McNemar p: the exact "
+          "two-sided test on the discordant episodes; p >= 0.05 means the difference is noise at this sample "
+          "size.", "",
           _md(paired) if paired.height else "(no gsplatvnm rows to pair with)", "",
           "## SPL distributions (like the paper's Fig. 3)", "", "![SPL](spl.png)", "",
           "## Storage (like the paper's Table II)", "", _md(storage), "",

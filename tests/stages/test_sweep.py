@@ -84,6 +84,11 @@ def test_report_pairs_methods_episode_by_episode_and_lists_missing_cells(tmp_pat
     paired = paired_table(df).row(0, named=True)
     assert (paired["method"], paired["n"], paired["only gsplatvnm"], paired["only method"], paired["both"],
             paired["neither"]) == ("itg", 4, 1, 1, 1, 1)
+    assert paired["McNemar p"] == 1.0  # one discordant pair each way
+    from pipeline.report import PAPER, mcnemar_p
+
+    assert mcnemar_p(8, 3) == pytest.approx(0.2266, abs=1e-4) and mcnemar_p(13, 2) == pytest.approx(0.0074, abs=1e-4)
+    assert PAPER[("itg", "medium")] == (0.27, 0.34, 0.51) and PAPER[("no-itg", "large")] == (0.34, 0.20, 0.18)
     missing = missing_cells(df)
     assert "small/300" not in missing and "small/500" in missing and "large/3000" in missing and len(missing) == 9
     paths = write_report(rows, tmp_path, "t")
@@ -91,6 +96,7 @@ def test_report_pairs_methods_episode_by_episode_and_lists_missing_cells(tmp_pat
     assert {p.name for p in paths} == {"rows.csv", "spl.png", "sr.png", "report.md"}
     assert "| small | 300 | gsplatvnm | 4 | 0.50 | 0.15-0.85 |" in md
     assert "not in this report: small/500" in md
+    assert "| no-itg | medium | 0.3 | 0.34 | 0.05 |" in md, "the paper's whole Table I is in the report"
     ends = outcome_table(df).filter(pl.col("method") == "gsplatvnm").row(0, named=True)
     assert (ends["reached"], ends["reached, stopped"], ends["stopped early"], ends["max_steps"]) == (1, 1, 1, 1)
     assert (ends["median final m"], ends["median closest m"]) == (pytest.approx(1.1), pytest.approx(0.6))

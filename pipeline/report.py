@@ -20,6 +20,8 @@ PAPER: dict[tuple[str, str], tuple[float, float | None, float | None]] = {
     ("no-itg", "small"): (0.47, 0.27, 0.22), ("no-itg", "medium"): (0.30, 0.34, 0.05),
     ("no-itg", "large"): (0.34, 0.20, 0.18),
 }
+PAPER_STORAGE_MB = {300: (322, 508), 1000: (840, 530), 2000: (2300, 442), 3000: (3400, 223)}
+"""The paper's Table II (skokloster-castle, our ``large``): image DB size -> (ITG MB, 3DGS MB)."""
 
 
 def rows_frame(rows: list[pb.EvaluationRow]) -> pl.DataFrame:
@@ -232,6 +234,8 @@ def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes:
           _md(paired) if paired.height else "(no gsplatvnm rows to pair with)", "",
           "## SPL distributions (like the paper's Fig. 3)", "", "![SPL](spl.png)", "",
           "## Storage (like the paper's Table II)", "", _md(storage), "",
+          "The paper's Table II (skokloster-castle, our `large`):", "", "| images | ITG MB | 3DGS MB |",
+          "|---|---|---|", *[f"| {n} | {itg} | {gs} |" for n, (itg, gs) in PAPER_STORAGE_MB.items()], "",
           "## The paper's numbers, for reference", "", "| method | env | SR | PE-SR | VF-SR |", "|---|---|---|---|---|",
           *paper, ""]
     mdp = out_dir / "report.md"

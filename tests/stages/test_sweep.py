@@ -97,6 +97,7 @@ def test_report_pairs_methods_episode_by_episode_and_lists_missing_cells(tmp_pat
     assert "| small | 300 | gsplatvnm | 4 | 0.50 | 0.15-0.85 |" in md
     assert "not in this report: small/500" in md
     assert "| no-itg | medium | 0.3 | 0.34 | 0.05 |" in md, "the paper's whole Table I is in the report"
+    assert "| 2000 | 2300 | 442 |" in md, "and its Table II"
     ends = outcome_table(df).filter(pl.col("method") == "gsplatvnm").row(0, named=True)
     assert (ends["reached"], ends["reached, stopped"], ends["stopped early"], ends["max_steps"]) == (1, 1, 1, 1)
     assert (ends["median final m"], ends["median closest m"]) == (pytest.approx(1.1), pytest.approx(0.6))

@@ -3,7 +3,6 @@ Table I, storage like Table II), built with polars and matplotlib from evaluatio
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import polars as pl
@@ -66,23 +65,24 @@ def outcome_table(df: pl.DataFrame) -> pl.DataFrame:
             .sort(["env", "db_size", "method"]))
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval of a success rate (95 % for ``z = 1.96``); ``(0, 1)`` when ``n == 0``.
+def wilson_interval(successes: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (scipy's ``binomtest(...).proportion_ci``); ``(0, 1)`` when
+    ``n == 0``.
 
     Args:
         successes: number of successes, ``0 <= successes <= n``.
         n: number of trials.
-        z: the normal quantile of the two-sided level.
+        level: confidence level of the two-sided interval.
 
     Returns:
         ``(low, high)`` in [0, 1].
     """
+    from scipy.stats import binomtest
+
     if n <= 0:
         return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=level, method="wilson")
+    return float(ci.low), float(ci.high)
 
 
 def _sr_intervals(table: pl.DataFrame) -> list[tuple[float, float]]:

@@ -133,7 +133,7 @@ def _sr_plot(table: pl.DataFrame, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     envs = table["env"].unique(maintain_order=True).to_list()
-    fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(4.5 * max(1, len(envs)), 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(6.2 * max(1, len(envs)), 3.4), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=False):
         sub = table.filter(pl.col("env") == env)
         methods = sub["method"].unique(maintain_order=True).to_list()
@@ -145,14 +145,18 @@ def _sr_plot(table: pl.DataFrame, path: Path) -> None:
             err = [[s - lo for s, (lo, _) in zip(sr, ci, strict=True)],
                    [hi - s for s, (_, hi) in zip(sr, ci, strict=True)]]
             x = [d + (j - (len(methods) - 1) / 2) * step for d in sizes]
-            ax.errorbar(x, sr, yerr=err, marker="o", capsize=3, label=method)
-        ax.set_xticks(all_sizes)
-        ax.set_title(f"SR vs DB size, {env} (95% Wilson)")
+            line = ax.errorbar(x, sr, yerr=err, marker="o", capsize=3, label=method)
+            ref = PAPER.get((method, env))
+            if ref is not None:  # the paper's SR for this method and env (its Table I), dashed, same colour
+                ax.axhline(ref[0], ls="--", lw=1, color=line[0].get_color(), label=f"{method}: paper")
+        ax.set_xticks(all_sizes, [str(d) for d in all_sizes], rotation=30 if len(all_sizes) > 3 else 0)
+        ax.set_title(f"SR vs DB size, {env} (95% Wilson)", fontsize=9)
         ax.set_xlabel("DB images")
+        ax.set_ylabel("success rate")
         ax.set_ylim(-0.05, 1.05)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # the legends sit outside the axes
     plt.close(fig)
 
 
@@ -187,14 +191,20 @@ def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes:
     df.write_csv(csv)
     paths.append(csv)
     envs = table["env"].unique(maintain_order=True).to_list()
-    fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(5 * max(1, len(envs)), 3.6), squeeze=False)
+    widest = max((df.filter(pl.col("env") == e).select(["db_size", "method"]).unique().height for e in envs),
+                 default=1)
+    panel_w = max(4.0, 0.55 * widest + 1.5)  # room for every box's label
+    fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(panel_w * max(1, len(envs)), 3.9), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=False):
         sub = df.filter(pl.col("env") == env)
         keys = sub.select(["db_size", "method"]).unique(maintain_order=True).sort(["db_size", "method"]).rows()
         data = [sub.filter((pl.col("db_size") == d) & (pl.col("method") == m))["spl"].to_list() for d, m in keys]
         ax.boxplot(data, showmeans=True)
-        ax.set_xticks(range(1, len(keys) + 1), [f"{m}\n{d}" for d, m in keys], fontsize=7)
-        ax.set_title(f"SPL, {env}")
+        ax.set_xticks(range(1, len(keys) + 1), [f"{m}\n{d}" for d, m in keys], fontsize=7, rotation=45,
+                      ha="right", rotation_mode="anchor")
+        ax.set_title(f"SPL, {env} (box: quartiles, triangle: mean)", fontsize=9)
+        ax.set_xlabel("method, DB images")
+        ax.set_ylabel("SPL")
         ax.set_ylim(-0.05, 1.05)
     fig.tight_layout()
     png = out_dir / "spl.png"

@@ -181,21 +181,29 @@ class Navigator:
             InputShapeError: targets not (N, H, W, 3) uint8 with N >= 1.
             VnmConfigError: start_node out of range.
         """
+        self.cfg = cfg or NavigatorConfig()
+        self.model = model.eval()
+        self.mcfg = model.config
+        self.targets = self._encode_targets(targets, start_node)
+        self.scheduler = DDPMScheduler(self.mcfg.num_diffusion_iters)
+        self.mppi = MPPI(self.cfg.mppi)
+        self.start_node = start_node
+        self.reset(start_node)
+
+    def _encode_targets(self, targets: NDArray[np.uint8], start_node: int) -> torch.Tensor:
+        """Check a target sequence and encode it (frozen-trunk models: by the trunk, once; identity otherwise).
+
+        Raises:
+            InputShapeError: targets not (N, H, W, 3) uint8 with N >= 1.
+            VnmConfigError: start_node out of range.
+        """
         t = np.asarray(targets)
         if t.ndim != 4 or t.shape[-1] != 3 or t.dtype != np.uint8 or t.shape[0] < 1:
             raise InputShapeError(f"targets: expected uint8 (N, H, W, 3), got {t.dtype} {t.shape}")
         if not 0 <= start_node < t.shape[0]:
             raise VnmConfigError(f"start_node: {start_node} outside [0, {t.shape[0]})")
-        self.cfg = cfg or NavigatorConfig()
-        self.model = model.eval()
-        self.mcfg = model.config
-        # Frozen-trunk models: targets and frames are encoded by the trunk once (identity otherwise).
         with torch.inference_mode():
-            self.targets = model.vision_encoder.features(preprocess(t, self.mcfg.image_size, self.cfg.crop_aspect))
-        self.scheduler = DDPMScheduler(self.mcfg.num_diffusion_iters)
-        self.mppi = MPPI(self.cfg.mppi)
-        self.start_node = start_node
-        self.reset(start_node)
+            return self.model.vision_encoder.features(preprocess(t, self.mcfg.image_size, self.cfg.crop_aspect))
 
     @property
     def num_nodes(self) -> int:
@@ -224,14 +232,7 @@ class Navigator:
             InputShapeError: targets not (N, H, W, 3) uint8 with N >= 1.
             VnmConfigError: start_node out of range.
         """
-        t = np.asarray(targets)
-        if t.ndim != 4 or t.shape[-1] != 3 or t.dtype != np.uint8 or t.shape[0] < 1:
-            raise InputShapeError(f"targets: expected uint8 (N, H, W, 3), got {t.dtype} {t.shape}")
-        if not 0 <= start_node < t.shape[0]:
-            raise VnmConfigError(f"start_node: {start_node} outside [0, {t.shape[0]})")
-        with torch.inference_mode():
-            self.targets = self.model.vision_encoder.features(
-                preprocess(t, self.mcfg.image_size, self.cfg.crop_aspect))
+        self.targets = self._encode_targets(targets, start_node)
         self.closest = start_node
         self.reach_count = 0
         self.lost_count = 0

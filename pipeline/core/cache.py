@@ -31,7 +31,7 @@ from filelock import FileLock
 from pipeline.core import integrity
 from pipeline.core.stage import Artefact
 
-MANIFEST = "manifest.json"
+MANIFEST = integrity.MANIFEST
 CACHE_ENV = "GSPLATVNM_CACHE"
 
 

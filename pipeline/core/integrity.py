@@ -72,13 +72,12 @@ def remember(obj_dir: Path, files: Mapping[str, Any]) -> None:
     _write_memo(_memo_path(obj_dir), memo)
 
 
-def check_files(obj_dir: Path, files: Mapping[str, Any], only: str | None = None, full: bool = False) -> str | None:
+def check_files(obj_dir: Path, files: Mapping[str, Any], full: bool = False) -> str | None:
     """The first problem of an entry's files against their manifest records, or None when they verify.
 
     Args:
         obj_dir: the entry's folder.
         files: the manifest's ``files`` (``{relative path: {"sha256", "bytes"}}``).
-        only: check this one file (relative path) instead of all.
         full: hash every file, ignoring the memo.
 
     Returns:
@@ -87,10 +86,8 @@ def check_files(obj_dir: Path, files: Mapping[str, Any], only: str | None = None
     memo_path = _memo_path(obj_dir)
     memo = {} if full else _read_memo(memo_path)
     changed = False
-    for rel in ([only] if only is not None else sorted(files)):
-        rec = files.get(rel)
-        if rec is None:
-            return f"{rel} is not listed in its manifest"
+    for rel in sorted(files):
+        rec = files[rel]
         p = obj_dir / rel
         st = _stat(p)
         if st is None:

@@ -195,8 +195,10 @@ def _corrupt_inputs(cache: Cache | None, inputs: Mapping[str, Artefact], error: 
     and mtime: the reader's CRCs caught it); they are quarantined so that the runner recomputes them."""
     bad = []
     for name, art in inputs.items():
-        if cache is not None and (str(art.dir) in error or art.key in error) and cache.problem(art, full=True):
-            why = cache.problem(art, full=True) or ""
+        if cache is None or not (str(art.dir) in error or art.key in error):
+            continue
+        why = cache.problem(art, full=True)  # one full hash of the input
+        if why is not None:
             log(f"warning: input '{name}' {art.stage} {art.key[:12]} is corrupt ({why}); quarantined to "
                 f"{cache.quarantine(art.key, why)}")
             bad.append(name)

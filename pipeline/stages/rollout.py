@@ -71,6 +71,8 @@ class RolloutConfig(CameraFields):
     advance_min_m: odometry gate of the closest node (:class:`pipeline.vnm.navigate.NavigatorConfig`): it
         moves forward only after the robot has driven this far by its wheel odometry since it last did
         (0: off, NoMaD's rule; 0.25 lowered val SR from 0.70 to 0.42, datasets/results/dagger-2026-12-17).
+    subgoal_offset: nodes beyond NoMaD's subgoal that the action head is conditioned on (0: NoMaD's rule;
+        :class:`pipeline.vnm.navigate.NavigatorConfig`); the localisation window stays ``nav_radius``.
     localization: vnm (the distance head picks the closest node, as deployed) | truth (a diagnostic for the
         world-frame targets of oracle / splat-oracle: the closest node is the target nearest the robot's true
         position and the subgoal the one after it, so that the action head is measured alone).
@@ -108,6 +110,7 @@ class RolloutConfig(CameraFields):
     replan_patience: int = 60
     replan_max: int = 3
     advance_min_m: float = 0.0
+    subgoal_offset: int = 0
     localization: Literal["vnm", "truth"] = "vnm"
     max_steps: int = 500
     success_radius: float | None = None
@@ -138,6 +141,7 @@ class RolloutConfig(CameraFields):
         check_range("rollout", "replan_patience", self.replan_patience, 0, 1_000_000)
         check_range("rollout", "replan_max", self.replan_max, 0, 1000)
         check_range("rollout", "advance_min_m", self.advance_min_m, 0.0, 100.0)
+        check_range("rollout", "subgoal_offset", self.subgoal_offset, 0, 100)
         check_range("rollout", "max_steps", self.max_steps, 1, 1_000_000)
         if self.success_radius is not None:
             check_range("rollout", "success_radius", self.success_radius, 0.01, 100.0)
@@ -197,7 +201,7 @@ def navigator_config(cfg: RolloutConfig, vnm: LoadedVnm, episode: int) -> Any:
         selection=cfg.selection, metres_per_unit=vnm.metres_per_unit, waypoint_dt=0.5,
         controller=cfg.controller, reach_threshold=cfg.reach_threshold, reach_patience=cfg.reach_patience,
         lost_threshold=cfg.lost_threshold, lost_patience=cfg.lost_patience, crop_aspect=cfg.crop_aspect,
-        advance_min_m=cfg.advance_min_m, seed=ep_seed,
+        advance_min_m=cfg.advance_min_m, subgoal_offset=cfg.subgoal_offset, seed=ep_seed,
         mppi=MPPIConfig(horizon=cfg.mppi_horizon, num_samples=cfg.mppi_samples, dt=0.5,
                         lambda_=cfg.mppi_lambda, seed=ep_seed),
     )

@@ -61,6 +61,9 @@ class NavigatorConfig:
             far (m, by the odometry passed to :meth:`begin`) since it last moved forward; 0: off (NoMaD).
             Targets are 0.5 m apart and the robot drives at most 0.125 m a tick, but the window lets the
             closest node move a node (0.5 m) a tick, so a noisy distance head runs ahead of the robot.
+        subgoal_offset: nodes beyond NoMaD's subgoal (the closest node, or the next one once the closest is
+            within ``close_threshold``) that the action head is conditioned on; 0: NoMaD's rule. The distance
+            window reaches far enough ahead to encode that node.
         seed: seed of the diffusion sampling (tick t uses seed + t).
         mppi: MPPI parameters.
     """
@@ -81,6 +84,7 @@ class NavigatorConfig:
     batch_nodes: int = 16
     crop_aspect: float | None = None
     advance_min_m: float = 0.0
+    subgoal_offset: int = 0
     seed: int = 0
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
 
@@ -104,6 +108,8 @@ class NavigatorConfig:
             raise VnmConfigError(f"NavigatorConfig.back_radius must be >= 0, got {self.back_radius}")
         if not self.advance_min_m >= 0:
             raise VnmConfigError(f"NavigatorConfig.advance_min_m must be >= 0, got {self.advance_min_m}")
+        if self.subgoal_offset < 0:
+            raise VnmConfigError(f"NavigatorConfig.subgoal_offset must be >= 0, got {self.subgoal_offset}")
         if self.reach_patience < 1 or self.lost_patience < 1:
             raise VnmConfigError("NavigatorConfig.reach_patience and lost_patience must be >= 1")
 
@@ -327,7 +333,7 @@ class Navigator:
         if closest is not None:
             if not 0 <= closest < n:
                 raise VnmConfigError(f"closest: {closest} outside [0, {n})")
-            start, end = closest, min(closest + 2, n)
+            start, end = closest, min(closest + 2 + cfg.subgoal_offset, n)
             conds, dists_t = self._distances(obs, start, end)
             dists = dists_t.double().numpy()
             self.closest = closest
@@ -339,19 +345,22 @@ class Navigator:
             self.relocalize_next = False
         else:
             back = cfg.radius if cfg.back_radius is None else cfg.back_radius
-            start, end = max(self.closest - back, 0), min(self.closest + cfg.radius + 1, n)
+            ahead = max(cfg.radius, 1 + cfg.subgoal_offset) if cfg.subgoal_offset else cfg.radius  # holds the subgoal
+            start, end = max(self.closest - back, 0), min(self.closest + ahead + 1, n)
         conds, dists_t = self._distances(obs, start, end)
         dists = dists_t.double().numpy()
         self.travelled += max(0.0, float(moved))
         allowed = dists
+        if not relocalized and cfg.subgoal_offset:  # the closest node stays within nav radius
+            allowed = np.where(np.arange(start, end) > self.closest + cfg.radius, np.inf, allowed)
         if cfg.advance_min_m > 0 and not relocalized and self.travelled < cfg.advance_min_m:
-            allowed = np.where(np.arange(start, end) > self.closest, np.inf, dists)  # not forward yet
+            allowed = np.where(np.arange(start, end) > self.closest, np.inf, allowed)  # not forward yet
         min_idx = int(np.argmin(allowed))
         d_min = float(dists[min_idx])
         if start + min_idx > self.closest:
             self.travelled = 0.0
         self.closest = start + min_idx
-        sg = min(min_idx + int(d_min < cfg.close_threshold), end - start - 1)
+        sg = min(min_idx + int(d_min < cfg.close_threshold) + cfg.subgoal_offset, end - start - 1)
         return PendingTick(cond=conds[sg], seed=cfg.seed + self.tick, start=start, sg=sg, d_min=d_min,
                            distances=dists, relocalized=relocalized)
 

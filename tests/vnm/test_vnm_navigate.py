@@ -187,3 +187,26 @@ def test_odometry_gate_holds_the_closest_node_until_the_robot_has_driven(model: 
     assert closest_nodes(0.3, 1.0) == free, "driving more than the gate each tick: the ungated behaviour"
     with pytest.raises(VnmConfigError):
         NavigatorConfig(advance_min_m=-1.0)
+
+
+def test_subgoal_offset_conditions_on_a_node_further_ahead(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    """subgoal_offset=k: the subgoal is k nodes beyond NoMaD's (capped at the goal); the closest node is
+    localised as with k=0 (the window only grows to encode the subgoal)."""
+    frames = tiny_trajectories[0].images
+    targets = frames[::3]  # 10 nodes
+
+    def run(offset: int) -> list[tuple[int, int]]:
+        nav = Navigator(model, targets, NavigatorConfig(radius=1, num_samples=2, subgoal_offset=offset),
+                        start_node=2)
+        out = []
+        for k in range(14):
+            tick = nav.begin(frames[2 * k])
+            step = nav.finish(tick, nav.sample_waypoints(tick.cond, tick.seed))
+            out.append((step.closest_node, step.subgoal_idx))
+        return out
+
+    base, ahead = run(0), run(2)
+    assert [c for c, _ in ahead] == [c for c, _ in base], "the localisation does not change"
+    assert [s for _, s in ahead] == [min(s + 2, len(targets) - 1) for _, s in base]
+    with pytest.raises(VnmConfigError, match="subgoal_offset"):
+        NavigatorConfig(subgoal_offset=-1)

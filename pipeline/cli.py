@@ -1,4 +1,4 @@
-"""The ``pipeline`` command line: run, show, status, ls, gc, stages (and diff, replay).
+"""The ``pipeline`` command line: run, show, status, ls, gc, stages (and diff, replay, export).
 
 Errors are one line on stderr; exit code 2 for bad usage or bad input, 1 when a stage failed.
 """
@@ -30,8 +30,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plugin", action="append", default=[], help="import a module that registers extra stages")
 
 
-def _params(p: argparse.ArgumentParser) -> None:
-    p.add_argument("target", help="stage to build (see `pipeline stages`)")
+def _params(p: argparse.ArgumentParser, target_help: str = "stage to build (see `pipeline stages`)") -> None:
+    p.add_argument("target", help=target_help)
     p.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE",
                    help="parameter for every stage that has KEY, or STAGE.KEY for one stage")
     p.add_argument("--config", type=Path, default=None, help="TOML file of parameters ([stage] tables allowed)")
@@ -107,6 +107,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-inputs", action="store_true", help="only the target's own artefact")
     _common(p)
 
+    p = sub.add_parser("export", help="copy a cached target out of the cache: report, splat PLY, COLMAP model + "
+                                      "images, rollout videos, .rrd (computes nothing)")
+    _params(p, "cached target to export (a stage name, resolved as `show` resolves it)")
+    p.add_argument("dir", type=Path, help="folder to write into (created if missing)")
+    _common(p)
+    p.add_argument("--y-up", action="store_true",
+                   help="splat: write splat-y-up.ply, turned (x, y, z) -> (x, z, -y) for y-up viewers")
+    p.add_argument("--rrd", action="store_true", help="also write <stage>.rrd, the Rerun recording (as replay)")
+    p.add_argument("--no-inputs", action="store_true", help="with --rrd: only the target's own artefact")
+    p.add_argument("--force", action="store_true", help="overwrite files that exist in DIR")
+
     p = sub.add_parser("stages", help="list the registered stages and their inputs")
     _common(p)
     return ap
@@ -154,7 +165,29 @@ def cmd_run(args: argparse.Namespace) -> int:
     art = report.artefacts[id(root)]
     log(f"{args.target}: {art.mcap}  ({len(report.executed)} ran, {len(report.hits)} cached, "
         f"{time.time() - t0:.1f} s)")
+    from pipeline.export import report_sidecar
+
+    md = report_sidecar(root.name, art)
+    if md is not None:
+        log(f"report: {md}")
+        log(f"copy it out: {_export_command(args)}")
     return 0
+
+
+def _export_command(args: argparse.Namespace) -> str:
+    """The ``pipeline export TARGET DIR`` command that resolves the same target as ``args``."""
+    import shlex
+
+    cmd = ["pipeline", "export", args.target, "DIR"]
+    for p in args.param:
+        cmd += ["-p", p]
+    if args.config is not None:
+        cmd += ["--config", str(args.config)]
+    if args.cache is not None:
+        cmd += ["--cache", str(args.cache)]
+    for plugin in args.plugin:
+        cmd += ["--plugin", plugin]
+    return shlex.join(cmd)
 
 
 def cmd_show(args: argparse.Namespace) -> int:
@@ -366,6 +399,34 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    """Export a cached target into DIR (pipeline/export.py); a target that is not cached is an error."""
+    from pipeline.export import ExportOptions, ExportSource, check_exportable, export_target
+
+    root = resolve(args.target, _gather_params(args))
+    check_exportable(root.name, rrd=args.rrd, y_up=args.y_up)
+    cache = _cache(args)
+    plan = Runner(cache, None).plan(root)
+    item = plan[-1]
+    art = cache.lookup(item.key) if item.key else None
+    if art is None:
+        raise UsageError(f"target '{args.target}' is not cached ({item.reason}); run `pipeline run {args.target}` "
+                         "first")
+    rrd = None
+    if args.rrd:
+        rrd = []
+        for it in plan[-1:] if args.no_inputs else plan:
+            a = cache.lookup(it.key) if it.key else None
+            if a is not None:
+                rrd.append((it.node.name, a.mcap))
+    written = export_target(ExportSource(root.name, art, cache), args.dir, ExportOptions(y_up=args.y_up), rrd=rrd,
+                            force=args.force)
+    for w in written:
+        print(w.line())
+    print(f"exported {args.target} to {args.dir.resolve()}")
+    return 0
+
+
 def cmd_stages(args: argparse.Namespace) -> int:
     for spec in iter_specs():
         import dataclasses
@@ -381,7 +442,7 @@ def cmd_stages(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": cmd_run, "show": cmd_show, "status": cmd_status, "verify": cmd_verify, "ls": cmd_ls, "gc": cmd_gc,
-            "diff": cmd_diff, "replay": cmd_replay, "stages": cmd_stages}
+            "diff": cmd_diff, "replay": cmd_replay, "export": cmd_export, "stages": cmd_stages}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

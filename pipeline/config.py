@@ -149,7 +149,7 @@ def build_config(cls: type, stage: str, params: Mapping[str, Any]) -> tuple[Any,
     for f in dataclasses.fields(cls):
         if not f.init:
             continue
-        for key in (f.name, f"{stage}.{f.name}"):
+        for key in (f.name, f"{stage}.{f.name}", *f.metadata.get("aliases", ())):
             if key in params:
                 kwargs[f.name] = coerce(params[key], hints[f.name], f"{stage}.{f.name}")
                 used.add(key)

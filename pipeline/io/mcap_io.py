@@ -236,6 +236,28 @@ class McapReader:
         except Exception as e:  # noqa: BLE001 - zstd/lz4, CRC, protobuf, a damaged record: one line
             raise InputError(f"{self.path}: topic '{topic}': corrupt data ({_why(e)})") from None
 
+    def merged(self, topics: list[str]) -> Iterator[tuple[int, str, Message]]:
+        """Decoded messages of several topics in one log-time order: ``(log_time_ns, topic, message)``.
+
+        Raises:
+            InputError: a topic is absent or a chunk/message cannot be decoded.
+        """
+        for topic in topics:
+            if topic not in self.topics:
+                raise InputError(f"{self.path}: required topic '{topic}' is missing")
+        classes = {t: message_class(self.topics[t]) for t in topics}
+        topic = ""
+        try:
+            for _schema, ch, m in self._r.iter_messages(topics=list(topics), log_time_order=True):
+                topic = ch.topic
+                msg = classes[topic]()
+                msg.ParseFromString(m.data)
+                yield m.log_time, topic, msg
+        except InputError:
+            raise
+        except Exception as e:  # noqa: BLE001 - zstd/lz4, CRC, protobuf, a damaged record: one line
+            raise InputError(f"{self.path}: topic '{topic or topics[0]}': corrupt data ({_why(e)})") from None
+
     def read_all(self, topic: str, cls: type[M]) -> list[M]:
         """All messages of a topic as a list, checked to be of class ``cls``."""
         out: list[M] = []

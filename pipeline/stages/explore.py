@@ -1,5 +1,12 @@
 """``explore``: drive the robot through the scene and record the image DB (one frame every 0.5 s).
 
+With ``log`` set (``-p log=robot.bag``) the DB comes from a recorded robot log instead of the simulator
+(:mod:`pipeline.ingest`: a ROS 1 bag, a ROS 2 bag (folder, ``.db3`` or ``.mcap``) or a Foxglove-protobuf MCAP):
+its frames sampled every ``log_period_s``, at most ``db_size``, resized to ``width`` x ``height`` (same aspect),
+the intrinsics from its CameraInfo, the odometry from its Odometry topic or TF. The odometry frame is the world
+frame, and with no ground truth in a log, ``pose_gt`` is that odometry (metadata ``gsplatvnm.log`` says so);
+sfm, splat and the stages after them run on it unchanged.
+
 ``mode=frontier`` (default) is frontier exploration, the image DB of the paper. ``mode=goals`` records goal
 drives instead (:mod:`pipeline.sim.drives`: independent shortest-path drives from random poses to random goals,
 numbered in ``RobotState.segment``), the VNM's training data in which the goal decides the motion.
@@ -7,7 +14,8 @@ numbered in ``RobotState.segment``), the VNM's training data in which the goal d
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -16,6 +24,7 @@ from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
+from pipeline.errors import ConfigError
 from pipeline.geometry import pose2d_to_matrix
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import seconds_to_ns, timestamp, timestamp_ns
@@ -43,6 +52,10 @@ class ExploreStageConfig(CameraFields):
     initial_spin: start with a small circle to look around (tiny DBs for SfM are better without it).
     mode: frontier (exploration) or goals (goal drives for VNM training).
     goal_min_m, goal_max_m: geodesic length range of a goal drive (mode=goals).
+    log: a recorded robot log to take the DB from instead of the simulator (no scene is built).
+    log_image_topic, log_camera_info_topic, log_odom_topic: its topics ('' detects; also ``log.image_topic``,
+        ...). log_odom_frame, log_base_frame: TF frames when the odometry comes from TF ('' detects).
+    log_period_s: sampling period of the log's frames (s). log_start_s: skip the log's first seconds.
     """
 
     db_size: int = 300
@@ -57,6 +70,14 @@ class ExploreStageConfig(CameraFields):
     mode: Literal["frontier", "goals"] = "frontier"
     goal_min_m: float = 1.5
     goal_max_m: float = 6.0
+    log: str = ""
+    log_image_topic: str = field(default="", metadata={"aliases": ("log.image_topic",)})
+    log_camera_info_topic: str = field(default="", metadata={"aliases": ("log.camera_info_topic",)})
+    log_odom_topic: str = field(default="", metadata={"aliases": ("log.odom_topic",)})
+    log_odom_frame: str = field(default="", metadata={"aliases": ("log.odom_frame",)})
+    log_base_frame: str = field(default="", metadata={"aliases": ("log.base_frame",)})
+    log_period_s: float = field(default=0.5, metadata={"aliases": ("log.period_s",)})
+    log_start_s: float = field(default=0.0, metadata={"aliases": ("log.start_s",)})
 
     def __post_init__(self) -> None:
         check_range("explore", "db_size", self.db_size, 1, 100_000)
@@ -64,15 +85,42 @@ class ExploreStageConfig(CameraFields):
         check_range("explore", "goal_max_m", self.goal_max_m, self.goal_min_m + 0.1, 1000.0)
         check_range("explore", "odom_noise_v", self.odom_noise_v, 0.0, 1.0)
         check_range("explore", "odom_noise_w", self.odom_noise_w, 0.0, 1.0)
+        check_range("explore", "log_period_s", self.log_period_s, 0.01, 3600.0)
+        check_range("explore", "log_start_s", self.log_start_s, 0.0, 1e9)
 
 
 def _deps(cfg: ExploreStageConfig) -> dict[str, Dep]:
-    return {"scene": Dep("scene")}
+    return {} if cfg.log else {"scene": Dep("scene")}
 
 
-@stage("explore", config=ExploreStageConfig, deps=_deps, topics=EXPLORE_TOPICS, code=("pipeline.sim",),
-       libs=("numpy", "open3d", "pillow"), description="exploration image DB: images, camera, poses, odometry")
+def log_digest(log: str) -> dict[str, str]:
+    """``{"log": sha256}`` of a recorded log (a folder: of its files' names and digests), so that another
+    recording under the same name reruns the stage."""
+    import hashlib
+
+    from pipeline.core.hashing import sha256_file
+
+    if not log:
+        return {}
+    p = Path(log).expanduser()
+    if p.is_dir():
+        h = hashlib.sha256()
+        for f in sorted(q for q in p.rglob("*") if q.is_file()):
+            h.update(f"{f.relative_to(p)}\0{sha256_file(f)}\n".encode())
+        return {"log": h.hexdigest()}
+    if not p.is_file():
+        raise ConfigError(f"log: {p} not found")
+    return {"log": sha256_file(p)}
+
+
+@stage("explore", config=ExploreStageConfig, deps=_deps, topics=EXPLORE_TOPICS,
+       code=("pipeline.sim", "pipeline.ingest"), libs=("numpy", "open3d", "pillow", "rosbags"),
+       external=lambda cfg: log_digest(cfg.log),
+       description="exploration image DB: images, camera, poses, odometry (simulated, or from a robot log)")
 def explore_stage(ctx: StageContext, cfg: ExploreStageConfig) -> None:
+    if cfg.log:
+        _ingest(ctx, cfg)
+        return
     from pipeline.sim.drives import DriveConfig, goal_drives
     from pipeline.sim.explore import ExploreConfig, explore
     from pipeline.sim.render import Renderer
@@ -113,6 +161,60 @@ def explore_stage(ctx: StageContext, cfg: ExploreStageConfig) -> None:
                                             odom=pb.Pose2D(x=ox, y=oy, yaw=oyaw), v=fr.cmd[0], w=fr.cmd[1],
                                             segment=fr.segment), t)
             advance()
+
+
+def _ingest(ctx: StageContext, cfg: ExploreStageConfig) -> None:
+    """The explore artefact of a recorded log (see the module docstring)."""
+    from pipeline.geometry import camera_pose
+    from pipeline.ingest import LogConfig, read_log
+    from pipeline.stages.common import resize_rgb
+
+    lcfg = LogConfig(image_topic=cfg.log_image_topic, camera_info_topic=cfg.log_camera_info_topic,
+                     odom_topic=cfg.log_odom_topic, odom_frame=cfg.log_odom_frame, base_frame=cfg.log_base_frame,
+                     period_s=cfg.log_period_s, start_s=cfg.log_start_s, max_frames=cfg.db_size)
+    log = read_log(Path(cfg.log).expanduser(), lcfg)
+    intr = log.intrinsics
+    if abs(intr.width / intr.height - cfg.width / cfg.height) > 0.01 * cfg.width / cfg.height:
+        raise ConfigError(f"explore.width/height: {cfg.width}x{cfg.height} has not the aspect of the log's "
+                          f"'{log.image_topic}' frames ({intr.width}x{intr.height}); set -p width=... -p height=...")
+    sx, sy = cfg.width / intr.width, cfg.height / intr.height
+    K = np.diag([sx, sy, 1.0]) @ intr.K
+    for note in log.notes:
+        ctx.log(f"log: {note}")
+    encode = fx.encode_png if cfg.image_format == "png" else fx.encode_jpeg
+    n = len(log.rgb)
+    with ctx.writer() as w, ctx.progress(n, "ingest") as advance:
+        w.add_metadata("gsplatvnm.log", {
+            "path": str(cfg.log), "kind": log.kind, "image_topic": log.image_topic,
+            "camera_info_topic": log.camera_info_topic, "odom_topic": log.odom_topic, "frames": str(n),
+            "source_size": f"{intr.width}x{intr.height}",
+            "camera_mount": "tf" if log.T_base_cam is not None else f"level at cam_height={cfg.cam_height}",
+            "ground_truth": "none: pose_gt and /tf are the log's odometry", "notes": " | ".join(log.notes)})
+        w.write("/camera/calibration", fx.camera_calibration(K, cfg.width, cfg.height, 0, "camera"), 0)
+        t0 = int(log.t_ns[0])
+        prev = None
+        for i in range(n):
+            t = int(log.t_ns[i]) - t0  # the DB's clock starts at its first frame, as a simulated one
+            x, y, yaw = (float(v) for v in log.odom[i])
+            if log.T_base_cam is not None:
+                T = pose2d_to_matrix(x, y, yaw) @ log.T_base_cam
+            else:
+                T = camera_pose(x, y, yaw, cfg.cam_height)
+            rgb = resize_rgb(log.rgb[i], cfg.width, cfg.height)
+            w.write("/camera/image", fx.compressed_image(encode(rgb), cfg.image_format, t, "camera"), t)
+            w.write("/tf", fx.frame_transform(T, t, "world", "camera"), t)
+            dt = 0.0 if prev is None else (t - prev[0]) * 1e-9
+            v = 0.0 if prev is None or dt <= 0 else float(np.hypot(x - prev[1], y - prev[2]) / dt)
+            wz = 0.0 if prev is None or dt <= 0 else float(np.angle(np.exp(1j * (yaw - prev[3]))) / dt)
+            prev = (t, x, y, yaw)
+            w.write("/odom", Odometry(timestamp=timestamp(t), frame_id="odom", body_frame_id="base_link",
+                                      pose=fx.pose_in_frame(pose2d_to_matrix(x, y, yaw), t, "odom").pose,
+                                      linear_velocity=Vector3(x=v), angular_velocity=Vector3(z=wz)), t)
+            w.write("/robot", pb.RobotState(timestamp=timestamp(t), step=i, pose_gt=pb.Pose2D(x=x, y=y, yaw=yaw),
+                                            odom=pb.Pose2D(x=x, y=y, yaw=yaw), v=v, w=wz, segment=0), t)
+            advance()
+    ctx.log(f"log {cfg.log} ({log.kind}): {n} frames from '{log.image_topic}', intrinsics from "
+            f"'{log.camera_info_topic}', odometry from '{log.odom_topic}'")
 
 
 def read_explore(reader, with_images: bool = True):  # type: ignore[no-untyped-def]

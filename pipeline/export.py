@@ -20,6 +20,8 @@ One exporter per artefact kind, chosen by the target's stage name (:data:`EXPORT
 * ``rollout``: ``episode-<i>.mp4`` per episode that ran a step: the observation beside the subgoal image
   (``/rollout/observation`` | ``/rollout/subgoal``), one frame per 0.5 s control step, 2 fps (H.264 through
   imageio-ffmpeg's bundled ffmpeg).
+* ``targets``: ``episode-<i>/0.png, 1.png, ...``, each episode's target views as the topological map that
+  visualnav-transformer's ``navigate.py`` follows (the last is the goal), and ``poses.csv`` (their poses).
 * any target: with an ``rrd`` list, ``<stage>.rrd``, the Rerun recording :func:`pipeline.replay.build_recording`
   builds (as ``pipeline replay`` does).
 
@@ -522,6 +524,63 @@ def export_videos(src: ExportSource, out: Path, opts: ExportOptions) -> list[Wri
                     f"observation | subgoal, {n} frames at {VIDEO_FPS:g} fps (0.5 s control steps)")]
 
 
+def export_topomaps(src: ExportSource, out: Path, opts: ExportOptions) -> list[Written]:
+    """The target views of a ``targets`` artefact as topological maps: ``episode-<i>/0.png, 1.png, ...`` (the
+    folder layout visualnav-transformer's ``navigate.py`` reads from ``topomaps/images/<name>/``; the last image
+    is the goal) and ``poses.csv``: per view its episode, index, kind (``view`` or ``goal``: the goal image,
+    whose pose the CSV leaves empty), pose in the metric world frame (``x_m, y_m,
+    yaw_rad``: the simulator's world, or a log's odometry frame; ``/targets/plan_world``) and in the splat frame
+    (``/targets/plan``).
+
+    Args:
+        src: the target.
+        out: folder to write into.
+        opts: unused.
+
+    Returns:
+        Two groups: the images and the CSV.
+
+    Raises:
+        InputError: the views and the plan of an episode do not pair up, or an image does not decode.
+    """
+    import csv
+
+    from PIL import Image
+
+    from pipeline.io.schemas import pb
+    from pipeline.stages.targets import read_targets
+
+    with src.open() as r:
+        seqs = read_targets(r)
+        world = ({p.episode: p for p in r.read_all("/targets/plan_world", pb.Plan)}
+                 if "/targets/plan_world" in r.topics else {})
+    images: list[Path] = []
+    rows: list[list[str]] = []
+    for ep in sorted(seqs):
+        seq = seqs[ep]
+        if not seq.ok:
+            continue
+        folder = out / f"episode-{ep}"
+        folder.mkdir(parents=True, exist_ok=True)
+        wp = [(q.x, q.y, q.yaw) for q in world[ep].poses] if ep in world else []
+        for k, rgb in enumerate(seq.images):
+            path = folder / f"{k}.png"
+            Image.fromarray(rgb).save(path)
+            images.append(path)
+            goal = k >= len(seq.poses)  # the goal image itself: its pose is the goal's (unknown for a user's image)
+            splat = ["", "", ""] if goal else [f"{v:.6f}" for v in seq.poses[k]]
+            w = ["", "", ""] if goal or k >= len(wp) else [f"{v:.6f}" for v in wp[k]]
+            rows.append([str(ep), str(k), "goal" if goal else "view", *w, *splat])
+    csv_path = out / "poses.csv"
+    with open(csv_path, "w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(["episode", "index", "kind", "x_m", "y_m", "yaw_rad", "splat_x", "splat_y", "splat_yaw"])
+        wr.writerows(rows)
+    n_eps = len({r[0] for r in rows})
+    return [Written("topomap", _rel(images, out), f"{n_eps} episodes; the last image of each is the goal"),
+            Written("poses", (csv_path.name,), "metric world frame and splat frame per view")]
+
+
 # --------------------------------------------------------------------------------------------- the rest
 
 
@@ -542,6 +601,7 @@ EXPORTERS: dict[str, Exporter] = {
     "splat": export_splat,
     "sfm": export_colmap,
     "rollout": export_videos,
+    "targets": export_topomaps,
 }
 """Exporter by stage name (the target's kind)."""
 

@@ -1,11 +1,22 @@
-"""``episodes``: navigation trials (start/goal poses with a minimum geodesic distance, and their images)."""
+"""``episodes``: navigation trials (start/goal poses with a minimum geodesic distance, and their images).
+
+With ``start_image`` and ``goal_image`` set (``-p start_image=a.png -p goal_image=b.png``, e.g. two frames of a
+real robot's camera), the one episode is those two images instead: no scene is built, and their poses are
+unknown (NaN), so the localize stage estimates them in the splat and nothing is scored against a truth.
+"""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
 
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
+from pipeline.errors import ConfigError, InputError
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
@@ -27,6 +38,7 @@ class EpisodesConfig(CameraFields):
     min_geodesic: minimum geodesic start-goal distance (m).
     max_geodesic: maximum geodesic distance (m).
     robot_radius: robot radius (m).
+    start_image, goal_image: image files of the start and goal views (one episode, no scene; see the module).
     """
 
     trials: int = 20
@@ -35,16 +47,41 @@ class EpisodesConfig(CameraFields):
     max_geodesic: float = 1e9
     robot_radius: float = 0.18
     grid_resolution: float = 0.05
+    start_image: str = ""
+    goal_image: str = ""
 
     def __post_init__(self) -> None:
         check_range("episodes", "trials", self.trials, 1, 10_000)
         check_range("episodes", "min_geodesic", self.min_geodesic, 0.0, self.max_geodesic)
+        if bool(self.start_image) != bool(self.goal_image):
+            raise ConfigError("episodes: start_image and goal_image go together (set both, or neither)")
+
+    @property
+    def from_images(self) -> bool:
+        """True when the episode is the user's two images (no scene)."""
+        return bool(self.start_image)
 
 
-@stage("episodes", config=EpisodesConfig, deps=lambda cfg: {"scene": Dep("scene")}, topics=EPISODE_TOPICS,
-       code=("pipeline.sim",), libs=("numpy", "open3d", "pillow"),
-       description="start/goal poses and images (goal images rendered at the goal pose)")
+def _image_digests(cfg: EpisodesConfig) -> dict[str, str]:
+    from pipeline.core.hashing import sha256_file
+
+    out = {}
+    for name in ("start_image", "goal_image"):
+        path = Path(getattr(cfg, name)).expanduser()
+        if getattr(cfg, name):
+            if not path.is_file():
+                raise ConfigError(f"episodes.{name}: {path} not found")
+            out[name] = sha256_file(path)
+    return out
+
+
+@stage("episodes", config=EpisodesConfig, deps=lambda cfg: {} if cfg.from_images else {"scene": Dep("scene")},
+       topics=EPISODE_TOPICS, code=("pipeline.sim",), libs=("numpy", "open3d", "pillow"), external=_image_digests,
+       description="start/goal poses and images (goal images rendered at the goal pose), or the user's two images")
 def episodes_stage(ctx: StageContext, cfg: EpisodesConfig) -> None:
+    if cfg.from_images:
+        _user_episode(ctx, cfg)
+        return
     from pipeline.sim.episodes import sample_episodes
     from pipeline.sim.render import Renderer
 
@@ -66,3 +103,45 @@ def episodes_stage(ctx: StageContext, cfg: EpisodesConfig) -> None:
                 rgb = renderer.render_pose(*pose).rgb
                 w.write(topic, fx.compressed_image(fx.encode_png(rgb), "png", t, f"episode/{e.index}"), t)
     ctx.log(f"{len(eps)} episodes, geodesic {min(e.geodesic for e in eps):.1f}-{max(e.geodesic for e in eps):.1f} m")
+
+
+def load_view(path: str, width: int, height: int, field: str) -> NDArray[np.uint8]:
+    """An image file as (height, width, 3) uint8 RGB (resized; it must have that aspect).
+
+    Raises:
+        InputError: the file does not decode as an image.
+        ConfigError: its aspect is not width:height.
+    """
+    from PIL import Image
+
+    from pipeline.stages.common import resize_rgb
+
+    try:
+        with Image.open(Path(path).expanduser()) as im:
+            rgb = np.array(im.convert("RGB"))
+    except Exception as e:  # noqa: BLE001 - PIL raises many kinds: one line
+        raise InputError(f"{field}: {path} does not decode as an image ({type(e).__name__})") from None
+    h, w = rgb.shape[:2]
+    if abs(w / h - width / height) > 0.01 * width / height:
+        raise ConfigError(f"{field}: {path} is {w}x{h}, not of the aspect of width x height = {width}x{height}")
+    return resize_rgb(rgb, width, height)
+
+
+def _user_episode(ctx: StageContext, cfg: EpisodesConfig) -> None:
+    """One episode from the user's start and goal images; poses unknown (NaN)."""
+    cam = cfg.camera()
+    views = {role: load_view(getattr(cfg, f"{role}_image"), cam.width, cam.height, f"episodes.{role}_image")
+             for role in ("start", "goal")}
+    hf = math.radians(cam.hfov_deg)
+    f = 0.5 * cam.width / math.tan(0.5 * hf)
+    K = np.array([[f, 0.0, 0.5 * cam.width], [0.0, f, 0.5 * cam.height], [0.0, 0.0, 1.0]])
+    unknown = pb.Pose2D(x=math.nan, y=math.nan, yaw=math.nan)
+    with ctx.writer() as w:
+        w.add_metadata("gsplatvnm.episodes", {"source": "images", "start_image": cfg.start_image,
+                                              "goal_image": cfg.goal_image, "ground_truth": "none"})
+        w.write("/camera/calibration", fx.camera_calibration(K, cam.width, cam.height, 0, "camera"), 0)
+        w.write("/episodes", pb.Episode(timestamp=timestamp(0), index=0, start=unknown, goal=unknown,
+                                        geodesic_m=math.nan, euclidean_m=math.nan), 0)
+        for role, rgb in views.items():
+            w.write(f"/episodes/{role}_image", fx.compressed_image(fx.encode_png(rgb), "png", 0, "episode/0"), 0)
+    ctx.log(f"one episode from {cfg.start_image} -> {cfg.goal_image} (poses unknown: localize estimates them)")

@@ -121,6 +121,7 @@ class LocalizeConfig:
     opacity_min: Gaussians below this opacity are ignored by the collision term (as in ``plan``).
     success_radius: PE-SR position radius (m); None = 1.0 on large, else 0.5.
     seed: sampler seed.
+    log: the recorded robot log the DB came from (the explore stage's ``log``): there is no simulated scene.
     """
 
     n_trials: int = 200
@@ -144,6 +145,7 @@ class LocalizeConfig:
     yaw_threshold_deg: float = 30.0
     backend: Literal["auto", "cpu", "torch", "gsplat"] = "auto"
     seed: int = 0
+    log: str = ""
 
     def __post_init__(self) -> None:
         check_range("localize", "n_trials", self.n_trials, 1, 100_000)
@@ -185,7 +187,7 @@ def _external(cfg: LocalizeConfig) -> dict[str, str]:
 
 @stage("localize", config=LocalizeConfig,
        deps=lambda cfg: {"splat": Dep("splat"), "episodes": Dep("episodes"), "explore": Dep("explore"),
-                         "sfm": Dep("sfm"), "scene": Dep("scene")},
+                         "sfm": Dep("sfm"), **({} if cfg.log else {"scene": Dep("scene")})},
        topics=LOCALIZE_TOPICS, code=("pipeline.nav", "pipeline.splat"), libs=("numpy", "torch", "optuna", "numba"),
        external=_external, description="start/goal pose search in the splat (perceptual loss + collision, TPE)")
 def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
@@ -319,8 +321,10 @@ def scene_name(ctx: StageContext) -> str:
 
 
 def success_radius(ctx: StageContext, configured: float | None) -> float:
-    """The configured success radius, or the paper's: 1.0 m on ``large``, else 0.5 m."""
-    return configured if configured is not None else (1.0 if scene_name(ctx) == "large" else 0.5)
+    """The configured success radius, or the paper's: 1.0 m on ``large``, else 0.5 m (0.5 m without a scene)."""
+    if configured is not None:
+        return configured
+    return 1.0 if "scene" in ctx.inputs and scene_name(ctx) == "large" else 0.5
 
 
 def read_estimates(reader: McapReader) -> dict[tuple[int, str], Any]:

@@ -72,17 +72,36 @@ def test_a_foxglove_mcap_and_the_ros2_bag_file_itself_are_read(sim: tuple[Path, 
     assert inner.t_ns[0] - int(ex["t_ns"][0]) - 1_700_000_000_000_000_000 == 2_000_000_000, "start_s skips 2 s"
 
 
-def test_sfm_maps_an_ingested_ros2_bag_in_metres(sim: tuple[Path, dict[str, Any]], tmp_path: Path,
-                                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_from_a_ros2_bag_and_two_of_its_images_to_a_topomap(sim: tuple[Path, dict[str, Any]], tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """sfm maps the log in metres; the start and goal images (two frames of the log) are localised in its splat,
+    the path planned and the views rendered; export writes the topomap folder and the poses."""
+    import csv
+
+    from PIL import Image
+
     _, ex = sim
     log = write_log(tmp_path / "bag", ex, "ros2-mcap")
+    for role, k in (("start", 3), ("goal", 30)):
+        Image.fromarray(ex["rgb"][k]).save(tmp_path / f"{role}.png")
     cache = tmp_path / "c"
-    args = ["-p", f"log={log}", "-p", "db_size=40"]
-    assert main(["run", "sfm", *args, "--cache", str(cache)]) == 0
-    assert {a.stage for a in Cache(cache).iter_artefacts()} == {"explore", "sfm"}, "no scene for a log"
+    args = ["-p", f"log={log}", "-p", "db_size=40", "-p", f"start_image={tmp_path / 'start.png'}",
+            "-p", f"goal_image={tmp_path / 'goal.png'}", "-p", "method=gsplatvnm", "-p", "iterations=200",
+            "-p", "cap_max=3000", "-p", "n_trials=40"]
+    assert main(["run", "targets", *args, "--cache", str(cache)]) == 0
+    assert "scene" not in {a.stage for a in Cache(cache).iter_artefacts()}, "no scene for a log"
     with McapReader(Path(show_manifest("sfm", cache, args, capsys)["artefact"])) as r:
         st = r.first("/sfm/stats", pb.SfmStats)
     assert st.num_registered / st.num_images >= 0.9 and st.scale_error_rel < 0.05
+    assert main(["export", "targets", *args, "--cache", str(cache), str(tmp_path / "out")]) == 0
+    with open(tmp_path / "out" / "poses.csv") as f:
+        rows = list(csv.DictReader(f))
+    views = sorted((tmp_path / "out" / "episode-0").glob("*.png"), key=lambda p: int(p.stem))
+    assert len(views) == len(rows) >= 2 and [p.stem for p in views] == [r["index"] for r in rows]
+    assert rows[-1]["kind"] == "goal" and rows[-1]["x_m"] == "" and all(r["kind"] == "view" for r in rows[:-1])
+    # The last rendered view is where the plan ends: near the goal frame's odometry pose (the truth here).
+    end = np.array([float(rows[-2]["x_m"]), float(rows[-2]["y_m"])])
+    assert np.linalg.norm(end - ex["odom"][30, :2]) < 0.6
 
 
 def test_the_log_file_is_in_the_key(sim: tuple[Path, dict[str, Any]], tmp_path: Path,
@@ -134,3 +153,23 @@ def test_a_log_without_odometry_or_camera_names_what_is_missing(sim: tuple[Path,
     (tmp_path / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\0" * 50)
     with pytest.raises(LogError, match="broken.mcap: truncated or corrupt MCAP"):
         read_log(tmp_path / "broken.mcap")
+
+
+@pytest.mark.parametrize(("files", "message"), [
+    ({"start_image": "a.png"}, "start_image and goal_image go together"),
+    ({"start_image": "a.png", "goal_image": "missing.png"}, "episodes.goal_image: "),
+    ({"start_image": "a.png", "goal_image": "notes.txt"}, "does not decode as an image"),
+    ({"start_image": "a.png", "goal_image": "square.png"}, "not of the aspect of width x height"),
+])
+def test_bad_start_or_goal_images_fail_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                    files: dict[str, str], message: str) -> None:
+    from PIL import Image
+
+    Image.fromarray(np.zeros((180, 320, 3), np.uint8)).save(tmp_path / "a.png")
+    Image.fromarray(np.zeros((100, 100, 3), np.uint8)).save(tmp_path / "square.png")
+    (tmp_path / "notes.txt").write_text("not an image")
+    params = [a for k, v in files.items() for a in ("-p", f"{k}={tmp_path / v}")]
+    rc = main(["run", "episodes", *params, "--cache", str(tmp_path / "c")])
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.startswith("error")]
+    assert rc == 2 and len(err) == 1 and message in err[0], err
+    assert not any(Cache(tmp_path / "c").iter_artefacts())

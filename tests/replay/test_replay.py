@@ -44,8 +44,8 @@ def test_replay_rrd_verifies_and_has_entities(tmp_path: Path) -> None:
     printed = subprocess.run([rerun_exe(), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=120)
     assert printed.returncode == 0
     for entity in ("/world/explore/camera", "/world/explore/camera/image", "/world/explore/trajectory/camera",
-                   "/world/explore/robot/path/0", "/metrics/explore/train/curve/loss", "/world/explore/sfm/points",
-                   "/world/explore/episodes/0", "/world/explore/plan/0"):
+                   "/world/explore/robot/path/0", "/metrics/explore/other/curve/loss", "/world/explore/sfm/points",
+                   "/world/episode/0/start", "/world/episode/0/goal", "/world/episode/0/explore/plan"):
         assert f" - {entity} - " in printed.stdout, f"{entity} missing from the recording"
 
 
@@ -58,12 +58,15 @@ class _Recorder:
     def set_time(self, *args: object, **kwargs: object) -> None:
         pass
 
+    def reset_time(self) -> None:
+        pass
+
     def log(self, path: str, obj: object, static: bool = False) -> None:
         self.logged.append((path, obj))
 
 
 def test_rollout_paths_are_one_strip_per_episode_complete_and_decimated(tmp_path: Path) -> None:
-    from pipeline.replay import TRAIL_EVERY, _replay_topic, _State
+    from pipeline.replay import TRAIL_EVERY, _Recording, _replay_topic, _State
 
     path = tmp_path / "rollout.mcap"
     steps = {0: 23, 1: 7}
@@ -76,10 +79,10 @@ def test_rollout_paths_are_one_strip_per_episode_complete_and_decimated(tmp_path
                 t += 1
     rec = _Recorder()
     with McapReader(path) as r:
-        _replay_topic(_State(rec=rec, stage="m"), r, "/rollout/steps", "gsplatvnm.RolloutStep")
+        _replay_topic(_State(r=_Recording(rec=rec), stage="m"), r, "/rollout/steps", "gsplatvnm.RolloutStep")
     for ep, n in steps.items():
         strips = [obj.strips.as_arrow_array().to_pylist()[0]  # type: ignore[attr-defined]
-                  for p, obj in rec.logged if p == f"world/m/rollout/steps/path/{ep}"]
+                  for p, obj in rec.logged if p == f"world/episode/{ep}/m/trajectory"]
         assert len(strips[-1]) == n, "the last strip logged is the whole episode"
         assert all(abs(y - ep) < 1e-9 for _, y, _ in strips[-1]), "episodes are not joined"
         assert len(strips) <= n // TRAIL_EVERY + 2

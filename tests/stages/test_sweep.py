@@ -36,8 +36,8 @@ def test_sweep_writes_rows_summary_and_report(tmp_path: Path, capsys: pytest.Cap
     assert printed.returncode == 0, printed.stderr
     assert " - /world/tiny/mesh.ply - " not in printed.stdout, "the mesh's ceiling would hide the paths"
     assert " - /maps/tiny/" in printed.stdout, "the scene's occupancy map is in the recording"
-    for entity in ("/world/tiny-40-oracle/rollout/steps/path/0",
-                   "/world/tiny-40-oracle/rollout/steps/path/1"):
+    for entity in ("/world/episode/0/tiny-40-oracle/trajectory",
+                   "/world/episode/1/tiny-40-oracle/trajectory", "/world/tiny/floor_plan"):
         assert f" - {entity} - " in printed.stdout, f"{entity} missing from the sweep's recording"
     assert [(x.env, x.db_size, x.method, x.episode) for x in rows] == [("tiny", 40, "oracle", 0),
                                                                         ("tiny", 40, "oracle", 1)]

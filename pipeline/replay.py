@@ -436,14 +436,18 @@ def _grid(st: _State, topic: str, msg: Any) -> None:
 
 
 def _episode(st: _State, t: int, msg: Any) -> None:
-    """Start and goal arrows (labelled) of an episode, at its start on every timeline."""
+    """Start and goal arrows (labelled) of an episode, at its start on every timeline; unknown (NaN) poses are
+    not drawn."""
     import rerun as rr
 
     r = st.r
     i = int(msg.index)
     _at(r, t, 0, i)
-    r.goals[i] = (msg.goal.x, msg.goal.y)
+    if math.isfinite(msg.goal.x) and math.isfinite(msg.goal.y):
+        r.goals[i] = (msg.goal.x, msg.goal.y)
     for role, pose, colour in (("start", msg.start, START), ("goal", msg.goal, GOAL)):
+        if not (math.isfinite(pose.x) and math.isfinite(pose.y)):
+            continue  # unknown (a real robot's log: the episode is its two images)
         o, v = _pose2d_arrow(pose.x, pose.y, pose.yaw, 0.08)
         _log(r, _ent("world", "episode", str(i), role),
              rr.Arrows3D(origins=[o], vectors=[v], colors=[colour], radii=0.025, labels=[f"{role} {i}"],

@@ -47,13 +47,25 @@ class ProcessExecutor:
         self._pool.shutdown(wait=True)
 
 
+SHIP_EXCLUDES = [".git", ".venv", ".pipeline", "__pycache__", "*.pyc", "tests", "datasets/results",
+                 "datasets/golden", "datasets/screenshots", "*.rrd"]
+"""What the Ray executor leaves out when it ships the checkout to a cluster (``runtime_env`` ``working_dir``)."""
+
+
 class RayExecutor:
     """Ray tasks (``pip install 'gsplatvnm[ray]'``).
 
+    On a cluster (``address``) the checkout is shipped to the workers with the job's runtime environment
+    (``working_dir``, without :data:`SHIP_EXCLUDES`), so nodes without a checkout run the driver's code and read
+    its scene definitions and checkpoint; their Python needs the dependencies installed. The cache must be a path
+    every node sees (a shared file system), and the runner passes it as an absolute path. Each stage task asks
+    for the resources its stage declares (:attr:`pipeline.core.stage.StageSpec.resources`: CPUs, memory, a GPU
+    for gsplat), with ``cpus_per_stage`` CPUs when it declares none.
+
     Args:
-        address: a Ray cluster address (``ray://host:10001`` or ``auto``); None starts a local Ray.
+        address: a Ray cluster address (``ray://host:10001``, ``host:port`` or ``auto``); None starts a local Ray.
         num_cpus: CPUs of a local Ray.
-        cpus_per_stage: Ray resources each stage task asks for.
+        cpus_per_stage: CPUs of a stage task that declares no resources.
     """
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None, cpus_per_stage: float = 1) -> None:
@@ -64,16 +76,18 @@ class RayExecutor:
         self._ray = ray
         self._owns = not ray.is_initialized()
         if self._owns:
-            root = str(Path(__file__).resolve().parents[2])
-            env = {"PYTHONPATH": os.pathsep.join([root, *[p for p in sys.path if p]])}
-            for var in ("GSPLATVNM_PLUGINS", "GSPLATVNM_CACHE", "OMP_WAIT_POLICY"):
-                if var in os.environ:
-                    env[var] = os.environ[var]
-            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True,
-                                      "runtime_env": {"env_vars": env}}
+            root = Path(__file__).resolve().parents[2]
+            env = {var: os.environ[var] for var in ("GSPLATVNM_PLUGINS", "GSPLATVNM_CACHE", "OMP_WAIT_POLICY")
+                   if var in os.environ}
+            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
             if address:
                 kwargs["address"] = address
+                # The checkout travels to every node: the package and the data it reads beside it (scene
+                # definitions, the shipped checkpoint), not the history, the venv, the caches or the results.
+                kwargs["runtime_env"] = {"env_vars": env, "working_dir": str(root), "excludes": SHIP_EXCLUDES}
             else:
+                env["PYTHONPATH"] = os.pathsep.join([str(root), *[p for p in sys.path if p]])
+                kwargs["runtime_env"] = {"env_vars": env}
                 # No dashboard. Ray's own gRPC ports cannot be bound to loopback (Ray resolves 127.0.0.1 to the
                 # node's address); Ray 2.61 protects them with token authentication, which stays on.
                 kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
@@ -81,12 +95,21 @@ class RayExecutor:
         self._cpus = cpus_per_stage
         self._remote: dict[int, Any] = {}
 
+    def options(self, job: Job) -> dict[str, float]:
+        """The Ray task options of a job: its stage's declared resources, else ``cpus_per_stage`` CPUs."""
+        res = dict(job.get("resources") or {})
+        opts = {"num_cpus": float(res.get("num_cpus", self._cpus))}
+        for name in ("num_gpus", "memory"):
+            if res.get(name):
+                opts[name] = float(res[name]) if name == "num_gpus" else int(res[name])
+        return opts
+
     def submit(self, fn: JobFn, job: Job) -> Future[dict[str, Any]]:
         remote = self._remote.get(id(fn))
         if remote is None:
-            remote = self._ray.remote(num_cpus=self._cpus)(fn)
+            remote = self._ray.remote(fn)
             self._remote[id(fn)] = remote
-        return remote.remote(job).future()  # type: ignore[no-any-return]
+        return remote.options(**self.options(job)).remote(job).future()  # type: ignore[no-any-return]
 
     def shutdown(self) -> None:
         if self._owns:

@@ -17,6 +17,7 @@ import traceback
 from collections.abc import Mapping
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from pipeline import __version__
@@ -81,7 +82,7 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
     """Run (or fetch from the cache) one stage. Never raises: errors come back as a dict.
 
     Args:
-        job: ``{"cache", "stage", "config", "inputs": {name: key}, "force", "plugins"}``.
+        job: ``{"cache", "stage", "config", "inputs": {name: key}, "force", "plugins", "verify", "resources"}``.
 
     Returns:
         ``{"ok": True, "key", "hit", "seconds"}`` or ``{"ok": False, "error", "exit_code", "traceback"}``.
@@ -258,13 +259,14 @@ class Runner:
 
     def _job(self, node: Node, done: Mapping[int, Artefact]) -> dict[str, Any]:
         return {
-            "cache": str(self.cache.root),
+            "cache": str(Path(self.cache.root).resolve()),  # absolute: a cluster's workers run elsewhere
             "stage": node.name,
             "config": config_to_dict(node.config),
             "inputs": {name: done[id(child)].key for name, child in node.inputs.items()},
             "force": node.name in self.force,
             "plugins": list(self.plugins),
             "verify": self.verify,
+            "resources": dict(node.spec.resources(node.config)) if node.spec.resources is not None else {},
         }
 
     def plan(self, root: Node) -> list[PlanItem]:

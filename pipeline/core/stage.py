@@ -54,6 +54,9 @@ class StageSpec:
         operational: config fields that change how the stage runs, not what it makes (where a resumable
             training state lives, a time budget): left out of the cache key, so a run that sets them finds the
             artefact of one that did not. The stage must make the same bytes whatever their values.
+        resources: what one run of the stage asks a cluster scheduler for, as a function of the config
+            (``{"num_cpus": 2, "memory": bytes, "num_gpus": 1}``, Ray's names; missing keys: 1 CPU, no
+            memory reservation, no GPU). Only the Ray executor reads it; never part of the cache key.
     """
 
     name: str
@@ -67,6 +70,7 @@ class StageSpec:
     description: str
     external: Callable[[Any], Mapping[str, str]] | None = None
     operational: tuple[str, ...] = ()
+    resources: Callable[[Any], Mapping[str, float]] | None = None
 
     def key_config(self, cfg: Any) -> dict[str, Any]:
         """The config as it enters the cache key: every field but the ``operational`` ones."""
@@ -92,6 +96,7 @@ def stage(
     description: str = "",
     external: Callable[[Any], Mapping[str, str]] | None = None,
     operational: tuple[str, ...] = (),
+    resources: Callable[[Any], Mapping[str, float]] | None = None,
 ) -> Callable[[Callable[[StageContext, Any], None]], Callable[[StageContext, Any], None]]:
     """Register a stage function (decorator).
 
@@ -124,6 +129,7 @@ def stage(
             description=description or _first_line(fn.__doc__),
             external=external,
             operational=tuple(operational),
+            resources=resources,
         )
         return fn
 

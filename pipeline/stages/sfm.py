@@ -60,6 +60,7 @@ class SfmStageConfig:
 
 @stage("sfm", config=SfmStageConfig, deps=lambda cfg: {"explore": Dep("explore")}, topics=SFM_TOPICS,
        code=("pipeline.sfm",), libs=("numpy", "pycolmap"),
+       resources=lambda cfg: {"num_cpus": cfg.num_threads if cfg.num_threads > 0 else 2, "memory": 2 * 2**30},
        description="pycolmap SfM: poses, sparse points, Sim(3) to metres from odometry, quality gates")
 def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
     from pipeline.sfm.config import SfmConfig

@@ -85,6 +85,7 @@ def _perceptual_fn() -> Any:
 
 @stage("splat", config=SplatStageConfig, deps=lambda cfg: {"sfm": Dep("sfm"), "explore": Dep("explore")},
        topics=SPLAT_TOPICS, code=("pipeline.splat",), libs=("numpy", "torch", "numba"),
+       resources=lambda cfg: {"num_cpus": 1, "num_gpus": 1} if cfg.backend == "gsplat" else {"num_cpus": 1},
        description="3D Gaussian Splatting from SfM (metric frame), standard 3DGS PLY sidecar, held-out metrics")
 def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
     import torch

@@ -265,6 +265,7 @@ def _trajectories(ctx: StageContext, cfg: VnmStageConfig) -> list[Any]:
 
 @stage("vnm", config=VnmStageConfig, deps=_deps, topics=VNM_TOPICS, external=_external,
        code=("pipeline.vnm",), libs=("numpy", "torch"), operational=RESUME_FIELDS,
+       resources=lambda cfg: {"num_cpus": 1, "memory": 4 * 2**30} if cfg.trains else {"num_cpus": 1},
        description="NoMaD trained on training-scene exploration runs (or a given checkpoint), nomad.pt")
 def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
     import torch

@@ -7,6 +7,7 @@ Foxglove quaternions are ``(x, y, z, w)``; timestamps are integer nanoseconds.
 from __future__ import annotations
 
 import io
+from typing import Any
 
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
@@ -175,3 +176,71 @@ def grid_to_numpy(msg: Grid) -> tuple[NDArray[np.uint8], tuple[float, float], fl
     cols = msg.column_count
     cells = np.frombuffer(msg.data, dtype=np.uint8).reshape(-1, cols).copy()
     return cells, (msg.pose.position.x, msg.pose.position.y), msg.cell_size.x
+
+
+# ------------------------------------------------------------------ Foxglove-native scenes (plans, paths, episodes)
+
+RGBA = tuple[float, float, float, float]
+START_COLOR: RGBA = (0.1, 0.8, 0.2, 1.0)
+GOAL_COLOR: RGBA = (0.9, 0.15, 0.1, 1.0)
+PLAN_COLOR: RGBA = (0.2, 0.5, 1.0, 1.0)
+PATH_COLOR: RGBA = (1.0, 0.6, 0.0, 1.0)
+
+
+def poses_in_frame(poses: NDArray[np.float64], t_ns: int, frame_id: str = "world", z: float = 0.0) -> Any:
+    """``foxglove.PosesInFrame`` of planar poses (N, 3) ``(x, y, yaw)`` at height ``z`` (Foxglove's 3D panel draws
+    it as a path of arrows; Rerun shows it too)."""
+    from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+
+    from pipeline.geometry import pose2d_to_matrix
+
+    p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    return PosesInFrame(timestamp=timestamp(t_ns), frame_id=frame_id,
+                        poses=[_pose(pose2d_to_matrix(float(x), float(y), float(a), z)) for x, y, a in p])
+
+
+def _color(c: RGBA) -> Any:
+    from foxglove_schemas_protobuf.Color_pb2 import Color
+
+    return Color(r=c[0], g=c[1], b=c[2], a=c[3])
+
+
+def episode_scene(entity_id: str, t_ns: int, start: tuple[float, float, float] | None,
+                  goal: tuple[float, float, float] | None, lines: list[tuple[NDArray[np.float64], RGBA]],
+                  frame_id: str = "world", z: float = 0.05) -> Any:
+    """``foxglove.SceneUpdate`` of one episode: start (green) and goal (red) arrows, and line strips (plan, path).
+
+    Args:
+        entity_id: the scene entity (``episode/<i>``; a later update with the same id replaces it).
+        t_ns: its timestamp.
+        start, goal: planar poses ``(x, y, yaw)``, or None (unknown).
+        lines: ``(points (N, 2 or 3), colour)`` line strips.
+        frame_id: the frame.
+        z: height of arrows and 2D lines (above the floor, so they are not hidden in it).
+    """
+    from foxglove_schemas_protobuf.ArrowPrimitive_pb2 import ArrowPrimitive
+    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+    from foxglove_schemas_protobuf.Point3_pb2 import Point3
+    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    from pipeline.geometry import pose2d_to_matrix
+
+    arrows = []
+    for pose, color in ((start, START_COLOR), (goal, GOAL_COLOR)):
+        if pose is not None and all(np.isfinite(pose)):
+            x, y, yaw = (float(v) for v in pose)
+            arrows.append(ArrowPrimitive(pose=_pose(pose2d_to_matrix(x, y, yaw, z)),
+                                         shaft_length=0.35, shaft_diameter=0.05, head_length=0.15,
+                                         head_diameter=0.12, color=_color(color)))
+    prims = []
+    for pts, color in lines:
+        q = np.asarray(pts, dtype=np.float64)
+        if len(q) < 2:
+            continue
+        q3 = q if q.shape[1] == 3 else np.concatenate([q[:, :2], np.full((len(q), 1), z)], axis=1)
+        prims.append(LinePrimitive(type=LinePrimitive.LINE_STRIP, pose=_pose(np.eye(4)), thickness=0.04,
+                                   scale_invariant=False, points=[Point3(x=a, y=b, z=c) for a, b, c in q3],
+                                   color=_color(color)))
+    ent = SceneEntity(timestamp=timestamp(t_ns), frame_id=frame_id, id=entity_id, arrows=arrows, lines=prims)
+    return SceneUpdate(entities=[ent])

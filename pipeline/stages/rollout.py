@@ -339,6 +339,14 @@ def run_episodes(
         res = EpisodeResult(i, success, steps, length, float(ep.geodesic_m), final, closest,
                             spl(success, float(ep.geodesic_m), length), reason, time.perf_counter() - t0, ctl_ms)
         t = seconds_to_ns(i * block)
+        # Foxglove-native: the driven path and the episode (start and goal arrows, the path) for its 3D panel.
+        traj = np.array([[m.pose_gt.x, m.pose_gt.y, m.pose_gt.yaw] for topic, m, _ in buf if topic == "/rollout/steps"],
+                        dtype=np.float64).reshape(-1, 3)
+        goal = (float(ep.goal.x), float(ep.goal.y), float(ep.goal.yaw))
+        start = (float(ep.start.x), float(ep.start.y), float(ep.start.yaw))
+        buf.append(("/rollout/path", fx.poses_in_frame(traj, t, "world"), t))
+        buf.append(("/rollout/scene", fx.episode_scene(f"episode/{i}", t, start, goal,
+                                                       [(traj[:, :2], fx.PATH_COLOR)]), t))
         buf.append(("/rollout/outcome", pb.RolloutOutcome(
             timestamp=timestamp(t), episode=i, method=method, success=res.success, steps=res.steps,
             path_length_m=res.path_length_m, geodesic_m=res.geodesic_m, final_distance_m=res.final_distance_m,

@@ -37,7 +37,8 @@ from pipeline.io.schemas import pb
 from pipeline.stages.common import CameraFields, load_scene, scene_grid
 
 TARGET_TOPICS = {"/targets/plan": "gsplatvnm.Plan", "/targets/plan_world": "gsplatvnm.Plan",
-                 "/targets/images": "foxglove.CompressedImage", "/targets/localization": "gsplatvnm.PoseEstimate"}
+                 "/targets/images": "foxglove.CompressedImage", "/targets/localization": "gsplatvnm.PoseEstimate",
+                 "/targets/path": "foxglove.PosesInFrame", "/targets/scene": "foxglove.SceneUpdate"}
 METHOD = Literal["gsplatvnm", "itg", "no-itg", "oracle", "splat-oracle", "gsplatvnm-replan"]
 METHODS: tuple[str, ...] = get_args(METHOD)
 PAPER_METHODS = METHODS[:4]  # the sweep's and demo's default: the paper's method, its baselines and the oracle
@@ -252,6 +253,11 @@ def _write_plan(w, episode: int, poses: np.ndarray, ok: bool, reason: str, metho
         msg = pb.Plan(timestamp=timestamp(_t(episode, 0)), episode=episode, ok=ok, reason=reason, method=method,
                       length_m=length, poses=[pb.Pose2D(x=float(x), y=float(y), yaw=float(a)) for x, y, a in p])
         w.write(topic, msg, _t(episode, 0))
+    # Foxglove-native copies of the world-frame plan: its 3D panel draws PosesInFrame and SceneUpdate.
+    wp = poses if world is None else world
+    t = _t(episode, 0)
+    w.write("/targets/path", fx.poses_in_frame(wp, t, "world"), t)
+    w.write("/targets/scene", fx.episode_scene(f"episode/{episode}", t, None, None, [(wp[:, :2], fx.PLAN_COLOR)]), t)
 
 
 def _write_goal(w, episode: int, k: int, goal_msg) -> None:  # type: ignore[no-untyped-def]

@@ -186,6 +186,36 @@ def test_gsplatvnm_replan_relocalises_replans_and_follows_the_new_targets(
         assert row.vf_success == near
 
 
+def test_plans_paths_and_episodes_are_foxglove_native(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Foxglove's 3D panel draws PosesInFrame and SceneUpdate: the targets' plan and the driven path are both,
+    each episode an entity with its start and goal arrows (same poses as the gsplatvnm records)."""
+    from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    assert main(["run", "rollout", *REPLAN, "--cache", str(cache)]) == 0
+    with McapReader(_artefact("targets", cache, REPLAN, capsys), {"/targets/path": "foxglove.PosesInFrame",
+                                                                  "/targets/scene": "foxglove.SceneUpdate"}) as r:
+        worlds = r.read_all("/targets/plan_world", pb.Plan)
+        paths = r.read_all("/targets/path", PosesInFrame)
+        assert [len(p.poses) for p in paths] == [len(p.poses) for p in worlds]
+        for pw, pf in zip(worlds, paths, strict=True):
+            assert pf.frame_id == "world"
+            assert np.allclose([(q.position.x, q.position.y) for q in pf.poses], [(q.x, q.y) for q in pw.poses])
+    with McapReader(_artefact("rollout", cache, REPLAN, capsys)) as r:
+        steps = r.read_all("/rollout/steps", pb.RolloutStep)
+        drives = r.read_all("/rollout/path", PosesInFrame)
+        scenes = r.read_all("/rollout/scene", SceneUpdate)
+        outs = r.read_all("/rollout/outcome", pb.RolloutOutcome)
+    assert len(drives) == len(scenes) == len(outs)
+    for o, d, sc in zip(outs, drives, scenes, strict=True):
+        mine = [(s.pose_gt.x, s.pose_gt.y) for s in steps if s.episode == o.episode]
+        assert np.allclose(np.reshape([(q.position.x, q.position.y) for q in d.poses], (-1, 2)),
+                           np.reshape(mine, (-1, 2)))
+        (ent,) = sc.entities
+        assert ent.id == f"episode/{o.episode}" and len(ent.arrows) == 2, "start and goal arrows"
+        assert len(ent.lines) == (1 if len(mine) >= 2 else 0)
+
+
 def test_rollout_method_must_match_the_targets(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
     capsys.readouterr()
     code = main(["run", "rollout", *P, "-p", "targets.method=oracle", "-p", "max_steps=2", "--cache", str(cache)])

@@ -244,3 +244,43 @@ def episode_scene(entity_id: str, t_ns: int, start: tuple[float, float, float] |
                                    color=_color(color)))
     ent = SceneEntity(timestamp=timestamp(t_ns), frame_id=frame_id, id=entity_id, arrows=arrows, lines=prims)
     return SceneUpdate(entities=[ent])
+
+
+def mesh_scene(vertices: NDArray[np.floating], triangles: NDArray[np.integer], t_ns: int, cut_z: float = 1.2,
+               colors: NDArray[np.uint8] | None = None, entity_id: str = "scene/mesh",
+               frame_id: str = "world") -> Any:
+    """``foxglove.SceneUpdate`` of a mesh cut at ``cut_z`` (so that a 3D view from above sees the floor, the walls'
+    lower part and what stands on the floor, not the ceiling): vertices above the cut are lowered onto it and the
+    triangles entirely above it dropped.
+
+    Args:
+        vertices: (V, 3) positions (m, z up, floor at 0).
+        triangles: (T, 3) vertex indices.
+        t_ns: timestamp.
+        cut_z: cut height (m).
+        colors: (V, 3) uint8 vertex colours, or None (shaded grey by height).
+    """
+    from foxglove_schemas_protobuf.Point3_pb2 import Point3
+    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from foxglove_schemas_protobuf.TriangleListPrimitive_pb2 import TriangleListPrimitive
+
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3).copy()
+    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    tri = tri[~np.all(v[tri, 2] > cut_z + 1e-6, axis=1)]
+    v[:, 2] = np.minimum(v[:, 2], cut_z)
+    used = np.unique(tri)
+    remap = np.full(len(v), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    pts = v[used]
+    if colors is not None:
+        rgb = np.asarray(colors, dtype=np.float64).reshape(-1, 3)[used] / 255.0
+    else:
+        shade = 0.45 + 0.4 * np.clip(1.0 - pts[:, 2] / max(cut_z, 1e-6), 0.0, 1.0)
+        rgb = np.stack([shade, shade, shade * 0.95], axis=1)
+    prim = TriangleListPrimitive(
+        pose=_pose(np.eye(4)), points=[Point3(x=a, y=b, z=c) for a, b, c in pts],
+        colors=[_color((float(r), float(g), float(b), 1.0)) for r, g, b in rgb],
+        indices=[int(i) for i in remap[tri].reshape(-1)])
+    ent = SceneEntity(timestamp=timestamp(t_ns), frame_id=frame_id, id=entity_id, triangles=[prim])
+    return SceneUpdate(entities=[ent])

@@ -51,6 +51,9 @@ class SceneConfig:
                 raise ConfigError(f"scene.env: {e}") from None
 
 
+MESH_SCENE_MAX_TRIANGLES = 200_000
+
+
 @stage("scene", config=SceneConfig, topics=SCENE_TOPICS, code=("pipeline.sim",), libs=("numpy", "open3d"),
        external=lambda cfg: env_file_digest(cfg.env),
        description="build the scene (mesh + texture sidecars), its occupancy grid and metadata")
@@ -85,5 +88,10 @@ def scene_stage(ctx: StageContext, cfg: SceneConfig) -> None:
         w.write("/scene/info", info, 0)
         w.write("/scene/occupancy", fx.grid_u8(grid.layers()["occupancy"], grid.origin, grid.resolution, 0,
                                                "world"), 0)
+        if len(scene.triangles) <= MESH_SCENE_MAX_TRIANGLES:  # Foxglove's 3D panel: the mesh, cut below the ceiling
+            w.write("/scene/mesh", fx.mesh_scene(scene.vertices, scene.triangles, 0, colors=scene.vertex_colors), 0)
+        else:
+            ctx.log(f"{scene.name}: {len(scene.triangles)} triangles: no /scene/mesh (more than "
+                    f"{MESH_SCENE_MAX_TRIANGLES}; Foxglove gets the floor plan only)")
     ctx.log(f"{scene.name}: {info.area_m2:.1f} m2, {len(rooms)} rooms, {info.num_triangles} triangles, "
             f"free {grid.free_area_m2():.1f} m2")

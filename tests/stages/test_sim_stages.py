@@ -41,6 +41,14 @@ def test_explore_tiny_records_requested_frames_every_half_second(tmp_path: Path,
         assert set(r.sidecars()) == {"scene.json", "mesh.ply", "texture.png"}
         info = r.first("/scene/info", pb.SceneInfo)
         assert info.name == "tiny" and info.area_m2 > 5
+        # Foxglove-native mesh, cut below the ceiling: floor and lower walls, nothing above 1.2 m.
+        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+        (ent,) = r.first("/scene/mesh", SceneUpdate).entities
+        (tri,) = ent.triangles
+        z = np.array([p.z for p in tri.points])
+        assert 0 < len(tri.indices) // 3 < info.num_triangles, "the ceiling's triangles are dropped"
+        assert z.max() <= 1.2 + 1e-9 and z.min() <= 0.01 and len(tri.colors) == len(tri.points)
 
 
 def test_same_config_and_seed_give_identical_artefacts(tmp_path: Path) -> None:

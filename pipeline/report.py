@@ -5,7 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import polars as pl
+from numpy.typing import NDArray
 
 from pipeline.io.schemas import pb
 
@@ -252,3 +254,57 @@ def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes:
     mdp.write_text("\n".join(md))
     paths.append(mdp)
     return paths
+
+
+def trajectory_figure(cell: str, occupancy: NDArray[np.uint8], origin: tuple[float, float], resolution: float,
+                      episodes: list[tuple[NDArray[np.float64], tuple[float, float] | None,
+                                           tuple[float, float] | None, bool]],
+                      path: Path, radius: float | None = None) -> Path:
+    """A top-down figure of one cell: every episode's driven path over the scene's occupancy map.
+
+    Args:
+        cell: its name (``env-db-method``), the title.
+        occupancy: (H, W) uint8 grid, row 0 at ``origin`` y, 0 free (values > 0 occupied).
+        origin: world (x, y) of cell (0, 0)'s corner (m).
+        resolution: metres per cell.
+        episodes: per episode ``(path (N, 2), start (x, y), goal (x, y), success)``.
+        path: the PNG to write.
+        radius: success radius drawn around each goal (m).
+
+    Returns:
+        ``path``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h, w = occupancy.shape
+    extent = (origin[0], origin[0] + w * resolution, origin[1], origin[1] + h * resolution)
+    fig, ax = plt.subplots(figsize=(6.0, 6.0 * h / max(w, 1) + 0.6))
+    ax.imshow(occupancy > 0, origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.6, interpolation="nearest")
+    for i, (xy, start, goal, ok) in enumerate(episodes):
+        color = "tab:green" if ok else "tab:red"
+        if len(xy):
+            ax.plot(xy[:, 0], xy[:, 1], "-", color=color, lw=1.2, alpha=0.8,
+                    label=("reached" if ok else "failed") if i == next(
+                        j for j, e in enumerate(episodes) if e[3] == ok) else None)
+        if start is not None:
+            ax.plot(*start, "o", color="tab:blue", ms=4)
+        if goal is not None:
+            ax.plot(*goal, "*", color="black", ms=8)
+            if radius:
+                ax.add_patch(plt.Circle(goal, radius, fill=False, lw=0.6, color="black", alpha=0.6))
+            ax.annotate(str(i), goal, textcoords="offset points", xytext=(3, 3), fontsize=6)
+    ax.plot([], [], "o", color="tab:blue", ms=4, label="start")
+    ax.plot([], [], "*", color="black", ms=8, label="goal (episode no.)")
+    n_ok = sum(e[3] for e in episodes)
+    ax.set_title(f"{cell}: {n_ok} / {len(episodes)} reached", fontsize=9)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_aspect("equal")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path

@@ -8,6 +8,9 @@ trials, end to end from a cold cache.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
 
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
@@ -78,6 +81,8 @@ def cells(cfg: SweepConfig, extra: dict[str, str] | None = None) -> dict[str, De
                 if 0 < cfg.global_mapper_above < db:
                     params["sfm.mapper"] = "global"
                 deps[f"{env}-{db}-{m}"] = Dep("evaluate", params)
+                deps[f"traj:{env}|{db}|{m}"] = Dep("rollout", params)  # a trajectory figure per cell
+                deps[f"map:{env}"] = Dep("scene", params)
                 if env == cfg.envs[0] and db == sizes[env][0]:
                     deps[f"rollout:{env}-{db}-{m}"] = Dep("rollout", params)
                     deps[f"scene:{env}"] = Dep("scene", params)
@@ -92,6 +97,51 @@ def _collect(ctx: StageContext) -> list[pb.EvaluationRow]:
     return rows
 
 
+def _trajectory_figures(ctx: StageContext, out_dir: Path) -> list[Path]:
+    """``traj-<env>-<db>-<method>.png`` per cell (driven paths over the scene's occupancy map), listed in a
+    "Trajectories" section appended to ``report.md``."""
+    from foxglove_schemas_protobuf.Grid_pb2 import Grid
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    from pipeline.io import messages as fx
+    from pipeline.report import trajectory_figure
+
+    maps = {}
+    for name in sorted(n for n in ctx.inputs if n.startswith("map:")):
+        with ctx.open_input(name) as r:
+            maps[name[4:]] = fx.grid_to_numpy(r.first("/scene/occupancy", Grid))
+    figures: list[Path] = []
+    for name in sorted(n for n in ctx.inputs if n.startswith("traj:")):
+        env, db, method = name[5:].split("|")
+        with ctx.open_input(name) as r:
+            steps = r.read_all("/rollout/steps", pb.RolloutStep)
+            outs = {o.episode: o for o in r.read_all("/rollout/outcome", pb.RolloutOutcome)}
+            marks = {}
+            if "/rollout/scene" in r.topics:
+                for m in r.read_all("/rollout/scene", SceneUpdate):
+                    for ent in m.entities:
+                        arrows = [(a.pose.position.x, a.pose.position.y) for a in ent.arrows]
+                        marks[int(ent.id.split("/")[1])] = arrows
+            radius = float(r.metadata().get("gsplatvnm.rollout", {}).get("success_radius_m", "nan"))
+        episodes = []
+        for e in sorted(outs):
+            xy = np.array([[s.pose_gt.x, s.pose_gt.y] for s in steps if s.episode == e], dtype=np.float64)
+            arrows = marks.get(e, [])
+            start = arrows[0] if len(arrows) == 2 else (tuple(xy[0]) if len(xy) else None)
+            goal = arrows[1] if len(arrows) == 2 else None
+            episodes.append((xy.reshape(-1, 2), start, goal, bool(outs[e].success)))
+        occ, origin, res = maps[env]
+        figures.append(trajectory_figure(f"{env}-{db}-{method}", occ, origin, res, episodes,
+                                         out_dir / f"traj-{env}-{db}-{method}.png",
+                                         radius if np.isfinite(radius) else None))
+    if figures:
+        with open(out_dir / "report.md", "a") as f:
+            f.write("\n## Trajectories\n\nDriven paths over the occupancy map, per cell (green: reached, red: "
+                    "failed; circles: the success radius).\n\n")
+            f.writelines(f"![{p.stem}]({p.name})\n" for p in figures)
+    return figures
+
+
 def _write(ctx: StageContext, rows: list[pb.EvaluationRow], title: str, notes: str) -> None:
     from pipeline.replay import build_recording
     from pipeline.report import rows_frame, summary_table, write_report
@@ -102,6 +152,7 @@ def _write(ctx: StageContext, rows: list[pb.EvaluationRow], title: str, notes: s
                 if name.startswith("scene:")]  # the map first, then one colour per method
     rollouts += [(name.split(":", 1)[1], ctx.input(name).mcap) for name in sorted(ctx.inputs)
                  if name.startswith("rollout:")]
+    paths += _trajectory_figures(ctx, report_dir)
     rrd = report_dir / "trajectories.rrd"
     # The scene's occupancy map goes in, its mesh does not: seen from above, the ceiling hides the paths.
     build_recording(rollouts, rrd, exclude_topics=("/rollout/observation", "/rollout/subgoal"),

@@ -173,3 +173,15 @@ def test_bad_start_or_goal_images_fail_in_one_line(tmp_path: Path, capsys: pytes
     err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.startswith("error")]
     assert rc == 2 and len(err) == 1 and message in err[0], err
     assert not any(Cache(tmp_path / "c").iter_artefacts())
+
+
+def test_a_ros1_bag_goes_to_a_splat(sim: tuple[Path, dict[str, Any]], tmp_path: Path,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    _, ex = sim
+    log = write_log(tmp_path / "robot.bag", ex, "ros1", mount=False)
+    args = ["-p", f"log={log}", "-p", "db_size=40", "-p", "iterations=150", "-p", "cap_max=2000"]
+    assert main(["run", "splat", *args, "--cache", str(tmp_path / "c")]) == 0
+    with McapReader(Path(show_manifest("splat", tmp_path / "c", args, capsys)["artefact"])) as r:
+        info = r.first("/splat/info", pb.SplatInfo)
+        assert r.sidecar("splat.ply").stat().st_size > 10_000
+    assert info.num_gaussians > 100 and info.heldout_psnr > 15.0

@@ -30,6 +30,8 @@ def test_sweep_writes_rows_summary_and_report(tmp_path: Path, capsys: pytest.Cap
         assert r.sidecar("report/spl.png").stat().st_size > 1000
         csv = r.sidecar("report/rows.csv").read_text().splitlines()
         rrd = r.sidecar("report/trajectories.rrd")
+        assert r.sidecar("report/traj-tiny-40-oracle.png").stat().st_size > 5000, "a trajectory figure per cell"
+        assert "## Trajectories" in report and "![traj-tiny-40-oracle](traj-tiny-40-oracle.png)" in report
     from pipeline.replay import rerun_exe
 
     printed = subprocess.run([rerun_exe(), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=120)

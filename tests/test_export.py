@@ -206,7 +206,8 @@ def test_reports_and_run_prints_where_the_report_is(
     out = tmp_path / "report"
     assert main([out.as_posix() if a == "DIR" else a for a in argv[1:]]) == 0
     assert (out / "report.md").read_text() == md.read_text()
-    assert {p.name for p in out.iterdir()} == {"report.md", "rows.csv", "spl.png", "sr.png", "trajectories.rrd"}
+    assert {p.name for p in out.iterdir()} == {"report.md", "rows.csv", "spl.png", "sr.png", "trajectories.rrd",
+                                                "traj-tiny-40-oracle.png"}
 
     cell = tmp_path / "cell"
     assert _export(cache, "evaluate", str(cell), *CELL) == 0  # no report sidecar: rendered from its rows

@@ -283,12 +283,13 @@ def trajectory_figure(cell: str, occupancy: NDArray[np.uint8], origin: tuple[flo
     extent = (origin[0], origin[0] + w * resolution, origin[1], origin[1] + h * resolution)
     fig, ax = plt.subplots(figsize=(6.0, 6.0 * h / max(w, 1) + 0.6))
     ax.imshow(occupancy > 0, origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.6, interpolation="nearest")
+    labelled: set[bool] = set()  # one legend entry for reached, one for failed
     for i, (xy, start, goal, ok) in enumerate(episodes):
         color = "tab:green" if ok else "tab:red"
         if len(xy):
             ax.plot(xy[:, 0], xy[:, 1], "-", color=color, lw=1.2, alpha=0.8,
-                    label=("reached" if ok else "failed") if i == next(
-                        j for j, e in enumerate(episodes) if e[3] == ok) else None)
+                    label=None if ok in labelled else ("reached" if ok else "failed"))
+            labelled.add(ok)
         if start is not None:
             ax.plot(*start, "o", color="tab:blue", ms=4)
         if goal is not None:

@@ -42,6 +42,12 @@ class CameraFields:
             raise ConfigError(str(e)) from None
 
 
+def same_aspect(w: int, h: int, width: int, height: int, tol: float = 0.01) -> bool:
+    """True when a ``w`` x ``h`` image has the aspect of ``width`` x ``height`` (within ``tol``, relative), so
+    that :func:`resize_rgb` does not distort it."""
+    return abs(w / h - width / height) <= tol * width / height
+
+
 def resize_rgb(rgb: NDArray[np.uint8], width: int, height: int) -> NDArray[np.uint8]:
     """(H, W, 3) uint8 image resized to (height, width, 3) by box filtering (returned as is if already that size)."""
     from PIL import Image

@@ -114,7 +114,7 @@ def load_view(path: str, width: int, height: int, field: str) -> NDArray[np.uint
     """
     from PIL import Image
 
-    from pipeline.stages.common import resize_rgb
+    from pipeline.stages.common import resize_rgb, same_aspect
 
     try:
         with Image.open(Path(path).expanduser()) as im:
@@ -122,7 +122,7 @@ def load_view(path: str, width: int, height: int, field: str) -> NDArray[np.uint
     except Exception as e:  # noqa: BLE001 - PIL raises many kinds: one line
         raise InputError(f"{field}: {path} does not decode as an image ({type(e).__name__})") from None
     h, w = rgb.shape[:2]
-    if abs(w / h - width / height) > 0.01 * width / height:
+    if not same_aspect(w, h, width, height):
         raise ConfigError(f"{field}: {path} is {w}x{h}, not of the aspect of width x height = {width}x{height}")
     return resize_rgb(rgb, width, height)
 
@@ -132,14 +132,11 @@ def _user_episode(ctx: StageContext, cfg: EpisodesConfig) -> None:
     cam = cfg.camera()
     views = {role: load_view(getattr(cfg, f"{role}_image"), cam.width, cam.height, f"episodes.{role}_image")
              for role in ("start", "goal")}
-    hf = math.radians(cam.hfov_deg)
-    f = 0.5 * cam.width / math.tan(0.5 * hf)
-    K = np.array([[f, 0.0, 0.5 * cam.width], [0.0, f, 0.5 * cam.height], [0.0, 0.0, 1.0]])
     unknown = pb.Pose2D(x=math.nan, y=math.nan, yaw=math.nan)
     with ctx.writer() as w:
         w.add_metadata("gsplatvnm.episodes", {"source": "images", "start_image": cfg.start_image,
                                               "goal_image": cfg.goal_image, "ground_truth": "none"})
-        w.write("/camera/calibration", fx.camera_calibration(K, cam.width, cam.height, 0, "camera"), 0)
+        w.write("/camera/calibration", fx.camera_calibration(cam.K, cam.width, cam.height, 0, "camera"), 0)
         w.write("/episodes", pb.Episode(timestamp=timestamp(0), index=0, start=unknown, goal=unknown,
                                         geodesic_m=math.nan, euclidean_m=math.nan), 0)
         for role, rgb in views.items():

@@ -167,14 +167,14 @@ def _ingest(ctx: StageContext, cfg: ExploreStageConfig) -> None:
     """The explore artefact of a recorded log (see the module docstring)."""
     from pipeline.geometry import camera_pose
     from pipeline.ingest import LogConfig, read_log
-    from pipeline.stages.common import resize_rgb
+    from pipeline.stages.common import resize_rgb, same_aspect
 
     lcfg = LogConfig(image_topic=cfg.log_image_topic, camera_info_topic=cfg.log_camera_info_topic,
                      odom_topic=cfg.log_odom_topic, odom_frame=cfg.log_odom_frame, base_frame=cfg.log_base_frame,
                      period_s=cfg.log_period_s, start_s=cfg.log_start_s, max_frames=cfg.db_size)
     log = read_log(Path(cfg.log).expanduser(), lcfg)
     intr = log.intrinsics
-    if abs(intr.width / intr.height - cfg.width / cfg.height) > 0.01 * cfg.width / cfg.height:
+    if not same_aspect(intr.width, intr.height, cfg.width, cfg.height):
         raise ConfigError(f"explore.width/height: {cfg.width}x{cfg.height} has not the aspect of the log's "
                           f"'{log.image_topic}' frames ({intr.width}x{intr.height}); set -p width=... -p height=...")
     sx, sy = cfg.width / intr.width, cfg.height / intr.height

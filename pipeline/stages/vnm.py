@@ -65,6 +65,9 @@ class VnmStageConfig:
     negative_prob: share of negative goals (another drive's target) with data=track.
     degraded_prob: share of goals shown as a splat-like degraded copy with data=track (robustness to
         GSplatVNM's rendered targets: blur, lost detail, colour shift, noise).
+    track_start_offset_m, track_noise_w, track_burst_prob: the expert drives' disturbances with data=track
+        (``trackdata.start_offset_m``, ``noise_w``, ``burst_prob``): larger values put more training states
+        off the path, where the expert's labels teach the way back (DART's recovery states).
     rounds: DAgger rounds after the first model (data=track): round r rolls the round r-1 model out in
         dagger_scenes training scenes (``trackdata driver=policy``, dagger_frames frames each), the expert
         labels every visited state, and training goes on from the round r-1 weights on all data so far for
@@ -98,6 +101,9 @@ class VnmStageConfig:
     goal_mask_prob: float = 0.5
     negative_prob: float = 0.1
     degraded_prob: float = 0.0
+    track_start_offset_m: float = 0.15
+    track_noise_w: float = 0.35
+    track_burst_prob: float = 0.05
     rounds: int = 0
     dagger_scenes: int = 32
     dagger_frames: int = 300
@@ -122,6 +128,9 @@ class VnmStageConfig:
         check_range("vnm", "goal_mask_prob", self.goal_mask_prob, 0.0, 1.0)
         check_range("vnm", "negative_prob", self.negative_prob, 0.0, 1.0)
         check_range("vnm", "degraded_prob", self.degraded_prob, 0.0, 1.0)
+        check_range("vnm", "track_start_offset_m", self.track_start_offset_m, 0.0, 10.0)
+        check_range("vnm", "track_noise_w", self.track_noise_w, 0.0, 10.0)
+        check_range("vnm", "track_burst_prob", self.track_burst_prob, 0.0, 1.0)
         check_range("vnm", "rounds", self.rounds, 0, 100)
         check_range("vnm", "time_budget_s", self.time_budget_s, 0.0, 1e9)
         check_range("vnm", "checkpoint_every", self.checkpoint_every, 1, 10_000_000)
@@ -177,7 +186,9 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
     if not cfg.trains:
         return {}
     if cfg.data == "track":
-        deps = {f"track{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert") for k in range(cfg.num_scenes)}
+        noise = {"trackdata.start_offset_m": str(cfg.track_start_offset_m),
+                 "trackdata.noise_w": str(cfg.track_noise_w), "trackdata.burst_prob": str(cfg.track_burst_prob)}
+        deps = {f"track{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", **noise) for k in range(cfg.num_scenes)}
         for r in range(1, cfg.rounds + 1):  # DAgger: the states of the round r-1 policy
             prev = {"vnm.rounds": str(r - 1)}
             deps.update({f"dagger{r}-{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", **prev)

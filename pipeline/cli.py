@@ -1,4 +1,4 @@
-"""The ``pipeline`` command line: run, show, status, ls, gc, stages (and diff, replay, export).
+"""The ``pipeline`` command line: run, show, status, ls, gc, stages (and diff, replay, export, push, pull).
 
 Errors are one line on stderr; exit code 2 for bad usage or bad input, 1 when a stage failed.
 """
@@ -118,6 +118,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-inputs", action="store_true", help="with --rrd: only the target's own artefact")
     p.add_argument("--force", action="store_true", help="overwrite files that exist in DIR")
 
+    p = sub.add_parser("push", help="copy a target's cached artefacts into a remote folder (e.g. a sweep's "
+                                    "finished cells, to commit under datasets/results/)")
+    _params(p, "target whose graph is pushed (resolved as `run` resolves it)")
+    p.add_argument("dir", type=Path, help="remote folder (created if missing)")
+    p.add_argument("--stage", action="append", default=[], metavar="STAGE",
+                   help="push only the artefacts of this stage (repeatable; default: every cached node)")
+    _common(p)
+
+    p = sub.add_parser("pull", help="import a remote folder's artefacts into the cache (a run then uses them "
+                                    "without computing what is upstream of them)")
+    p.add_argument("dir", type=Path, help="remote folder written by `pipeline push`")
+    _common(p)
+
     p = sub.add_parser("stages", help="list the registered stages and their inputs")
     _common(p)
     return ap
@@ -144,9 +157,15 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise UsageError(f"--force {f}: not a stage of target '{args.target}'")
     if args.dry_run:
         runner = Runner(cache, None, force=set(args.force), plugins=plugins)
-        for item in runner.plan(root):
+        plan = runner.plan(root)
+        for item in plan:
+            if item.action == "skip":
+                continue
             key = item.key[:12] if item.key else "?" * 12
             print(f"{item.action:6s} {item.node.name:10s} {key}  {item.reason}")
+        skipped = sum(item.action == "skip" for item in plan)
+        if skipped:
+            print(f"({skipped} upstream stages not needed: what uses them is cached by recipe)")
         return 0
     executor = make_executor(args.executor, jobs=args.jobs, address=args.address)
     t0 = time.time()
@@ -427,6 +446,38 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_push(args: argparse.Namespace) -> int:
+    from pipeline.core.remote import push
+
+    root = resolve(args.target, _gather_params(args))
+    names = {n.name for n in topo_order(root)}
+    for s in args.stage:
+        if s not in names:
+            raise UsageError(f"--stage {s}: not a stage of target '{args.target}'")
+    cache = _cache(args)
+    plan = Runner(cache, None, skip_upstream=False).plan(root)
+    entries = push(cache, plan, args.dir, set(args.stage) or None)
+    for e in entries:
+        print(e.line())
+    wanted = [it for it in plan if not args.stage or it.node.name in args.stage]
+    missing = len(wanted) - len(entries)
+    print(f"pushed {len(entries)} artefacts to {args.dir.resolve()}"
+          + (f"; {missing} of the target's nodes are not cached (not pushed)" if missing else ""))
+    return 0
+
+
+def cmd_pull(args: argparse.Namespace) -> int:
+    from pipeline.core.remote import pull
+
+    if not args.dir.is_dir():
+        raise UsageError(f"{args.dir}: no such folder")
+    entries, new = pull(_cache(args), args.dir)
+    for e in entries:
+        print(e.line())
+    print(f"pulled {len(entries)} artefacts from {args.dir.resolve()} ({new} new to the cache)")
+    return 0
+
+
 def cmd_stages(args: argparse.Namespace) -> int:
     for spec in iter_specs():
         import dataclasses
@@ -442,7 +493,8 @@ def cmd_stages(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": cmd_run, "show": cmd_show, "status": cmd_status, "verify": cmd_verify, "ls": cmd_ls, "gc": cmd_gc,
-            "diff": cmd_diff, "replay": cmd_replay, "export": cmd_export, "stages": cmd_stages}
+            "diff": cmd_diff, "replay": cmd_replay, "export": cmd_export, "push": cmd_push, "pull": cmd_pull,
+            "stages": cmd_stages}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -462,12 +462,18 @@ def _plan(st: _State, reader: McapReader, topic: str, t: int, msg: Any) -> None:
     if topic.endswith("/plan") and f"{topic}_world" in reader.topics:
         return  # the same plan in the method's own frame
     frame = "splat" if topic == "/plan/paths" else "world"  # the plan stage plans in the splat
-    pts = [(*_to_world(st.r, frame, q.x, q.y)[:2], 0.1) for q in msg.poses]
+    driven = topic == "/evaluate/trajectory"  # an evaluated cell's driven path: the method's colour
+    pts = [(*_to_world(st.r, frame, q.x, q.y)[:2], 0.05 if driven else 0.1) for q in msg.poses]
     if not pts:
         return
-    _at(st.r, t, 0, int(msg.episode))
-    _log(st.r, _ent("world", "episode", str(msg.episode), st.stage, _leaf(topic).replace("/", "_")),
-         rr.LineStrips3D([pts], colors=[PLAN], radii=0.015))
+    i = int(msg.episode)
+    _at(st.r, t, 0, i)
+    root = _ent("world", "episode", str(i), st.stage)
+    _log(st.r, _ent(root, _leaf(topic).replace("/", "_")),
+         rr.LineStrips3D([pts], colors=[st.color if driven else PLAN], radii=0.025 if driven else 0.015))
+    if driven and i in st.r.goals and st.success_radius:
+        _log(st.r, _ent(root, "success_radius"),
+             rr.LineStrips3D([_circle(*st.r.goals[i], st.success_radius)], colors=[GOAL], radii=0.01))
     st.r.extend(pts)
 
 
@@ -883,6 +889,10 @@ def _prepare(st: _State, reader: McapReader) -> None:
         st.success_radius = float(reader.metadata().get("gsplatvnm.rollout", {})["success_radius_m"])
     except (KeyError, ValueError):
         pass
+    if "/evaluate/summary" in reader.topics:  # an evaluated cell
+        radius = reader.first("/evaluate/summary", pb.Scalars).values.get("success_radius_m")
+        if radius is not None and math.isfinite(radius):
+            st.success_radius = float(radius)
     for topic, schema in reader.topics.items():
         if schema == "foxglove.FrameTransform":
             for _, msg in reader.messages(topic):
@@ -928,7 +938,8 @@ def build_recording(artefacts: list[tuple[str, Path]], save: Path, app_id: str =
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     readers = [McapReader(path) for _, path in artefacts]
     try:
-        rollouts = sum(any(s == "gsplatvnm.RolloutStep" for s in rd.topics.values()) for rd in readers)
+        rollouts = sum(any(s in ("gsplatvnm.RolloutStep", "gsplatvnm.EvaluationRow") for s in rd.topics.values())
+                       for rd in readers)  # several: one colour per artefact (method), not per episode
         r = _Recording(rec=rec, episode_colors=rollouts <= 1)
         for i, ((stage, _path), reader) in enumerate(zip(artefacts, readers, strict=True)):
             st = _State(r=r, stage=stage, color=PALETTE[i % len(PALETTE)])

@@ -3,6 +3,7 @@ Table I, storage like Table II), built with polars and matplotlib from evaluatio
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -179,8 +180,14 @@ def _md(df: pl.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes: str = "") -> list[Path]:
-    """Write ``report.md``, ``spl.png``, ``sr.png`` and ``rows.csv`` into ``out_dir``; returns the paths."""
+def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes: str = "",
+                 commits: Mapping[str, str] | None = None) -> list[Path]:
+    """Write ``report.md``, ``spl.png``, ``sr.png`` and ``rows.csv`` into ``out_dir``; returns the paths.
+
+    Args:
+        commits: the code commit each cell ran at, by ``<env>-<db_size>-<method>``: a ``commit`` column in
+            ``rows.csv`` and a line in the report (which says so when the cells come from several commits).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -190,7 +197,17 @@ def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes:
     table = summary_table(df)
     paths = []
     csv = out_dir / "rows.csv"
-    df.write_csv(csv)
+    code = ""
+    if commits is not None:
+        cell = pl.concat_str([pl.col("env"), pl.col("db_size").cast(pl.Utf8), pl.col("method")], separator="-")
+        df_out = df.with_columns(cell.replace_strict(dict(commits), default="unknown").alias("commit"))
+        used = sorted(set(df_out["commit"].to_list()))
+        code = (f"Code: commit `{used[0]}` in every row." if len(used) == 1 else
+                f"Code: **{len(used)} commits** among the rows ({', '.join(f'`{c}`' for c in used)}): not one "
+                "code version; see the `commit` column of rows.csv.")
+        df_out.write_csv(csv)
+    else:
+        df.write_csv(csv)
     paths.append(csv)
     envs = table["env"].unique(maintain_order=True).to_list()
     widest = max((df.filter(pl.col("env") == e).select(["db_size", "method"]).unique().height for e in envs),
@@ -223,7 +240,7 @@ def write_report(rows: list[pb.EvaluationRow], out_dir: Path, title: str, notes:
     storage = (table.select(["env", "db_size", "method", "storage_MB"]).sort(["env", "method", "db_size"]))
     paper = [f"| {m} | {e} | {v[0]} | {v[1] if v[1] is not None else '-'} | {v[2] if v[2] is not None else '-'} |"
              for (m, e), v in PAPER.items()]
-    md = [f"# {title}", "", notes, "", "## Success rates (like the paper's Table I)", "",
+    md = [f"# {title}", "", notes, *(["", code] if code else []), "", "## Success rates (like the paper's Table I)", "",
           _md(_with_interval(table)), "",
           "SR: reached within the success radius of the goal within the step limit (rollout.success_rule: "
           "`reach`, the paper's rule, ends the episode on entering the radius; `stop` asks the robot to stop "

@@ -149,7 +149,7 @@ def _bench_stage(args: argparse.Namespace) -> int:
         root = resolve("sfm", {"env": args.env, "db_size": n, **extra})
         executor = make_executor("local")
         try:
-            report = Runner(cache, executor).run(root)
+            report = Runner(cache, executor, skip_upstream=False).run(root)
         finally:
             executor.shutdown()
         if report.failures:

@@ -93,7 +93,7 @@ def regenerate(cache_dir: Path) -> dict[str, Path]:
     out: dict[str, Path] = {}
     for target, params in TARGETS.items():
         root = resolve(target, params)
-        report = Runner(cache, LocalExecutor(), verbose=False).run(root)
+        report = Runner(cache, LocalExecutor(), verbose=False, skip_upstream=False).run(root)
         if report.failures:
             raise SystemExit(f"golden: {target} failed: {report.failures[0][1]}")
         for node in topo_order(root):

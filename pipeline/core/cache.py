@@ -6,6 +6,8 @@ Layout under the cache root (default ``.pipeline/``, or ``--cache DIR`` / ``GSPL
     staging/<key>.<pid>.<rand>/   work in progress; never read; removed on failure, swept by ``gc``
     locks/<key>.lock              per-key file lock (a concurrent run of the same stage waits)
     refs/<stage>.json             key components of the latest run of each stage (for ``--dry-run`` reasons)
+    recipes/<rk[:2]>/<rk>         the key of the artefact a recipe key made (``runner.recipe_key``): a node found
+                                  here is used without computing its inputs
     verified/<key>.json           size and mtime of each file when it last matched its manifest (verify-on-read)
     quarantine/<key>.<time>/      entries that failed verification, moved aside with a ``reason.txt``
 
@@ -162,6 +164,23 @@ class Cache:
     def read_ref(self, stage: str) -> dict[str, Any] | None:
         p = self.refs / f"{stage}.json"
         return json.loads(p.read_text()) if p.is_file() else None
+
+    def write_recipe(self, recipe: str, key: str) -> None:
+        """File the artefact ``key`` under the recipe key that made it (atomic; the last writer wins)."""
+        d = self.root / "recipes" / recipe[:2]
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = d / f".{recipe}.{os.getpid()}.{secrets.token_hex(4)}"
+        tmp.write_text(key + "\n")
+        os.replace(tmp, d / recipe)
+
+    def lookup_recipe(self, recipe: str) -> str | None:
+        """The key filed under ``recipe`` whose artefact is published, else None."""
+        p = self.root / "recipes" / recipe[:2] / recipe
+        try:
+            key = p.read_text().strip()
+        except OSError:
+            return None
+        return key if len(key) == 64 and (self.object_dir(key) / MANIFEST).is_file() else None
 
     def remove(self, key: str) -> None:
         d = self.object_dir(key)

@@ -25,6 +25,8 @@ JobFn = Callable[[Job], dict[str, Any]]
 class LocalExecutor:
     """Runs each job immediately in the calling process."""
 
+    slots = 1  # jobs the runner keeps in flight: it submits the next in depth-first order as one finishes
+
     def submit(self, fn: JobFn, job: Job) -> Future[dict[str, Any]]:
         fut: Future[dict[str, Any]] = Future()
         fut.set_result(fn(job))
@@ -39,6 +41,7 @@ class ProcessExecutor:
 
     def __init__(self, jobs: int = 2) -> None:
         self._pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+        self.slots = jobs
 
     def submit(self, fn: JobFn, job: Job) -> Future[dict[str, Any]]:
         return self._pool.submit(fn, job)
@@ -94,6 +97,8 @@ class RayExecutor:
             ray.init(**kwargs)
         self._cpus = cpus_per_stage
         self._remote: dict[int, Any] = {}
+        # a local Ray of num_cpus: that many tasks in flight; a cluster's scheduler places what it is given
+        self.slots = max(1, int(num_cpus / cpus_per_stage)) if address is None and num_cpus else None
 
     def options(self, job: Job) -> dict[str, float]:
         """The Ray task options of a job: its stage's declared resources, else ``cpus_per_stage`` CPUs."""

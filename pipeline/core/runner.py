@@ -33,20 +33,56 @@ from pipeline.errors import InputError, PipelineError, StageFailed
 KEY_FORMAT = "2"  # 2: "code" is the closure of imported modules, one hash per module
 
 
-def key_components(spec: StageSpec, cfg: Any, inputs: Mapping[str, Artefact]) -> dict[str, Any]:
-    """Everything the cache key depends on (see README, "Caching")."""
+def _components(spec: StageSpec, cfg: Any, inputs: Mapping[str, str]) -> dict[str, Any]:
     comps: dict[str, Any] = {
         "format": KEY_FORMAT,
         "stage": spec.name,
         "version": spec.version,
         "code": code_closure(tuple(sorted(set(spec.code)))),
         "config": spec.key_config(cfg),
-        "inputs": {name: inputs[name].digest for name in sorted(inputs)},
+        "inputs": {name: inputs[name] for name in sorted(inputs)},
         "libs": {lib: library_version(lib) for lib in sorted(set(spec.libs))},
     }
     if spec.external is not None:
         comps["external"] = dict(spec.external(cfg))
     return comps
+
+
+def key_components(spec: StageSpec, cfg: Any, inputs: Mapping[str, Artefact]) -> dict[str, Any]:
+    """Everything the cache key depends on (see README, "Caching"): the stage's code, config, libraries and
+    external files, and its inputs' content digests."""
+    return _components(spec, cfg, {name: art.digest for name, art in inputs.items()})
+
+
+def recipe_key(node: Node, memo: dict[int, str] | None = None) -> str:
+    """The key of what a node would compute, from recipes alone: :func:`key_components` with each input's
+    digest replaced by that input's recipe key (so it is known before anything upstream has run).
+
+    Stages are deterministic (same code, config, libraries and external files give the same artefact), so a
+    published artefact filed under a recipe key (``Cache.write_recipe``) stands for its whole upstream chain: the
+    runner uses it without computing the chain, and ``pipeline pull`` brings such artefacts from another machine.
+    """
+    memo = {} if memo is None else memo
+    if id(node) not in memo:
+        inputs = {name: recipe_key(child, memo) for name, child in node.inputs.items()}
+        memo[id(node)] = cache_key({**_components(node.spec, node.config, inputs), "recipe": True})
+    return memo[id(node)]
+
+
+def git_state(root: Path | None = None) -> dict[str, Any]:
+    """The code version a stage ran at: the checkout's commit and whether ``pipeline/`` had uncommitted changes
+    (``{"commit": "unknown"}`` outside a git checkout). Provenance only: never part of a key."""
+    import subprocess
+
+    where = root or Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "-C", str(where), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(where), "status", "--porcelain", "--", "pipeline"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": "unknown"}
+    return {"commit": commit or "unknown", "dirty": bool(dirty)}
 
 
 def cache_key(components: Mapping[str, Any]) -> str:
@@ -112,6 +148,8 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
                 if why is not None:
                     log(f"warning: {why}; computing it again")
                 if hit is not None:
+                    if job.get("recipe"):
+                        cache.write_recipe(job["recipe"], key)
                     return {"ok": True, "key": key, "hit": True, "seconds": 0.0}
             t0 = time.time()
             staging = cache.new_staging(key)
@@ -157,12 +195,17 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
                     "timings": {"started": t0, "finished": t1, "seconds": round(t1 - t0, 3), "stage": ctx.timings},
                     "host": {"hostname": socket.gethostname(), "pid": os.getpid(), "python": platform.python_version()},
                     "pipeline_version": __version__,
+                    "git": git_state(),
                 }
+                if job.get("recipe"):
+                    manifest["recipe"] = job["recipe"]
                 cache.publish(staging, key, manifest)
             except BaseException:
                 cache.discard(staging)
                 raise
             cache.write_ref(spec.name, comps)
+            if job.get("recipe"):
+                cache.write_recipe(job["recipe"], key)
             return {"ok": True, "key": key, "hit": False, "seconds": round(time.time() - t0, 3)}
     except PipelineError as e:
         code = e.exit_code
@@ -237,6 +280,9 @@ class Runner:
         keep_going: after a failure, go on with the branches that do not depend on it.
         plugins: plugin modules the workers must import.
         verify: hash every file of every entry used (instead of trusting the size+mtime memo).
+        skip_upstream: a node whose artefact is filed under its recipe key (:func:`recipe_key`) is used without
+            computing its inputs (which are then left out of the run and of ``RunReport.artefacts``); False
+            materialises every node of the graph.
     """
 
     def __init__(
@@ -248,8 +294,11 @@ class Runner:
         plugins: tuple[str, ...] = (),
         verbose: bool = True,
         verify: bool = False,
+        skip_upstream: bool = True,
     ) -> None:
         self.verify = verify
+        self.skip_upstream = skip_upstream
+        self._recipes: dict[int, str] = {}
         self.cache = cache
         self.executor = executor
         self.force = set(force or ())
@@ -267,14 +316,53 @@ class Runner:
             "plugins": list(self.plugins),
             "verify": self.verify,
             "resources": dict(node.spec.resources(node.config)) if node.spec.resources is not None else {},
+            "recipe": recipe_key(node, self._recipes),
         }
+
+    def _by_recipe(self, order: list[Node]) -> tuple[dict[int, Artefact], set[int]]:
+        """Nodes taken from the cache by their recipe key, and the nodes that must still be resolved (by their
+        inputs' digests, running them where not cached): the root, and the inputs of every node that must be.
+        A node with a forced node (``--force``) in its sub-graph is never taken by recipe."""
+        forced: set[int] = set()
+        for n in order:  # inputs first
+            if n.name in self.force or any(id(c) in forced for c in n.inputs.values()):
+                forced.add(id(n))
+        by_recipe: dict[int, Artefact] = {}
+        needed: set[int] = set()
+        stack = [order[-1]]
+        while stack:
+            n = stack.pop()
+            if id(n) in needed or id(n) in by_recipe:
+                continue
+            if self.skip_upstream and id(n) not in forced:
+                key = self.cache.lookup_recipe(recipe_key(n, self._recipes))
+                if key is not None:
+                    art, why = self.cache.lookup_verified(key, full=self.verify)
+                    if why is not None:
+                        log(f"warning: {why}; computing it again")
+                    if art is not None:
+                        by_recipe[id(n)] = art
+                        continue
+            needed.add(id(n))
+            stack.extend(n.inputs.values())
+        return by_recipe, needed
 
     def plan(self, root: Node) -> list[PlanItem]:
         """What ``run`` would do, and why, without running anything."""
         items: list[PlanItem] = []
         known: dict[int, Artefact | None] = {}
         rerun: dict[int, str] = {}
-        for node in topo_order(root):
+        order = topo_order(root)
+        by_recipe, needed = self._by_recipe(order)
+        for node in order:
+            if id(node) in by_recipe:
+                known[id(node)] = by_recipe[id(node)]
+                items.append(PlanItem(node, "cached", "up to date (by recipe: its inputs are not needed)",
+                                      by_recipe[id(node)].key))
+                continue
+            if id(node) not in needed:
+                items.append(PlanItem(node, "skip", "not needed: what uses it is cached", None))
+                continue
             changed = [n for n, c in node.inputs.items() if id(c) in rerun]
             if changed:
                 items.append(PlanItem(node, "run", f"input {', '.join(repr(c) for c in changed)} will be recomputed",
@@ -302,12 +390,24 @@ class Runner:
         order = topo_order(root)
         report = RunReport()
         done = report.artefacts
-        pending = list(order)
+        by_recipe, needed = self._by_recipe(order)
+        for node in order:
+            if id(node) in by_recipe:
+                done[id(node)] = by_recipe[id(node)]
+                report.hits.append(node.name)
+                self._say(f"[cached] {node.name} {by_recipe[id(node)].key[:12]} (by recipe)")
+        # Depth first: ``order`` is a post-order from the root over inputs in declared order (a sweep's cells in
+        # config order), and at most ``executor.slots`` jobs are in flight, so the ready node earliest in that
+        # order goes next: an interrupted sweep leaves whole cells behind, not one stage of every cell.
+        slots = getattr(self.executor, "slots", None)
+        pending = [n for n in order if id(n) in needed]
         running: dict[Future[dict[str, Any]], Node] = {}
         blocked: set[int] = set()
         requeued: set[int] = set()
         while pending or running:
             for node in list(pending):
+                if slots is not None and len(running) >= slots:
+                    break
                 if id(node) in blocked:
                     pending.remove(node)
                     report.skipped.append(node.label())
@@ -337,8 +437,10 @@ class Runner:
                     for name in res["requeue"]:
                         child = node.inputs[name]
                         done.pop(id(child), None)
-                        if all(n is not child for n in pending):
-                            pending.insert(0, child)
+                        # with its own inputs where it was taken by recipe and they were never resolved
+                        for n in reversed([m for m in topo_order(child) if id(m) not in done]):
+                            if all(p is not n for p in pending):
+                                pending.insert(0, n)
                     pending.append(node)
                 else:
                     report.failures.append((node.name, res["error"], int(res["exit_code"])))

@@ -5,6 +5,11 @@ of target point-of-view images"): the robot came within the success radius of th
 (``/targets/plan_world``: where the method's rendered or DB views end, which is not the goal when localisation
 was wrong), by its true trajectory. The navigator's own "arrived" claim does not count. The goal image that
 follows the target views is not a node with a pose of the method's: reaching the goal is SR.
+
+The artefact is the whole cell as a report needs it: the rows, and per episode its start and goal
+(``/evaluate/episodes``) and the robot's true driven path (``/evaluate/trajectory``, ``ok`` = reached), so a
+sweep's figures and recording come from its cells alone (and a cell pulled from a results folder stands in for
+its whole upstream chain).
 """
 
 from __future__ import annotations
@@ -21,7 +26,8 @@ from pipeline.stages.targets import METHOD
 
 SPLAT_METHODS = ("gsplatvnm", "splat-oracle", "gsplatvnm-replan")  # the splat is their map (storage)
 
-EVALUATE_TOPICS = {"/evaluate/rows": "gsplatvnm.EvaluationRow", "/evaluate/summary": "gsplatvnm.Scalars"}
+EVALUATE_TOPICS = {"/evaluate/rows": "gsplatvnm.EvaluationRow", "/evaluate/summary": "gsplatvnm.Scalars",
+                   "/evaluate/episodes": "gsplatvnm.Episode", "/evaluate/trajectory": "gsplatvnm.Plan"}
 
 
 @dataclass(frozen=True)
@@ -35,7 +41,8 @@ class EvaluateConfig:
 
 
 def _deps(cfg: EvaluateConfig) -> dict[str, Dep]:
-    deps = {"rollout": Dep("rollout"), "targets": Dep("targets"), "scene": Dep("scene"), "explore": Dep("explore")}
+    deps = {"rollout": Dep("rollout"), "targets": Dep("targets"), "scene": Dep("scene"), "explore": Dep("explore"),
+            "episodes": Dep("episodes")}
     if cfg.method in SPLAT_METHODS:
         deps["splat"] = Dep("splat")
     return deps
@@ -69,11 +76,15 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
         outcomes = sorted(r.read_all("/rollout/outcome", pb.RolloutOutcome), key=lambda o: o.episode)
         radius = float(r.first("/rollout/summary", pb.Scalars).values["success_radius_m"])
         followed: dict[int, bool] = {}
+        driven: dict[int, list[pb.Pose2D]] = {}
         steps = r.read_all("/rollout/steps", pb.RolloutStep) if "/rollout/steps" in r.topics else []
         for m in steps:  # absent when no episode had targets to follow
+            driven.setdefault(m.episode, []).append(pb.Pose2D(x=m.pose_gt.x, y=m.pose_gt.y, yaw=m.pose_gt.yaw))
             if m.episode in final and not followed.get(m.episode, False):
                 fx_, fy_ = final[m.episode]
                 followed[m.episode] = math.hypot(m.pose_gt.x - fx_, m.pose_gt.y - fy_) <= radius
+    with ctx.open_input("episodes") as r:
+        episodes = {int(e.index): e for e in r.read_all("/episodes", pb.Episode)}
     pe: dict[int, bool] = {}
     with ctx.open_input("targets") as r:  # where the method believed start and goal were
         for m in r.read_all("/targets/localization", pb.PoseEstimate):
@@ -91,7 +102,14 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
                 final_distance_m=o.final_distance_m, reason=o.reason, min_distance_m=o.min_distance_m)
             rows.append(row)
             w.write("/evaluate/rows", row, o.episode * 1_000_000_000)
-        w.write("/evaluate/summary", pb.Scalars(timestamp=timestamp(0), values=summarize(rows)), 0)
+            t = o.episode * 1_000_000_000
+            if o.episode in episodes:
+                w.write("/evaluate/episodes", episodes[o.episode], t)
+            w.write("/evaluate/trajectory", pb.Plan(
+                timestamp=timestamp(t), episode=o.episode, poses=driven.get(o.episode, []),
+                length_m=o.path_length_m, ok=o.success, reason=o.reason, method=cfg.method), t)
+        w.write("/evaluate/summary", pb.Scalars(timestamp=timestamp(0),
+                                                values={**summarize(rows), "success_radius_m": radius}), 0)
     s = summarize(rows)
     ctx.log(f"{env} DB {db_size} {cfg.method}: SR {s['sr']:.2f} SPL {s['spl']:.2f} PE-SR {s['pe_sr']:.2f} "
             f"VF-SR {s['vf_sr']:.2f} storage {storage / 1e6:.1f} MB")

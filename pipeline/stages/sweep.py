@@ -1,12 +1,15 @@
 """``sweep`` and ``demo``: evaluation cells over envs x DB sizes x methods, and the report.
 
 Each cell is an ``evaluate`` node (cached on its own, so an interrupted sweep resumes where it stopped, and
-``--executor ray`` fans the cells out). ``demo`` is the same on the small env with one DB size and a few
+``--executor ray`` fans the cells out). A cell's artefact holds all the report reads (rows, start and goal poses,
+driven paths), so ``pipeline push sweep DIR --stage evaluate`` saves the finished cells and, on a fresh machine
+at the same code, ``pipeline pull DIR`` makes the sweep run only the cells that are missing. ``demo`` is the same on the small env with one DB size and a few
 trials, end to end from a cold cache.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,7 +73,9 @@ class SweepConfig:
 
 
 def cells(cfg: SweepConfig, extra: dict[str, str] | None = None) -> dict[str, Dep]:
-    """One ``evaluate`` input per cell, plus the scene and rollouts of the first env and DB size (the recording)."""
+    """One ``evaluate`` input per cell (``<env>-<db>-<method>``) and one ``scene`` per env (``map:<env>``, the
+    floor plan under the figures and the recording). A cell's ``evaluate`` artefact carries everything the report
+    needs, so a sweep whose cells were pulled from a results folder (``pipeline pull``) runs nothing upstream."""
     sizes = parse_db_sizes(cfg.db_sizes, cfg.envs, "sweep")
     deps = {}
     for env in cfg.envs:
@@ -81,27 +86,35 @@ def cells(cfg: SweepConfig, extra: dict[str, str] | None = None) -> dict[str, De
                 if 0 < cfg.global_mapper_above < db:
                     params["sfm.mapper"] = "global"
                 deps[f"{env}-{db}-{m}"] = Dep("evaluate", params)
-                deps[f"traj:{env}|{db}|{m}"] = Dep("rollout", params)  # a trajectory figure per cell
                 deps[f"map:{env}"] = Dep("scene", params)
-                if env == cfg.envs[0] and db == sizes[env][0]:
-                    deps[f"rollout:{env}-{db}-{m}"] = Dep("rollout", params)
-                    deps[f"scene:{env}"] = Dep("scene", params)
     return deps
+
+
+def _cell_names(ctx: StageContext) -> list[str]:
+    return sorted(n for n in ctx.inputs if ":" not in n)
 
 
 def _collect(ctx: StageContext) -> list[pb.EvaluationRow]:
     rows: list[pb.EvaluationRow] = []
-    for name in sorted(n for n in ctx.inputs if ":" not in n):  # the evaluate cells
+    for name in _cell_names(ctx):
         with ctx.open_input(name) as r:
             rows.extend(r.read_all("/evaluate/rows", pb.EvaluationRow))
     return rows
+
+
+def _commits(ctx: StageContext) -> dict[str, str]:
+    """The code commit each cell ran at (its manifest's ``git`` record), by cell name."""
+    out = {}
+    for name in _cell_names(ctx):
+        git = ctx.input(name).manifest.get("git") or {}
+        out[name] = str(git.get("commit", "unknown"))[:12] + ("+dirty" if git.get("dirty") else "")
+    return out
 
 
 def _trajectory_figures(ctx: StageContext, out_dir: Path) -> list[Path]:
     """``traj-<env>-<db>-<method>.png`` per cell (driven paths over the scene's occupancy map), listed in a
     "Trajectories" section appended to ``report.md``."""
     from foxglove_schemas_protobuf.Grid_pb2 import Grid
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
     from pipeline.io import messages as fx
     from pipeline.report import trajectory_figure
@@ -111,28 +124,23 @@ def _trajectory_figures(ctx: StageContext, out_dir: Path) -> list[Path]:
         with ctx.open_input(name) as r:
             maps[name[4:]] = fx.grid_to_numpy(r.first("/scene/occupancy", Grid))
     figures: list[Path] = []
-    for name in sorted(n for n in ctx.inputs if n.startswith("traj:")):
-        env, db, method = name[5:].split("|")
+    for name in _cell_names(ctx):
         with ctx.open_input(name) as r:
-            steps = r.read_all("/rollout/steps", pb.RolloutStep)
-            outs = {o.episode: o for o in r.read_all("/rollout/outcome", pb.RolloutOutcome)}
-            marks = {}
-            if "/rollout/scene" in r.topics:
-                for m in r.read_all("/rollout/scene", SceneUpdate):
-                    for ent in m.entities:
-                        arrows = [(a.pose.position.x, a.pose.position.y) for a in ent.arrows]
-                        marks[int(ent.id.split("/")[1])] = arrows
-            radius = float(r.metadata().get("gsplatvnm.rollout", {}).get("success_radius_m", "nan"))
+            row = r.first("/evaluate/rows", pb.EvaluationRow) if r.counts.get("/evaluate/rows") else None
+            if row is None:
+                continue
+            starts = {int(e.index): e for e in r.read_all("/evaluate/episodes", pb.Episode)}
+            drives = r.read_all("/evaluate/trajectory", pb.Plan)
+            radius = float(r.first("/evaluate/summary", pb.Scalars).values.get("success_radius_m", math.nan))
         episodes = []
-        for e in sorted(outs):
-            xy = np.array([[s.pose_gt.x, s.pose_gt.y] for s in steps if s.episode == e], dtype=np.float64)
-            arrows = marks.get(e, [])
-            start = arrows[0] if len(arrows) == 2 else (tuple(xy[0]) if len(xy) else None)
-            goal = arrows[1] if len(arrows) == 2 else None
-            episodes.append((xy.reshape(-1, 2), start, goal, bool(outs[e].success)))
-        occ, origin, res = maps[env]
-        figures.append(trajectory_figure(f"{env}-{db}-{method}", occ, origin, res, episodes,
-                                         out_dir / f"traj-{env}-{db}-{method}.png",
+        for d in sorted(drives, key=lambda d: d.episode):
+            xy = np.array([[q.x, q.y] for q in d.poses], dtype=np.float64).reshape(-1, 2)
+            e = starts.get(int(d.episode))
+            start = (e.start.x, e.start.y) if e is not None else (tuple(xy[0]) if len(xy) else None)
+            goal = (e.goal.x, e.goal.y) if e is not None and math.isfinite(e.goal.x) else None
+            episodes.append((xy, start, goal, bool(d.ok)))
+        occ, origin, res = maps[row.env]
+        figures.append(trajectory_figure(name, occ, origin, res, episodes, out_dir / f"traj-{name}.png",
                                          radius if np.isfinite(radius) else None))
     if figures:
         with open(out_dir / "report.md", "a") as f:
@@ -142,21 +150,21 @@ def _trajectory_figures(ctx: StageContext, out_dir: Path) -> list[Path]:
     return figures
 
 
-def _write(ctx: StageContext, rows: list[pb.EvaluationRow], title: str, notes: str) -> None:
+def _write(ctx: StageContext, cfg: SweepConfig, rows: list[pb.EvaluationRow], title: str, notes: str) -> None:
     from pipeline.replay import build_recording
     from pipeline.report import rows_frame, summary_table, write_report
 
     report_dir = ctx.path("report/x").parent
-    paths = write_report(rows, report_dir, title, notes)
-    rollouts = [(name.split(":", 1)[1], ctx.input(name).mcap) for name in sorted(ctx.inputs)
-                if name.startswith("scene:")]  # the map first, then one colour per method
-    rollouts += [(name.split(":", 1)[1], ctx.input(name).mcap) for name in sorted(ctx.inputs)
-                 if name.startswith("rollout:")]
+    paths = write_report(rows, report_dir, title, notes, commits=_commits(ctx))
     paths += _trajectory_figures(ctx, report_dir)
+    # The recording: the first env's map, then its first DB size's cells, one colour per method.
+    env = cfg.envs[0]
+    db = parse_db_sizes(cfg.db_sizes, cfg.envs, "sweep")[env][0]
+    arts = [(env, ctx.input(f"map:{env}").mcap)]
+    arts += [(f"{env}-{db}-{m}", ctx.input(f"{env}-{db}-{m}").mcap) for m in cfg.methods]
     rrd = report_dir / "trajectories.rrd"
     # The scene's occupancy map goes in, its mesh does not: seen from above, the ceiling hides the paths.
-    build_recording(rollouts, rrd, exclude_topics=("/rollout/observation", "/rollout/subgoal"),
-                    exclude_sidecars=("mesh.ply",))
+    build_recording(arts, rrd, exclude_sidecars=("mesh.ply",))
     paths.append(rrd)
     with ctx.writer() as w:
         for i, row in enumerate(rows):
@@ -175,7 +183,7 @@ def _write(ctx: StageContext, rows: list[pb.EvaluationRow], title: str, notes: s
        code=("pipeline.report",), libs=("polars", "matplotlib"),
        description="envs x DB sizes x methods evaluation cells, report (tables, SPL plots, storage)")
 def sweep_stage(ctx: StageContext, cfg: SweepConfig) -> None:
-    _write(ctx, _collect(ctx), "GSplatVNM sweep", f"{cfg.trials} trials per cell, max {cfg.max_steps} steps.")
+    _write(ctx, cfg, _collect(ctx), "GSplatVNM sweep", f"{cfg.trials} trials per cell, max {cfg.max_steps} steps.")
 
 
 @dataclass(frozen=True)
@@ -200,6 +208,6 @@ class DemoConfig(SweepConfig):
        topics=SWEEP_TOPICS, code=("pipeline.report",), libs=("polars", "matplotlib"),
        description="end-to-end demo on the small env: every method, a few trials, the report")
 def demo_stage(ctx: StageContext, cfg: DemoConfig) -> None:
-    _write(ctx, _collect(ctx), "GSplatVNM demo (small env)",
+    _write(ctx, cfg, _collect(ctx), "GSplatVNM demo (small env)",
            f"{cfg.trials} trials per method, DB {cfg.db_sizes[0]}, max {cfg.max_steps} steps, "
            f"{cfg.iterations} splat iterations.")

@@ -134,3 +134,19 @@ def fx_chain(ctx: StageContext, cfg: ChainConfig) -> None:
             total += sum(m.values["v"] for _, m in r.messages("/fx/values"))
     with ctx.writer() as w:
         w.write("/fx/values", pb.Scalars(timestamp=timestamp(0), values={"v": total}), 0)
+
+
+@dataclass(frozen=True)
+class CellsConfig:
+    cells: int = 2
+
+
+@stage("fx_cells", config=CellsConfig,
+       deps=lambda cfg: {f"cell{i}": Dep("fx_sum", {"fx_source.n": str(i + 2)}) for i in range(cfg.cells)},
+       topics={"/fx/values": "gsplatvnm.Scalars"}, description="fixture: a sweep of fx_sum cells")
+def fx_cells(ctx: StageContext, cfg: CellsConfig) -> None:
+    with ctx.writer() as w:
+        for i in range(cfg.cells):
+            with ctx.open_input(f"cell{i}") as r:
+                total = r.first("/fx/sum", pb.Scalars).values["sum"]
+            w.write("/fx/values", pb.Scalars(timestamp=timestamp(i), step=i, values={"v": total}), i)

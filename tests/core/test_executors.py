@@ -52,7 +52,8 @@ def test_ray_executor_on_local_ray(tmp_path: Path) -> None:
         _, rep = _run(tmp_path / "r", ex)
         assert sorted(rep.executed) == ["fx_source", "fx_sum"]  # type: ignore[attr-defined]
         _, rep2 = _run(tmp_path / "r", ex)
-        assert rep2.executed == [] and sorted(rep2.hits) == ["fx_source", "fx_sum"]  # type: ignore[attr-defined]
+        # fx_sum is found by its recipe key: its input is not even looked up
+        assert rep2.executed == [] and rep2.hits == ["fx_sum"]  # type: ignore[attr-defined]
         _, rep3 = _run(tmp_path / "r", ex, target="fx_pair")
         assert rep3.failures and rep3.failures[0][0] == "fx_fail"  # type: ignore[attr-defined]
         assert rep3.exit_code == 1  # type: ignore[attr-defined]

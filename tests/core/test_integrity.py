@@ -96,7 +96,9 @@ def test_a_corrupt_cached_input_is_quarantined_and_recomputed(tmp_path: Path,
     digest = json.loads((src.parent / "manifest.json").read_text())["digest"]
     _flip(src, 40)
     capsys.readouterr()
-    assert _run(cache) == 0
+    assert _run(cache) == 0  # fx_sum is found by its recipe key: the damaged input is not used, nor read
+    assert "by recipe" in capsys.readouterr().err and not Cache(cache).quarantined()
+    assert _run(cache, "--force", "fx_sum") == 0  # now it is needed
     err = capsys.readouterr().err
     assert "fx_source" in err and "is corrupt" in err and "quarantined" in err
     assert "[done]   fx_source" in err, "the corrupt entry was not computed again"
@@ -137,7 +139,9 @@ def test_verify_finds_a_planted_corruption_and_repair_quarantines_it(tmp_path: P
     assert "quarantined fx_source" in capsys.readouterr().out
     assert main(["status", "--cache", str(cache)]) == 0
     assert "1 quarantined entries" in capsys.readouterr().out
-    assert _run(cache) == 0
+    assert _run(cache) == 0  # the target itself is intact (found by its recipe key): nothing to recompute
+    assert "by recipe" in capsys.readouterr().err
+    assert _run(cache, "--force", "fx_sum") == 0  # needed again: computed again
     assert "[done]   fx_source" in capsys.readouterr().err
     assert main(["verify", "--cache", str(cache)]) == 0
 

@@ -37,7 +37,7 @@ def test_second_run_is_a_hit_and_one_change_reruns_only_downstream(cache_dir: Pa
     log.unlink()
     proc = run_cli("run", "fx_sum", *base, cache=cache_dir, check=True)
     assert not log.exists(), "a fully cached run executed a stage"
-    assert "0 ran, 2 cached" in proc.stderr
+    assert "0 ran, 1 cached" in proc.stderr and "(by recipe)" in proc.stderr  # fx_source not even looked up
 
     run_cli("run", "fx_sum", *base, "-p", "fx_sum.scale=2", cache=cache_dir, check=True)
     assert _lines(log) == ["start fx_sum", "finish fx_sum"], "changing fx_sum's config reran its input"
@@ -372,8 +372,8 @@ def test_operational_fields_stay_out_of_the_key(tmp_path: Path) -> None:
 
     cache = Cache(tmp_path / "c")
     first = Runner(cache, make_executor("local")).run(resolve("fx_chain", {"fx_chain.depth": "1"}))
-    again = Runner(cache, make_executor("local")).run(resolve("fx_chain", {"fx_chain.depth": "1",
-                                                                           "fx_chain.note": "elsewhere"}))
+    again = Runner(cache, make_executor("local"), skip_upstream=False).run(
+        resolve("fx_chain", {"fx_chain.depth": "1", "fx_chain.note": "elsewhere"}))
     assert first.executed and again.executed == [] and len(again.hits) == 2
     keys = [{a.key for a in r.artefacts.values()} for r in (first, again)]
     assert keys[0] == keys[1]
@@ -387,3 +387,51 @@ def test_operational_fields_stay_out_of_the_key(tmp_path: Path) -> None:
 
     with pytest.raises(TypeError, match="operational fields"):
         stage("fx_bad_operational", config=Cfg, operational=("y",))
+
+
+def test_a_node_found_by_its_recipe_key_needs_nothing_upstream(tmp_path: Path) -> None:
+    """Recipe keys: the second run takes fx_sum from the cache without looking at fx_source (even when that
+    entry is gone); --force of the input turns this off; another config is another recipe; a damaged entry filed
+    under a recipe key is quarantined and the chain computes it again."""
+    import tests.core.fixture_stages  # noqa: F401
+    from pipeline.core.executors import make_executor
+    from pipeline.core.graph import resolve
+    from pipeline.core.runner import Runner, recipe_key
+
+    cache = Cache(tmp_path / "c")
+    root = resolve("fx_sum", {"fx_source.n": "4"})
+    first = Runner(cache, make_executor("local"), verbose=False).run(root)
+    assert sorted(first.executed) == ["fx_source", "fx_sum"]
+    src = first.artefacts[id(root.inputs["src"])]
+    assert src.manifest["recipe"] == recipe_key(root.inputs["src"]) and "commit" in src.manifest["git"]
+    cache.remove(src.key)  # upstream gone: not needed
+    again = Runner(cache, make_executor("local"), verbose=False).run(resolve("fx_sum", {"fx_source.n": "4"}))
+    assert again.executed == [] and again.hits == ["fx_sum"]
+    plan = Runner(cache, None).plan(resolve("fx_sum", {"fx_source.n": "4"}))
+    assert [(i.node.name, i.action) for i in plan] == [("fx_source", "skip"), ("fx_sum", "cached")]
+    forced = Runner(cache, make_executor("local"), force={"fx_source"}, verbose=False).run(
+        resolve("fx_sum", {"fx_source.n": "4"}))
+    assert forced.executed == ["fx_source"] and forced.hits == ["fx_sum"]  # same bytes again: fx_sum is a key hit
+    other = Runner(cache, make_executor("local"), verbose=False).run(resolve("fx_sum", {"fx_source.n": "5"}))
+    assert sorted(other.executed) == ["fx_source", "fx_sum"]
+    top = next(iter(again.artefacts.values()))
+    (top.dir / "fx_sum.mcap").write_bytes(b"damaged")
+    healed = Runner(cache, make_executor("local"), verbose=False).run(resolve("fx_sum", {"fx_source.n": "4"}))
+    assert healed.executed == ["fx_sum"] and healed.hits == ["fx_source"]
+    assert cache.quarantined(), "the damaged entry was moved aside"
+
+
+def test_cells_run_depth_first_so_an_interrupted_sweep_leaves_whole_cells(tmp_path: Path) -> None:
+    """With one job in flight, each cell's chain (fx_source, then fx_sum) finishes before the next cell starts."""
+    import tests.core.fixture_stages  # noqa: F401
+    from pipeline.core.executors import LocalExecutor
+    from pipeline.core.graph import resolve
+    from pipeline.core.runner import Runner
+
+    log = tmp_path / "log.txt"
+    root = resolve("fx_cells", {"fx_cells.cells": "3", "log": str(log)})
+    rep = Runner(Cache(tmp_path / "c"), LocalExecutor(), verbose=False).run(root)
+    assert not rep.failures
+    starts = [line.split()[1] for line in log.read_text().splitlines() if line.startswith("start")]
+    assert starts == ["fx_source", "fx_sum"] * 3, starts
+    assert rep.executed == ["fx_source", "fx_sum"] * 3 + ["fx_cells"]

@@ -50,7 +50,8 @@ def test_sweep_writes_rows_summary_and_report(tmp_path: Path, capsys: pytest.Cap
     # A second run is a cache hit for every cell.
     assert main(["run", "sweep", *P, "-n", "--cache", str(cache)]) == 0
     out = capsys.readouterr().out
-    assert all(line.startswith("cached") for line in out.splitlines() if line.strip())
+    assert all(line.startswith(("cached", "(")) for line in out.splitlines() if line.strip()), out
+    assert "commit" in csv[0].split(","), "the code commit of every row"
 
 
 def test_wilson_interval_matches_known_values() -> None:

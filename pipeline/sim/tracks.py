@@ -60,7 +60,11 @@ class TrackConfig:
     horizon: steps of the noise-free expert rollout that labels a state (distances beyond are clipped).
     len_traj_pred: waypoints of the action label.
     passed_penalty_steps: temporal distance added for a target behind the robot (turning back: pi / w_max / dt).
-    replan_m: a state further than this from the path is labelled along a fresh shortest path to the goal.
+    replan_m: a state further than this from the path is labelled along a fresh shortest path (see off_path).
+    off_path: where that fresh path goes: ``goal`` (straight to the goal, leaving the targets aside) or
+        ``rejoin`` (back to the reference path ``rejoin_ahead_m`` beyond its nearest point, then along it): the
+        label then heads for the target views the goal images show, DART's "correction back towards the path".
+    rejoin_ahead_m: with off_path=rejoin, how far along the path beyond its nearest point the fresh path joins.
     lookahead, turn_speed, arc_room_m: the expert's pure pursuit (as the goal drives').
     """
 
@@ -83,6 +87,8 @@ class TrackConfig:
     len_traj_pred: int = 8
     passed_penalty_steps: float = 12.0
     replan_m: float = 0.5
+    off_path: str = "goal"
+    rejoin_ahead_m: float = 1.0
     lookahead: float = 0.45
     turn_speed: float = 0.08
     arc_room_m: float = 0.35
@@ -97,6 +103,9 @@ class TrackConfig:
             raise ConfigError("TrackConfig: spacing > 0 and horizon >= len_traj_pred >= 1 required")
         if not 0.0 <= self.noise_w_corr < 1.0 or min(self.noise_w, self.noise_v, self.burst_prob) < 0:
             raise ConfigError("TrackConfig: noise_w_corr in [0, 1), noise levels >= 0 required")
+        if self.off_path not in ("goal", "rejoin") or not self.rejoin_ahead_m >= 0:
+            raise ConfigError(f"TrackConfig.off_path: {self.off_path!r} must be 'goal' or 'rejoin' "
+                              f"(rejoin_ahead_m >= 0, got {self.rejoin_ahead_m})")
         if not 1 <= self.burst_steps[0] <= self.burst_steps[1]:
             raise ConfigError(f"TrackConfig.burst_steps: {self.burst_steps} must be 1 <= min <= max")
 
@@ -202,7 +211,15 @@ def expert_labels(grid: OccupancyGrid, robot_cfg: RobotConfig, path: F64, target
     """
     robot = RobotSim(grid, robot_cfg, pose, np.random.default_rng(0))
     goal = path[-1]
-    if float(np.min(np.hypot(path[:, 0] - pose[0], path[:, 1] - pose[1]))) > cfg.replan_m:
+    off = np.hypot(path[:, 0] - pose[0], path[:, 1] - pose[1])
+    if float(np.min(off)) > cfg.replan_m and cfg.off_path == "rejoin":
+        # Far off the path: back to it a little ahead of its nearest point, then along it (towards the targets).
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path[:, :2], axis=0).T))])
+        j = min(int(np.searchsorted(arc, arc[int(np.argmin(off))] + cfg.rejoin_ahead_m)), len(path) - 1)
+        fresh = grid.shortest_path((pose[0], pose[1]), (float(path[j, 0]), float(path[j, 1])), smooth=True)
+        if len(fresh) >= 2:
+            path = np.concatenate([densify(fresh), path[j + 1:, :2]])
+    elif float(np.min(off)) > cfg.replan_m:
         # Far off the path (a learner's state): the expert re-plans to the goal from where it is.
         fresh = grid.shortest_path((pose[0], pose[1]), (float(goal[0]), float(goal[1])), smooth=True)
         if len(fresh) >= 2:

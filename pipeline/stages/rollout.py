@@ -83,7 +83,8 @@ class RolloutConfig(CameraFields):
     robot_radius: robot radius (m) of the traversability grid the robot moves on.
     odom_noise_v, odom_noise_w: multiplicative wheel-odometry noise.
     diffusion_samples: waypoint sets sampled per step.
-    selection: which sample is tracked: first (VNT) or medoid.
+    selection: which sample is tracked: first (VNT), medoid, or consistent (closest to the last tick's, carried
+        into the current frame: keeps to one mode of the diffusion).
     controller: mppi or pd (VNT's PD rule).
     nav_radius: localisation window half-width (nodes). 1 (NoMaD: 4): the robot moves at most 0.125 m per
         step and targets are 0.5 m apart, so the closest node cannot really move more than one node per step;
@@ -120,7 +121,7 @@ class RolloutConfig(CameraFields):
     odom_noise_v: float = 0.02
     odom_noise_w: float = 0.02
     diffusion_samples: int = 8
-    selection: Literal["first", "medoid"] = "first"
+    selection: Literal["first", "medoid", "consistent"] = "first"
     controller: Literal["mppi", "pd"] = "mppi"
     nav_radius: int = 1
     nav_back_radius: int = -1

@@ -48,6 +48,8 @@ class TrackDataConfig(CameraFields):
     start_offset_m: start position offset from the path start (std, m).
     noise_w: turn-rate noise on the executed command (std, rad/s).
     burst_prob: per-step probability of a burst of random commands.
+    off_path: how a state far off the path is labelled: ``goal`` (a fresh shortest path to the goal) or
+        ``rejoin`` (back to the path just ahead, then along it, towards the targets).
     policy_max_frames: frames after which a policy-driven episode is abandoned.
     robot_radius: robot radius (m).
     """
@@ -61,6 +63,7 @@ class TrackDataConfig(CameraFields):
     start_offset_m: float = 0.15
     noise_w: float = 0.35
     burst_prob: float = 0.05
+    off_path: Literal["goal", "rejoin"] = "goal"
     policy_max_frames: int = 150
     robot_radius: float = 0.18
     grid_resolution: float = 0.05
@@ -153,7 +156,7 @@ def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
     renderer = Renderer(scene, cfg.camera())
     tcfg = TrackConfig(num_frames=cfg.num_frames, seed=cfg.seed, min_geodesic=cfg.min_geodesic,
                        max_geodesic=cfg.max_geodesic, start_offset_m=cfg.start_offset_m, noise_w=cfg.noise_w,
-                       burst_prob=cfg.burst_prob)
+                       burst_prob=cfg.burst_prob, off_path=cfg.off_path)
     from pipeline.vnm.threads import single_thread
 
     driver = None

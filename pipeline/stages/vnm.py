@@ -68,6 +68,9 @@ class VnmStageConfig:
     track_start_offset_m, track_noise_w, track_burst_prob: the expert drives' disturbances with data=track
         (``trackdata.start_offset_m``, ``noise_w``, ``burst_prob``): larger values put more training states
         off the path, where the expert's labels teach the way back (DART's recovery states).
+    track_off_path: how the expert labels a state far off the path (``trackdata.off_path``, also for DAgger
+        states): ``goal`` (a fresh path to the goal, the shipped checkpoint's data) or ``rejoin`` (back to the
+        path just ahead, towards the target views the goal images show).
     rounds: DAgger rounds after the first model (data=track): round r rolls the round r-1 model out in
         dagger_scenes training scenes (``trackdata driver=policy``, dagger_frames frames each), the expert
         labels every visited state, and training goes on from the round r-1 weights on all data so far for
@@ -104,6 +107,7 @@ class VnmStageConfig:
     track_start_offset_m: float = 0.15
     track_noise_w: float = 0.35
     track_burst_prob: float = 0.05
+    track_off_path: Literal["goal", "rejoin"] = "goal"
     rounds: int = 0
     dagger_scenes: int = 32
     dagger_frames: int = 300
@@ -187,10 +191,11 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
         return {}
     if cfg.data == "track":
         noise = {"trackdata.start_offset_m": str(cfg.track_start_offset_m),
-                 "trackdata.noise_w": str(cfg.track_noise_w), "trackdata.burst_prob": str(cfg.track_burst_prob)}
+                 "trackdata.noise_w": str(cfg.track_noise_w), "trackdata.burst_prob": str(cfg.track_burst_prob),
+                 "trackdata.off_path": cfg.track_off_path}
         deps = {f"track{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", **noise) for k in range(cfg.num_scenes)}
         for r in range(1, cfg.rounds + 1):  # DAgger: the states of the round r-1 policy
-            prev = {"vnm.rounds": str(r - 1)}
+            prev = {"vnm.rounds": str(r - 1), "trackdata.off_path": cfg.track_off_path}
             deps.update({f"dagger{r}-{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", **prev)
                          for k in range(cfg.dagger_scenes)})
         if cfg.rounds:

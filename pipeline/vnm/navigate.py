@@ -44,7 +44,10 @@ class NavigatorConfig:
             value stops a noisy distance head from sending the robot back to the start of the sequence.
         close_threshold: advance the subgoal to the next node when the closest node's distance is below this.
         num_samples: diffusion samples per tick.
-        selection: "first" (VNT) or "medoid" (sample with the least summed distance to the others).
+        selection: "first" (VNT), "medoid" (sample with the least summed distance to the others) or
+            "consistent" (the sample closest to the previous tick's selected waypoints, carried into the current
+            robot frame by the executed command and shifted one waypoint on: the robot keeps to one mode, e.g.
+            one side of an obstacle, instead of switching between the diffusion's modes from tick to tick).
         metres_per_unit: metres per waypoint unit; for our own checkpoints use the training data's
             metric_waypoint_spacing x waypoint_spacing (sim at full speed: 0.25 m/s x 0.5 s = 0.125); the VNT
             deployment of the official nomad.pth uses MAX_V / RATE = 0.05.
@@ -92,9 +95,9 @@ class NavigatorConfig:
         """Raises:
         VnmConfigError: a field out of range (named).
         """
-        if self.selection not in ("first", "medoid"):
+        if self.selection not in ("first", "medoid", "consistent"):
             raise VnmConfigError(
-                f"NavigatorConfig.selection must be 'first' or 'medoid', got {self.selection!r}"
+                f"NavigatorConfig.selection must be 'first', 'medoid' or 'consistent', got {self.selection!r}"
             )
         if self.controller not in ("mppi", "pd"):
             raise VnmConfigError(
@@ -226,6 +229,7 @@ class Navigator:
         self.lost_count = 0
         self.relocalize_next = False
         self.travelled = 0.0  # odometry distance since the closest node last moved forward
+        self.previous: tuple[NDArray[np.float64], float, float] | None = None  # last waypoints, executed (v, w)
         self.mppi.reset()
 
     def set_targets(self, targets: NDArray[np.uint8], start_node: int = 0) -> None:
@@ -278,7 +282,16 @@ class Navigator:
                             self.cfg.metres_per_unit)[0]
 
     def _select(self, samples: NDArray[np.float64]) -> NDArray[np.float64]:
-        if self.cfg.selection == "first" or samples.shape[0] == 1:
+        if self.cfg.selection == "consistent" and self.previous is not None and samples.shape[1] > 1:
+            prev, v, w = self.previous
+            dt = self.cfg.mppi.dt
+            th = w * dt  # the executed command's motion, exactly (differential drive, constant v and w)
+            dx, dy = ((v / w) * math.sin(th), (v / w) * (1.0 - math.cos(th))) if abs(w) > 1e-9 else (v * dt, 0.0)
+            c, s = math.cos(th), math.sin(th)
+            carried = (prev - np.array([dx, dy])) @ np.array([[c, -s], [s, c]])  # R(-th) (p - d), row vectors
+            cost = np.linalg.norm(samples[:, :-1] - carried[None, 1:], axis=-1).sum(axis=1)
+            return samples[int(np.argmin(cost))]
+        if self.cfg.selection in ("first", "consistent") or samples.shape[0] == 1:
             return samples[0]
         flat = samples.reshape(samples.shape[0], -1)
         d = np.linalg.norm(flat[:, None] - flat[None], axis=-1).sum(axis=1)
@@ -383,6 +396,7 @@ class Navigator:
         else:
             k = min(cfg.pd_waypoint, wp.shape[0] - 1)
             v, w = pd_control(wp[k], (k + 1) * cfg.waypoint_dt, cfg.mppi.v_max, cfg.mppi.w_max)
+        self.previous = (wp, v, w)
         at_goal = self.closest == n - 1 and d_min < cfg.reach_threshold
         self.reach_count = self.reach_count + 1 if at_goal else 0
         self.lost_count = self.lost_count + 1 if d_min > cfg.lost_threshold else 0

@@ -84,3 +84,27 @@ def test_track_config_is_validated() -> None:
         TrackConfig(min_geodesic=5.0, max_geodesic=4.0)
     with pytest.raises(ConfigError, match="burst_steps"):
         TrackConfig(burst_steps=(4, 2))
+
+
+def test_far_off_the_path_rejoin_labels_head_back_to_the_path_not_straight_to_the_goal(
+        tiny_grid: OccupancyGrid) -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(2000):
+        x, y = tiny_grid.sample_free(rng, min_clearance=0.2)
+        b = (x + 2.5, y)
+        if (tiny_grid.segment_free((x, y), b) and tiny_grid.is_free(*b)
+                and tiny_grid.segment_free((x + 0.2, y + 0.7), (x + 2.5, y + 0.7))):
+            break
+    else:
+        raise AssertionError("no room for the case in tiny")
+    path = densify(np.array([[x, y], b]))
+    targets = np.array([[x + 0.5 * k, y, 0.0] for k in range(1, 6)])
+    pose = (x + 0.2, y + 0.7, 0.0)  # 0.7 m left of the path (beyond replan_m), facing along it
+    ends = {}
+    for mode in ("goal", "rejoin"):
+        wp, _, _ = expert_labels(tiny_grid, RobotConfig(), path, targets, pose, TrackConfig(off_path=mode))
+        ends[mode] = pose[1] + wp[-1, 1] - y  # lateral offset from the path after 8 waypoints
+    assert ends["rejoin"] < ends["goal"] - 0.1, ends  # back towards the target views, not cutting to the goal
+    assert ends["rejoin"] < 0.35
+    with pytest.raises(ConfigError, match="off_path"):
+        TrackConfig(off_path="nearest")

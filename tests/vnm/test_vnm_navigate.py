@@ -210,3 +210,25 @@ def test_subgoal_offset_conditions_on_a_node_further_ahead(model: NoMaD, tiny_tr
     assert [s for _, s in ahead] == [min(s + 2, len(targets) - 1) for _, s in base]
     with pytest.raises(VnmConfigError, match="subgoal_offset"):
         NavigatorConfig(subgoal_offset=-1)
+
+
+def test_consistent_selection_keeps_to_the_mode_of_the_last_tick(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    """The sample closest to the last tick's waypoints, carried into the new robot frame by the executed command,
+    is tracked, whichever index it has; without a last tick it is the first (VNT)."""
+    nav = Navigator(model, tiny_trajectories[0].images[::3], NavigatorConfig(num_samples=3, selection="consistent"))
+    k = np.arange(1, 9, dtype=np.float64)[:, None]
+    left = np.hstack([0.1 * k, 0.05 * k])
+    right = np.hstack([0.1 * k, -0.05 * k])
+    straight = np.hstack([0.125 * k, 0.0 * k])
+    samples = np.stack([left, right, straight])
+    assert np.array_equal(nav._select(samples), left)  # no last tick: the first
+    nav.previous = (right + np.array([0.1, -0.05]), 0.0, 0.0)  # last tick: the right branch, one waypoint on
+    assert np.array_equal(nav._select(samples), right)
+    # Turned on the spot by 0.25 rad: the last waypoints are rotated into the new frame before comparing.
+    th = 0.5 * 0.5
+    c, s = np.cos(th), np.sin(th)
+    ahead = np.vstack([[0.0, 0.0], straight])[:-1]  # straight, one waypoint back
+    nav.previous = (ahead @ np.array([[c, s], [-s, c]]), 0.0, 0.5)  # drawn in the frame before the turn
+    assert np.array_equal(nav._select(samples), straight)
+    with pytest.raises(VnmConfigError, match="consistent"):
+        NavigatorConfig(selection="best")

@@ -335,7 +335,8 @@ def cmd_gc(args: argparse.Namespace) -> int:
     for lock in cache.locks.glob("*.lock"):
         if not args.dry_run and not cache.object_dir(lock.stem).exists():
             lock.unlink(missing_ok=True)
-    print(f"{len(stale)} staging folders, {n} artefacts")
+    recipes = cache.prune_recipes(dry_run=args.dry_run)
+    print(f"{len(stale)} staging folders, {n} artefacts, {recipes} recipe records of removed artefacts")
     return 0
 
 

@@ -182,6 +182,20 @@ class Cache:
             return None
         return key if len(key) == 64 and (self.object_dir(key) / MANIFEST).is_file() else None
 
+    def prune_recipes(self, dry_run: bool = False) -> int:
+        """Remove recipe records whose artefact is no longer published; returns how many (would be) removed."""
+        n = 0
+        for p in sorted((self.root / "recipes").glob("*/*")):
+            try:
+                key = p.read_text().strip()
+            except OSError:
+                continue
+            if not (self.object_dir(key) / MANIFEST).is_file():
+                n += 1
+                if not dry_run:
+                    p.unlink(missing_ok=True)
+        return n
+
     def remove(self, key: str) -> None:
         d = self.object_dir(key)
         integrity.forget(d)

@@ -405,6 +405,7 @@ def test_a_node_found_by_its_recipe_key_needs_nothing_upstream(tmp_path: Path) -
     src = first.artefacts[id(root.inputs["src"])]
     assert src.manifest["recipe"] == recipe_key(root.inputs["src"]) and "commit" in src.manifest["git"]
     cache.remove(src.key)  # upstream gone: not needed
+    assert cache.prune_recipes(dry_run=True) == 1  # its recipe record dangles (`pipeline gc` removes it)
     again = Runner(cache, make_executor("local"), verbose=False).run(resolve("fx_sum", {"fx_source.n": "4"}))
     assert again.executed == [] and again.hits == ["fx_sum"]
     plan = Runner(cache, None).plan(resolve("fx_sum", {"fx_source.n": "4"}))

@@ -4,6 +4,9 @@
 ``torch.autograd.Function`` over per-intersection inputs; the gather that builds those inputs is ordinary
 torch indexing, so autograd scatters the per-intersection gradients back to Gaussians (and to
 ``means2d`` for densification). Without grad, :func:`composite_cpu` calls the forward kernel directly.
+
+:class:`ProjectCPU` does the same for the projection and SH colours (kernels of
+:mod:`pipeline.splat._project_kernels`): one numba call per direction instead of a few hundred small torch ops.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from torch import Tensor
 
 from pipeline.splat._cpu_kernels import bin_gaussians, kernel_constants, raster_bwd, raster_fwd
 from pipeline.splat._project import Projection
+from pipeline.splat._project_kernels import project_bwd, project_fwd, sh_constants
 
 
 def bin_gaussians_cpu(proj: Projection, tiles_x: int, tiles_y: int) -> tuple[Tensor, Tensor]:
@@ -226,3 +230,190 @@ def composite_cpu(
         return torch.from_numpy(out_f), torch.from_numpy(1.0 - out_t)[..., None]
     f, a = RasterizeCPU.apply(xy, conic, opac, feat, ext, isect_offsets, n_cams, width, height, tile_size)
     return f, a
+
+
+class ProjectCPU(torch.autograd.Function):
+    """Differentiable EWA projection and SH colours (numba forward and backward).
+
+    Outputs ``(means2d (C, N, 2), conics (C, N, 3), depths (C, N), colors (C, N, 3) or (C, N, 0) when
+    ``sh_degree < 0``, extents (C, N, 2), radii (C, N, 2) int32, visible (C, N) bool, tile_rects (C, N, 4)
+    int64)``; the last four are not differentiable. Gradients flow to means, quats, scales and SH coefficients
+    (not to viewmats or Ks, nor to opacities, which only cull).
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any,
+        means: Tensor,
+        quats: Tensor,
+        scales: Tensor,
+        coeffs: Tensor,
+        opacities: Tensor,
+        viewmats: Tensor,
+        Ks: Tensor,
+        sh_degree: int,
+        width: int,
+        height: int,
+        near_plane: float,
+        far_plane: float,
+        eps2d: float,
+        tile_size: int,
+    ) -> tuple[Tensor, ...]:
+        """Project; see :func:`project_cpu` for the arguments."""
+        dtype = np.float64 if means.dtype == torch.float64 else np.float32
+        C, N = viewmats.shape[0], means.shape[0]
+        means2d = np.empty((C, N, 2), dtype=dtype)
+        conics = np.empty((C, N, 3), dtype=dtype)
+        depths = np.empty((C, N), dtype=dtype)
+        extents = np.empty((C, N, 2), dtype=dtype)
+        radii = np.empty((C, N, 2), dtype=np.int32)
+        visible = np.empty((C, N), dtype=np.bool_)
+        rects = np.empty((C, N, 4), dtype=np.int64)
+        colors = np.empty((C, N, 3 if sh_degree >= 0 else 0), dtype=dtype)
+        project_fwd(
+            _np(means),
+            _np(quats),
+            _np(scales),
+            _np(opacities),
+            _np(viewmats),
+            _np(Ks),
+            _np(coeffs),
+            sh_constants(dtype),
+            sh_degree,
+            width,
+            height,
+            near_plane,
+            far_plane,
+            eps2d,
+            tile_size,
+            means2d,
+            conics,
+            depths,
+            extents,
+            radii,
+            visible,
+            rects,
+            colors,
+        )
+        ctx.save_for_backward(means, quats, scales, coeffs, viewmats, Ks)
+        ctx.opts = (sh_degree, width, height, near_plane, far_plane, eps2d)
+        outs = tuple(
+            torch.from_numpy(a) for a in (means2d, conics, depths, colors, extents, radii, visible, rects)
+        )
+        ctx.mark_non_differentiable(*outs[4:])
+        return outs
+
+    @staticmethod
+    def backward(  # type: ignore[override]
+        ctx: Any,
+        v_means2d: Tensor,
+        v_conics: Tensor,
+        v_depths: Tensor,
+        v_colors: Tensor,
+        *_: Tensor,
+    ) -> tuple[Tensor | None, ...]:
+        """Gradients for means, quats, scales and coeffs from the numba backward kernel."""
+        means, quats, scales, coeffs, viewmats, Ks = ctx.saved_tensors
+        sh_degree, width, height, near_plane, far_plane, eps2d = ctx.opts
+        dtype = np.float64 if means.dtype == torch.float64 else np.float32
+        g_means = np.empty(tuple(means.shape), dtype=dtype)
+        g_quats = np.empty(tuple(quats.shape), dtype=dtype)
+        g_scales = np.empty(tuple(scales.shape), dtype=dtype)
+        g_coeffs = np.empty(tuple(coeffs.shape) if sh_degree >= 0 else (0, 0, 3), dtype=dtype)
+        project_bwd(
+            _np(means),
+            _np(quats),
+            _np(scales),
+            _np(viewmats),
+            _np(Ks),
+            _np(coeffs),
+            sh_constants(dtype),
+            sh_degree,
+            width,
+            height,
+            near_plane,
+            far_plane,
+            eps2d,
+            _np(v_means2d).astype(dtype, copy=False),
+            _np(v_conics).astype(dtype, copy=False),
+            _np(v_depths).astype(dtype, copy=False),
+            _np(v_colors).astype(dtype, copy=False),
+            g_means,
+            g_quats,
+            g_scales,
+            g_coeffs,
+        )
+        return (
+            torch.from_numpy(g_means),
+            torch.from_numpy(g_quats),
+            torch.from_numpy(g_scales),
+            torch.from_numpy(g_coeffs) if sh_degree >= 0 else None,
+            *([None] * 10),
+        )
+
+
+def project_cpu(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    coeffs: Tensor | None,
+    viewmats: Tensor,
+    Ks: Tensor,
+    sh_degree: int | None,
+    width: int,
+    height: int,
+    near_plane: float,
+    far_plane: float,
+    eps2d: float,
+    tile_size: int,
+) -> tuple[Projection, Tensor | None]:
+    """Numba counterpart of ``project_gaussians`` + ``sh_colors`` (same values, hand-written backward).
+
+    Args:
+        means: (N, 3) world centres.
+        quats: (N, 4) ``(w, x, y, z)``.
+        scales: (N, 3) linear scales.
+        opacities: (N,) opacities (culling only, no gradient).
+        coeffs: (N, K, 3) SH coefficients, or None to skip colours.
+        viewmats: (C, 4, 4) world -> camera (no gradient; see :func:`pipeline.splat.rasterization`).
+        Ks: (C, 3, 3) intrinsics (no gradient).
+        sh_degree: SH degree 0..3 (used when ``coeffs`` is given).
+        width: W.
+        height: H.
+        near_plane: depths <= this are culled.
+        far_plane: depths >= this are culled.
+        eps2d: screen-space dilation (px^2).
+        tile_size: tile edge in pixels.
+
+    Returns:
+        ``(projection, colors)``: the :class:`Projection` and (C, N, 3) SH colours (None without ``coeffs``).
+    """
+    deg = -1 if coeffs is None or sh_degree is None else sh_degree
+    sh = coeffs if deg >= 0 else means.new_zeros((0, 0, 3))
+    means2d, conics, depths, colors, extents, radii, visible, rects = ProjectCPU.apply(
+        means,
+        quats,
+        scales,
+        sh,
+        opacities,
+        viewmats,
+        Ks,
+        deg,
+        width,
+        height,
+        float(near_plane),
+        float(far_plane),
+        float(eps2d),
+        tile_size,
+    )
+    proj = Projection(
+        means2d=means2d,
+        conics=conics,
+        depths=depths,
+        extents=extents,
+        radii=radii,
+        visible=visible,
+        tile_rects=rects,
+    )
+    return proj, (colors if deg >= 0 else None)

@@ -7,8 +7,10 @@ Backends:
 * ``gsplat``: gsplat's CUDA rasterizer (imported only when CUDA is available);
 * ``auto``: ``gsplat`` when available, else ``cpu``.
 
-Projection (EWA, ``eps2d`` dilation), SH evaluation, background blending and expected depth are shared torch
-autograd code (:mod:`pipeline.splat._project`); only binning and compositing differ between CPU backends.
+Projection (EWA, ``eps2d`` dilation) and SH evaluation are torch autograd code (:mod:`pipeline.splat._project`)
+for ``torch``; ``cpu`` runs the same maths as numba kernels with a hand-written backward
+(:mod:`pipeline.splat._project_kernels`), except when ``viewmats`` or ``Ks`` require grad (those kernels give
+cameras no gradient, so the torch projection is used then). Background blending and expected depth are shared.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from pipeline.splat._cpu import bin_gaussians_cpu, composite_cpu
+from pipeline.splat._cpu import bin_gaussians_cpu, composite_cpu, project_cpu
 from pipeline.splat._gsplat import gsplat_available, rasterize_gsplat
 from pipeline.splat._project import n_tiles, project_gaussians, sh_colors
 from pipeline.splat._torch_ref import bin_gaussians_torch, composite_torch
@@ -200,14 +202,38 @@ def rasterization(
     Ks = Ks.to(dtype)
     C, N = viewmats.shape[0], means.shape[0]
     tiles_x, tiles_y = n_tiles(width, height, tile_size)
-    proj = project_gaussians(
-        means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d, tile_size
-    )
+    want_sh = render_mode.startswith("RGB") and sh_degree is not None
+    sh_rgb: Tensor | None = None
+    if backend == "cpu" and not (viewmats.requires_grad or Ks.requires_grad):
+        # Fused numba projection + SH (no camera gradients); the torch path below stays the oracle.
+        proj, sh_rgb = project_cpu(
+            means,
+            quats,
+            scales,
+            opacities,
+            colors if want_sh else None,
+            viewmats,
+            Ks,
+            sh_degree,
+            width,
+            height,
+            near_plane,
+            far_plane,
+            eps2d,
+            tile_size,
+        )
+    else:
+        proj = project_gaussians(
+            means, quats, scales, opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d, tile_size
+        )
+        if want_sh:
+            assert sh_degree is not None
+            sh_rgb = sh_colors(sh_degree, colors, means, viewmats)
 
     feats: list[Tensor] = []
     if render_mode.startswith("RGB"):
-        if sh_degree is not None:
-            feats.append(sh_colors(sh_degree, colors, means, viewmats))
+        if sh_rgb is not None:
+            feats.append(sh_rgb)
         else:
             feats.append(colors.expand(C, N, 3) if colors.ndim == 2 else colors)
     if render_mode != "RGB":

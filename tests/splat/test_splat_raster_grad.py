@@ -159,3 +159,92 @@ def test_means2d_gradient_is_retained_and_matches() -> None:
     assert out["cpu"] is not None and out["cpu"].shape == (1, 200, 2)
     assert float(out["torch"].norm()) > 0.0
     assert rel(out["cpu"], out["torch"]) < 1e-4
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("sh_degree", [None, 0, 1, 2, 3])
+def test_numba_projection_matches_torch_projection(sh_degree: int | None, dtype: torch.dtype) -> None:
+    """The cpu backend's numba projection + SH kernels against the torch oracle (values and gradients)."""
+    from pipeline.splat._cpu import project_cpu
+    from pipeline.splat._project import project_gaussians, sh_colors
+
+    params, viewmats = random_scene(300, seed=11, sh_degree=sh_degree, n_cams=2, dtype=dtype)
+    means, quats, scales, opac, colors = params
+    # A few placeholders: behind the camera, and a near-degenerate quaternion; larger SH coefficients so that
+    # some colours hit the clamp at 0.
+    with torch.no_grad():
+        colors *= 4.0
+        means[:3] = -means[:3]
+        quats[3] = torch.tensor([1e-13, 0.0, 0.0, 0.0], dtype=dtype)
+    Ks = intrinsics(64, 48, 2, dtype)
+    coeffs = colors if sh_degree is not None else None
+    p_cpu, c_cpu = project_cpu(
+        means, quats, scales, opac, coeffs, viewmats, Ks, sh_degree, 64, 48, 0.01, 1e10, 0.3, 16
+    )
+    p_ref = project_gaussians(means, quats, scales, opac, viewmats, Ks, 64, 48, 0.01, 1e10, 0.3, 16)
+    c_ref = sh_colors(sh_degree, colors, means, viewmats) if sh_degree is not None else None
+    assert not bool(p_ref.visible[:, :3].any()) and bool(p_ref.visible.sum() > 300)
+    for name in ("visible", "radii", "tile_rects"):
+        assert torch.equal(getattr(p_cpu, name), getattr(p_ref, name)), name
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for name in ("means2d", "conics", "depths", "extents"):
+        a, b = getattr(p_cpu, name), getattr(p_ref, name)
+        assert rel(a.detach(), b.detach()) < tol, name
+    outs_cpu = [p_cpu.means2d, p_cpu.conics, p_cpu.depths]
+    outs_ref = [p_ref.means2d, p_ref.conics, p_ref.depths]
+    if sh_degree is not None:
+        assert c_cpu is not None and c_ref is not None
+        assert float((c_cpu - c_ref).detach().abs().max()) < tol
+        assert bool((c_ref == 0).any())  # the clamp at 0 is exercised
+        outs_cpu.append(c_cpu)
+        outs_ref.append(c_ref)
+    g = torch.Generator().manual_seed(5)
+    ws = [torch.randn(o.shape, generator=g, dtype=dtype) for o in outs_ref]
+    loss_cpu = sum((o * w).sum() for o, w in zip(outs_cpu, ws, strict=True))
+    loss_ref = sum((o * w).sum() for o, w in zip(outs_ref, ws, strict=True))
+    grads_cpu = torch.autograd.grad(loss_cpu, params, allow_unused=True)
+    grads_ref = torch.autograd.grad(loss_ref, params, allow_unused=True)
+    gtol = 1e-5 if dtype == torch.float32 else 1e-12
+    for name, gc, gr in zip(PARAM_NAMES, grads_cpu, grads_ref, strict=True):
+        if name == "opacities" or (name == "colors" and sh_degree is None):
+            assert gc is None and gr is None, name
+            continue
+        assert gc is not None and gr is not None and float(gr.norm()) > 0.0, name
+        assert rel(gc, gr) < gtol, f"{name}: relative gradient error {rel(gc, gr):.2e}"
+
+
+def test_cpu_backend_with_camera_gradients_uses_the_torch_projection() -> None:
+    """Viewmats requiring grad: the cpu backend still returns their gradient (torch projection path)."""
+    params, viewmats = random_scene(200, seed=2, sh_degree=1)
+    Ks = intrinsics(32, 24, 1)
+    grads = {}
+    for backend in ("torch", "cpu"):
+        vm = viewmats.clone().requires_grad_(True)
+        renders, alphas, _ = rasterization(*params, vm, Ks, 32, 24, sh_degree=1, backend=backend)
+        (renders.sum() + alphas.sum()).backward()
+        assert vm.grad is not None
+        grads[backend] = vm.grad
+        for p in params:
+            p.grad = None
+    assert float(grads["torch"].norm()) > 0.0
+    assert rel(grads["cpu"], grads["torch"]) < 1e-4
+
+
+def test_cpu_backend_bytes_do_not_depend_on_numba_thread_count() -> None:
+    """Same inputs -> bit-identical renders and gradients, with 1 numba thread and with the default pool."""
+    import numba
+
+    params, viewmats = random_scene(3000, seed=9, sh_degree=3, n_cams=2)
+    Ks = intrinsics(64, 48, 2)
+    before = numba.get_num_threads()
+    runs = []
+    try:
+        for threads in (1, before, before):
+            numba.set_num_threads(threads)
+            r, a, g, meta = render_and_grad("cpu", params, viewmats, Ks, 64, 48, sh_degree=3, render_mode="RGB+D")
+            runs.append([r, a, *g, meta["means2d"].detach(), meta["conics"].detach(), meta["radii"]])
+    finally:
+        numba.set_num_threads(before)
+    for other in runs[1:]:
+        for x, y in zip(runs[0], other, strict=True):
+            assert x.dtype == y.dtype and x.numpy().tobytes() == y.numpy().tobytes()

@@ -40,96 +40,105 @@ def sh_constants(dtype: type[np.floating]) -> Arr:
     return np.array([_SH_C0, _SH_C1, *_SH_C2, *_SH_C3], dtype=dtype)
 
 
-@numba.njit(cache=True, nogil=True)
-def _sh_basis(k: int, x: Scalar, y: Scalar, z: Scalar, shc: Arr) -> Scalar:
-    """Real SH basis function ``k`` (3DGS ordering, with the oracle's signs) at the unit direction (x, y, z).
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sh_basis(degree: int, x: Scalar, y: Scalar, z: Scalar, shc: Arr, out: Arr) -> None:
+    """Real SH basis functions 1 .. (degree + 1)^2 - 1 (3DGS ordering, the oracle's signs) at (x, y, z).
 
-    ``shc`` is :func:`sh_constants`; operations are ordered like :func:`pipeline.splat._project.eval_sh` so that
-    ``res + basis * coeff`` rounds like the oracle's ``res +/- (C * ...) * coeff``.
+    Args:
+        degree: SH degree 1..3.
+        x, y, z: unit viewing direction.
+        shc: :func:`sh_constants`.
+        out: (>= (degree + 1)^2,) written from index 1 (basis 0 is the constant ``shc[0]``). Operations are
+            ordered like :func:`pipeline.splat._project.eval_sh`, so that ``res + out[k] * coeff`` rounds
+            like the oracle's ``res +/- (C * ...) * coeff``.
     """
     ft = shc.dtype.type
-    if k == 0:
-        return shc[0]
-    if k == 1:
-        return -(shc[1] * y)
-    if k == 2:
-        return shc[1] * z
-    if k == 3:
-        return -(shc[1] * x)
-    xx = x * x
-    yy = y * y
-    zz = z * z
-    if k == 4:
-        return shc[2] * (x * y)
-    if k == 5:
-        return shc[3] * (y * z)
-    if k == 6:
-        return shc[4] * (ft(2.0) * zz - xx - yy)
-    if k == 7:
-        return shc[5] * (x * z)
-    if k == 8:
-        return shc[6] * (xx - yy)
-    if k == 9:
-        return shc[7] * y * (ft(3.0) * xx - yy)
-    if k == 10:
-        return shc[8] * (x * y) * z
-    if k == 11:
-        return shc[9] * y * (ft(4.0) * zz - xx - yy)
-    if k == 12:
-        return shc[10] * z * (ft(2.0) * zz - ft(3.0) * xx - ft(3.0) * yy)
-    if k == 13:
-        return shc[11] * x * (ft(4.0) * zz - xx - yy)
-    if k == 14:
-        return shc[12] * z * (xx - yy)
-    return shc[13] * x * (xx - ft(3.0) * yy)
+    out[1] = -(shc[1] * y)
+    out[2] = shc[1] * z
+    out[3] = -(shc[1] * x)
+    if degree > 1:
+        xx = x * x
+        yy = y * y
+        zz = z * z
+        out[4] = shc[2] * (x * y)
+        out[5] = shc[3] * (y * z)
+        out[6] = shc[4] * (ft(2.0) * zz - xx - yy)
+        out[7] = shc[5] * (x * z)
+        out[8] = shc[6] * (xx - yy)
+        if degree > 2:
+            out[9] = shc[7] * y * (ft(3.0) * xx - yy)
+            out[10] = shc[8] * (x * y) * z
+            out[11] = shc[9] * y * (ft(4.0) * zz - xx - yy)
+            out[12] = shc[10] * z * (ft(2.0) * zz - ft(3.0) * xx - ft(3.0) * yy)
+            out[13] = shc[11] * x * (ft(4.0) * zz - xx - yy)
+            out[14] = shc[12] * z * (xx - yy)
+            out[15] = shc[13] * x * (xx - ft(3.0) * yy)
 
 
-@numba.njit(cache=True, nogil=True)
-def _sh_basis_grad(k: int, x: Scalar, y: Scalar, z: Scalar, shc: Arr) -> tuple[Scalar, Scalar, Scalar]:
-    """``(d/dx, d/dy, d/dz)`` of :func:`_sh_basis` ``k`` (k >= 1) at (x, y, z), taken as free variables."""
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sh_basis_vjp(
+    degree: int, x: Scalar, y: Scalar, z: Scalar, shc: Arr, g: Arr
+) -> tuple[Scalar, Scalar, Scalar]:
+    """``sum_k g[k] * grad basis_k(x, y, z)`` over k = 1 .. (degree + 1)^2 - 1 (x, y, z as free variables).
+
+    Args:
+        degree: SH degree 1..3.
+        x, y, z: unit viewing direction.
+        shc: :func:`sh_constants`.
+        g: (>= (degree + 1)^2,) dL/dbasis (index 0 unused).
+
+    Returns:
+        ``(dL/dx, dL/dy, dL/dz)``.
+    """
     ft = shc.dtype.type
-    zero = ft(0.0)
-    if k == 1:
-        return zero, -shc[1], zero
-    if k == 2:
-        return zero, zero, shc[1]
-    if k == 3:
-        return -shc[1], zero, zero
-    xx = x * x
-    yy = y * y
-    zz = z * z
-    if k == 4:
-        return shc[2] * y, shc[2] * x, zero
-    if k == 5:
-        return zero, shc[3] * z, shc[3] * y
-    if k == 6:
-        c = shc[4]
-        return ft(-2.0) * c * x, ft(-2.0) * c * y, ft(4.0) * c * z
-    if k == 7:
-        return shc[5] * z, zero, shc[5] * x
-    if k == 8:
-        c = shc[6]
-        return ft(2.0) * c * x, ft(-2.0) * c * y, zero
-    if k == 9:
-        c = shc[7]
-        return ft(6.0) * c * x * y, c * (ft(3.0) * xx - ft(3.0) * yy), zero
-    if k == 10:
-        c = shc[8]
-        return c * y * z, c * x * z, c * x * y
-    if k == 11:
-        c = shc[9]
-        return ft(-2.0) * c * x * y, c * (ft(4.0) * zz - xx - ft(3.0) * yy), ft(8.0) * c * y * z
-    if k == 12:
-        c = shc[10]
-        return ft(-6.0) * c * x * z, ft(-6.0) * c * y * z, c * (ft(6.0) * zz - ft(3.0) * xx - ft(3.0) * yy)
-    if k == 13:
-        c = shc[11]
-        return c * (ft(4.0) * zz - ft(3.0) * xx - yy), ft(-2.0) * c * x * y, ft(8.0) * c * x * z
-    if k == 14:
-        c = shc[12]
-        return ft(2.0) * c * x * z, ft(-2.0) * c * y * z, c * (xx - yy)
-    c = shc[13]
-    return c * (ft(3.0) * xx - ft(3.0) * yy), ft(-6.0) * c * x * y, zero
+    gx = -shc[1] * g[3]
+    gy = -shc[1] * g[1]
+    gz = shc[1] * g[2]
+    if degree > 1:
+        xx = x * x
+        yy = y * y
+        zz = z * z
+        gx += shc[2] * y * g[4]
+        gy += shc[2] * x * g[4]
+        gy += shc[3] * z * g[5]
+        gz += shc[3] * y * g[5]
+        c = shc[4] * g[6]
+        gx += ft(-2.0) * c * x
+        gy += ft(-2.0) * c * y
+        gz += ft(4.0) * c * z
+        gx += shc[5] * z * g[7]
+        gz += shc[5] * x * g[7]
+        c = shc[6] * g[8]
+        gx += ft(2.0) * c * x
+        gy += ft(-2.0) * c * y
+        if degree > 2:
+            c = shc[7] * g[9]  # y (3 xx - yy)
+            gx += ft(6.0) * c * x * y
+            gy += c * (ft(3.0) * xx - ft(3.0) * yy)
+            c = shc[8] * g[10]  # x y z
+            gx += c * y * z
+            gy += c * x * z
+            gz += c * x * y
+            c = shc[9] * g[11]  # y (4 zz - xx - yy)
+            gx += ft(-2.0) * c * x * y
+            gy += c * (ft(4.0) * zz - xx - ft(3.0) * yy)
+            gz += ft(8.0) * c * y * z
+            c = shc[10] * g[12]  # z (2 zz - 3 xx - 3 yy)
+            gx += ft(-6.0) * c * x * z
+            gy += ft(-6.0) * c * y * z
+            gz += c * (ft(6.0) * zz - ft(3.0) * xx - ft(3.0) * yy)
+            c = shc[11] * g[13]  # x (4 zz - xx - yy)
+            gx += c * (ft(4.0) * zz - ft(3.0) * xx - yy)
+            gy += ft(-2.0) * c * x * y
+            gz += ft(8.0) * c * x * z
+            c = shc[12] * g[14]  # z (xx - yy)
+            gx += ft(2.0) * c * x * z
+            gy += ft(-2.0) * c * y * z
+            gz += c * (xx - yy)
+            c = shc[13] * g[15]  # x (xx - 3 yy)
+            gx += c * (ft(3.0) * xx - ft(3.0) * yy)
+            gy += ft(-6.0) * c * x * y
+    return gx, gy, gz
 
 
 @numba.njit(cache=True, nogil=True)
@@ -367,8 +376,7 @@ def project_fwd(
                         vy = means[n, 1] - cam_pos[c, 1]
                         vz = means[n, 2] - cam_pos[c, 2]
                         dn = max(ft(math.sqrt(vx * vx + vy * vy + vz * vz)), ft(1e-12))
-                        for k in range(1, nb):
-                            basis[k] = _sh_basis(k, vx / dn, vy / dn, vz / dn, shc)
+                        _sh_basis(sh_degree, vx / dn, vy / dn, vz / dn, shc, basis)
                     for ch in range(3):
                         res = shc[0] * coeffs[n, 0, ch]
                         for k in range(1, nb):
@@ -574,8 +582,9 @@ def project_bwd(
                         dx = vx / dn
                         dy = vy / dn
                         dz = vz / dn
+                    if sh_degree > 0:
+                        _sh_basis(sh_degree, dx, dy, dz, shc, basis)
                     for k in range(1, nb):
-                        basis[k] = _sh_basis(k, dx, dy, dz, shc)
                         g_basis[k] = zero
                     any_grad = False
                     for ch in range(3):
@@ -592,12 +601,8 @@ def project_bwd(
                     g_dx = zero
                     g_dy = zero
                     g_dz = zero
-                    if any_grad:
-                        for k in range(1, nb):
-                            bx, by, bz = _sh_basis_grad(k, dx, dy, dz, shc)
-                            g_dx += bx * g_basis[k]
-                            g_dy += by * g_basis[k]
-                            g_dz += bz * g_basis[k]
+                    if any_grad and sh_degree > 0:
+                        g_dx, g_dy, g_dz = _sh_basis_vjp(sh_degree, dx, dy, dz, shc, g_basis)
                     if sh_degree > 0:
                         if not d_clamped:
                             dot = dx * g_dx + dy * g_dy + dz * g_dz

@@ -100,7 +100,10 @@ def _validate(
     for name, t in named.items():
         _check(t.dtype == dtype, f"{name} has dtype {t.dtype}, means has {dtype}")
     for name, t in {"means": means, **named, "viewmats": viewmats, "Ks": Ks}.items():
-        _check(bool(torch.isfinite(t.detach()).all()), f"{name} contains non-finite values")
+        # A finite sum proves every element finite (one cheap pass); only a non-finite sum (a NaN/inf element,
+        # or an overflow of finite ones) needs the elementwise test.
+        finite = bool(torch.isfinite(t.detach().sum())) or bool(torch.isfinite(t.detach()).all())
+        _check(finite, f"{name} contains non-finite values")
 
 
 def rasterization(

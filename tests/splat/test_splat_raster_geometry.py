@@ -262,6 +262,8 @@ def test_expected_depth_of_single_gaussian_is_its_depth() -> None:
         ("opacities", lambda p: p.__setitem__(3, p[3][:, None])),
         ("colors", lambda p: p.__setitem__(4, p[4].double())),
         ("means", lambda p: p.__setitem__(0, p[0].clone().fill_(float("nan")))),
+        ("colors", lambda p: p[4].__setitem__((3, 1), float("inf"))),
+        ("scales", lambda p: p[2].__setitem__((0, 0), -float("inf"))),
     ],
 )
 def test_bad_inputs_name_the_field(field: str, change: object) -> None:
@@ -270,6 +272,15 @@ def test_bad_inputs_name_the_field(field: str, change: object) -> None:
     change(params)  # type: ignore[operator]
     with pytest.raises(RasterizationInputError, match=field):
         rasterization(*params, viewmats, Ks, W, H, backend="cpu")
+
+
+def test_huge_finite_inputs_whose_sum_overflows_are_accepted() -> None:
+    """The non-finite check's fast path (a finite sum) must not reject finite values whose sum overflows."""
+    T, viewmats, Ks = cam()
+    params = random_params(10, 6, T)
+    params[4][:2] = 3e38  # float32 max is 3.4e38: the colour sum is inf, every element finite
+    renders, _, _ = rasterization(*params, viewmats, Ks, W, H, backend="cpu")
+    assert renders.shape == (1, H, W, 3)
 
 
 def test_bad_options_raise() -> None:

@@ -1,9 +1,10 @@
 """``cpu`` backend: numba tile binning and compositing with a hand-written backward.
 
 :class:`RasterizeCPU` wraps the kernels of :mod:`pipeline.splat._cpu_kernels` in a
-``torch.autograd.Function`` over per-intersection inputs; the gather that builds those inputs is ordinary
-torch indexing, so autograd scatters the per-intersection gradients back to Gaussians (and to
-``means2d`` for densification). Without grad, :func:`composite_cpu` calls the forward kernel directly.
+``torch.autograd.Function`` over per-(camera, Gaussian) inputs; the kernels gather through the intersections'
+``flatten_ids`` and the backward sums the per-intersection gradients back into (camera, Gaussian) rows in
+intersection order (:func:`pipeline.splat._cpu_kernels.scatter_isect_grads`), which autograd then carries to
+``means2d`` (for densification) and on. Without grad, :func:`composite_cpu` calls the forward kernel directly.
 
 :class:`ProjectCPU` does the same for the projection and SH colours (kernels of
 :mod:`pipeline.splat._project_kernels`): one numba call per direction instead of a few hundred small torch ops.
@@ -20,7 +21,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from pipeline.splat._cpu_kernels import bin_gaussians, kernel_constants, raster_bwd, raster_fwd
+from pipeline.splat._cpu_kernels import (
+    bin_gaussians,
+    kernel_constants,
+    raster_bwd,
+    raster_fwd,
+    scatter_isect_grads,
+)
 from pipeline.splat._project import Projection
 from pipeline.splat._project_kernels import project_bwd, project_fwd, sh_constants
 
@@ -84,6 +91,7 @@ def _forward(
     feat: Tensor,
     ext: Tensor,
     offsets: Tensor,
+    ids: Tensor,
     n_cams: int,
     width: int,
     height: int,
@@ -103,6 +111,7 @@ def _forward(
             _np(feat),
             _np(ext).astype(dtype, copy=False),
             _np(offsets),
+            _np(ids),
             n_cams,
             width,
             height,
@@ -116,7 +125,7 @@ def _forward(
 
 
 class RasterizeCPU(torch.autograd.Function):
-    """Differentiable compositing of per-intersection Gaussians (numba forward and backward)."""
+    """Differentiable compositing of binned (camera, Gaussian) splats (numba forward and backward)."""
 
     @staticmethod
     def forward(  # type: ignore[override]
@@ -127,6 +136,7 @@ class RasterizeCPU(torch.autograd.Function):
         feat: Tensor,
         ext: Tensor,
         offsets: Tensor,
+        ids: Tensor,
         n_cams: int,
         width: int,
         height: int,
@@ -134,22 +144,22 @@ class RasterizeCPU(torch.autograd.Function):
     ) -> tuple[Tensor, Tensor]:
         """Composite; see :func:`composite_cpu` for shapes."""
         out_f, out_t, out_last = _forward(
-            xy, conic, opac, feat, ext, offsets, n_cams, width, height, tile_size
+            xy, conic, opac, feat, ext, offsets, ids, n_cams, width, height, tile_size
         )
         f = torch.from_numpy(out_f)
         t = torch.from_numpy(out_t)
-        ctx.save_for_backward(xy, conic, opac, feat, ext, offsets, f, t, torch.from_numpy(out_last))
+        ctx.save_for_backward(xy, conic, opac, feat, ext, offsets, ids, f, t, torch.from_numpy(out_last))
         ctx.dims = (n_cams, width, height, tile_size)
         return f, (1.0 - t)[..., None]
 
     @staticmethod
     def backward(ctx: Any, v_f: Tensor | None, v_a: Tensor | None) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         """Per-intersection gradients from the numba backward kernel."""
-        xy, conic, opac, feat, ext, offsets, f, t, last = ctx.saved_tensors
+        xy, conic, opac, feat, ext, offsets, ids, f, t, last = ctx.saved_tensors
         n_cams, width, height, tile_size = ctx.dims
         v_f = torch.zeros_like(f) if v_f is None else v_f
         v_a = torch.zeros_like(t) if v_a is None else v_a[..., 0]
-        n = xy.shape[0]
+        n = ids.shape[0]
         dtype = f.numpy().dtype
         g_xy = np.empty((n, 2), dtype=dtype)
         g_conic = np.empty((n, 3), dtype=dtype)
@@ -163,6 +173,7 @@ class RasterizeCPU(torch.autograd.Function):
                 _np(feat),
                 _np(ext).astype(dtype, copy=False),
                 _np(offsets),
+                _np(ids),
                 n_cams,
                 width,
                 height,
@@ -178,17 +189,19 @@ class RasterizeCPU(torch.autograd.Function):
                 g_feat,
                 *_pixel_args(dtype.type, width, height),
             )
+        out_xy = np.empty(tuple(xy.shape), dtype=dtype)
+        out_conic = np.empty(tuple(conic.shape), dtype=dtype)
+        out_opac = np.empty(tuple(opac.shape), dtype=dtype)
+        out_feat = np.empty(tuple(feat.shape), dtype=dtype)
+        scatter_isect_grads(
+            _np(ids), opac.shape[0], g_xy, g_conic, g_opac, g_feat, out_xy, out_conic, out_opac, out_feat
+        )
         return (
-            torch.from_numpy(g_xy),
-            torch.from_numpy(g_conic),
-            torch.from_numpy(g_opac),
-            torch.from_numpy(g_feat),
-            None,
-            None,
-            None,
-            None,
-            None,
-            None,
+            torch.from_numpy(out_xy),
+            torch.from_numpy(out_conic),
+            torch.from_numpy(out_opac),
+            torch.from_numpy(out_feat),
+            *([None] * 7),
         )
 
 
@@ -199,20 +212,22 @@ def composite_cpu(
     feat: Tensor,
     ext: Tensor,
     isect_offsets: Tensor,
+    flatten_ids: Tensor,
     n_cams: int,
     width: int,
     height: int,
     tile_size: int,
 ) -> tuple[Tensor, Tensor]:
-    """Front-to-back compositing of binned, gathered Gaussians.
+    """Front-to-back compositing of binned Gaussians.
 
     Args:
-        xy: (I, 2) pixel centres per intersection (in tile-list order).
-        conic: (I, 3) conics ``(a, b, c)``.
-        opac: (I,) opacities.
-        feat: (I, D) features.
-        ext: (I, 2) alpha-box half-widths (no grad).
+        xy: (C * N, 2) pixel centres of every (camera, Gaussian).
+        conic: (C * N, 3) conics ``(a, b, c)``.
+        opac: (N,) opacities.
+        feat: (C * N, D) features.
+        ext: (C * N, 2) alpha-box half-widths (no grad).
         isect_offsets: (C * tiles + 1,) int64 tile list starts.
+        flatten_ids: (I,) int64 flat ``camera * N + gaussian`` index of each intersection, in tile-list order.
         n_cams: C.
         width: W.
         height: H.
@@ -225,10 +240,12 @@ def composite_cpu(
     needs_grad = torch.is_grad_enabled() and any(x.requires_grad for x in (xy, conic, opac, feat))
     if not needs_grad:
         out_f, out_t, _ = _forward(
-            xy, conic, opac, feat, ext, isect_offsets, n_cams, width, height, tile_size
+            xy, conic, opac, feat, ext, isect_offsets, flatten_ids, n_cams, width, height, tile_size
         )
         return torch.from_numpy(out_f), torch.from_numpy(1.0 - out_t)[..., None]
-    f, a = RasterizeCPU.apply(xy, conic, opac, feat, ext, isect_offsets, n_cams, width, height, tile_size)
+    f, a = RasterizeCPU.apply(
+        xy, conic, opac, feat, ext, isect_offsets, flatten_ids, n_cams, width, height, tile_size
+    )
     return f, a
 
 

@@ -81,6 +81,7 @@ def raster_fwd(
     feat: Arr,
     ext: Arr,
     offsets: IArr,
+    ids: IArr,
     n_cams: int,
     width: int,
     height: int,
@@ -95,12 +96,14 @@ def raster_fwd(
     """Forward compositing (see module docstring).
 
     Args:
-        xy: (I, 2) per-intersection pixel centres.
-        conic: (I, 3) per-intersection conics ``(a, b, c)``.
-        opac: (I,) opacities.
-        feat: (I, D) features.
-        ext: (I, 2) half-widths of the alpha box in pixels.
+        xy: (C * N, 2) pixel centres of every (camera, Gaussian).
+        conic: (C * N, 3) conics ``(a, b, c)``.
+        opac: (N,) opacities.
+        feat: (C * N, D) features.
+        ext: (C * N, 2) half-widths of the alpha box in pixels.
         offsets: (C * tiles + 1,) int64 tile list starts.
+        ids: (I,) int64 flat ``camera * N + gaussian`` index of each intersection (tile-list order); the
+            kernels gather through it, so no per-intersection copies of the inputs are needed.
         n_cams: C.
         width: W.
         height: H.
@@ -122,6 +125,7 @@ def raster_fwd(
     tiles_y = (height + tile_size - 1) // tile_size
     n_t = tiles_x * tiles_y
     D = feat.shape[1]
+    n_per_cam = opac.shape[0]
     for t in numba.prange(n_cams * n_t):
         cam = t // n_t
         tt = t - cam * n_t
@@ -142,18 +146,19 @@ def raster_fwd(
         for k in range(start, end):
             if n_done == npx:
                 break
-            gx = xy[k, 0]
-            gy = xy[k, 1]
-            ca = conic[k, 0]
-            cb = conic[k, 1]
-            cc = conic[k, 2]
-            o = opac[k]
+            g = ids[k]
+            gx = xy[g, 0]
+            gy = xy[g, 1]
+            ca = conic[g, 0]
+            cb = conic[g, 1]
+            cc = conic[g, 2]
+            o = opac[g % n_per_cam]
             # Pixels with sigma beyond ln(255 o) (+ margin) are below the alpha threshold: skip exp there.
             sig_max = math.log(max(o, 1e-30) / _A_T) + 1e-5
-            px_lo = max(x0, int(math.ceil(gx - ext[k, 0] - 0.5)))
-            px_hi = min(x1 - 1, int(math.floor(gx + ext[k, 0] - 0.5)))
-            py_lo = max(y0, int(math.ceil(gy - ext[k, 1] - 0.5)))
-            py_hi = min(y1 - 1, int(math.floor(gy + ext[k, 1] - 0.5)))
+            px_lo = max(x0, int(math.ceil(gx - ext[g, 0] - 0.5)))
+            px_hi = min(x1 - 1, int(math.floor(gx + ext[g, 0] - 0.5)))
+            py_lo = max(y0, int(math.ceil(gy - ext[g, 1] - 0.5)))
+            py_hi = min(y1 - 1, int(math.floor(gy + ext[g, 1] - 0.5)))
             for py in range(py_lo, py_hi + 1):
                 dy = gy - pcy[py]
                 row = (py - y0) * tw - x0
@@ -177,7 +182,7 @@ def raster_fwd(
                         continue
                     w = alpha * Ti
                     for d in range(D):
-                        acc[i, d] += w * feat[k, d]
+                        acc[i, d] += w * feat[g, d]
                     T[i] = next_t
         for i in range(npx):
             py = y0 + i // tw
@@ -196,6 +201,7 @@ def raster_bwd(
     feat: Arr,
     ext: Arr,
     offsets: IArr,
+    ids: IArr,
     n_cams: int,
     width: int,
     height: int,
@@ -216,16 +222,16 @@ def raster_bwd(
     """Backward of :func:`raster_fwd`: per-intersection gradients.
 
     Args:
-        xy, conic, opac, feat, ext, offsets, n_cams, width, height, tile_size: as :func:`raster_fwd`.
+        xy, conic, opac, feat, ext, offsets, ids, n_cams, width, height, tile_size: as :func:`raster_fwd`.
         img_f: (C, H, W, D) forward features.
         img_t: (C, H, W) forward final transmittance.
         img_last: (C, H, W) int64 forward contributor ends.
         v_f: (C, H, W, D) dL/dfeatures.
         v_a: (C, H, W) dL/dalpha (alpha = 1 - T_final).
-        g_xy: (I, 2) output dL/dxy (written).
-        g_conic: (I, 3) output dL/dconic (written).
-        g_opac: (I,) output dL/dopacity (written).
-        g_feat: (I, D) output dL/dfeat (written).
+        g_xy: (I, 2) output dL/dxy per intersection (written; :func:`scatter_isect_grads` sums them).
+        g_conic: (I, 3) output dL/dconic per intersection (written).
+        g_opac: (I,) output dL/dopacity per intersection (written).
+        g_feat: (I, D) output dL/dfeat per intersection (written).
         consts, pcx, pcy: as :func:`raster_fwd`.
 
     For Gaussian k with transmittance T_k before it and S_k = sum_{j<=k} f_j w_j:
@@ -239,6 +245,7 @@ def raster_bwd(
     tiles_y = (height + tile_size - 1) // tile_size
     n_t = tiles_x * tiles_y
     D = feat.shape[1]
+    n_per_cam = opac.shape[0]
     for t in numba.prange(n_cams * n_t):
         cam = t // n_t
         tt = t - cam * n_t
@@ -281,12 +288,13 @@ def raster_bwd(
                 for d in range(D):
                     g_feat[k, d] = 0.0
                 continue
-            gx = xy[k, 0]
-            gy = xy[k, 1]
-            ca = conic[k, 0]
-            cb = conic[k, 1]
-            cc = conic[k, 2]
-            o = opac[k]
+            g = ids[k]
+            gx = xy[g, 0]
+            gy = xy[g, 1]
+            ca = conic[g, 0]
+            cb = conic[g, 1]
+            cc = conic[g, 2]
+            o = opac[g % n_per_cam]
             # Pixels with sigma beyond ln(255 o) (+ margin) are below the alpha threshold: skip exp there.
             sig_max = math.log(max(o, 1e-30) / _A_T) + 1e-5
             sx = 0.0
@@ -297,10 +305,10 @@ def raster_bwd(
             so = 0.0
             for d in range(D):
                 gf[d] = 0.0
-            px_lo = max(x0, int(math.ceil(gx - ext[k, 0] - 0.5)))
-            px_hi = min(x1 - 1, int(math.floor(gx + ext[k, 0] - 0.5)))
-            py_lo = max(y0, int(math.ceil(gy - ext[k, 1] - 0.5)))
-            py_hi = min(y1 - 1, int(math.floor(gy + ext[k, 1] - 0.5)))
+            px_lo = max(x0, int(math.ceil(gx - ext[g, 0] - 0.5)))
+            px_hi = min(x1 - 1, int(math.floor(gx + ext[g, 0] - 0.5)))
+            py_lo = max(y0, int(math.ceil(gy - ext[g, 1] - 0.5)))
+            py_hi = min(y1 - 1, int(math.floor(gy + ext[g, 1] - 0.5)))
             for py in range(py_lo, py_hi + 1):
                 dy = gy - pcy[py]
                 row = (py - y0) * tw - x0
@@ -322,7 +330,7 @@ def raster_bwd(
                     ra = one / (one - alpha)
                     v_alpha = VA[i] * ra
                     for d in range(D):
-                        fk = feat[k, d]
+                        fk = feat[g, d]
                         s_new = S[i, d] + fk * w
                         S[i, d] = s_new
                         v_alpha += VF[i, d] * (fk * Ti - (F[i, d] - s_new) * ra)
@@ -344,3 +352,49 @@ def raster_bwd(
             g_opac[k] = so
             for d in range(D):
                 g_feat[k, d] = gf[d]
+
+
+@numba.njit(cache=True, nogil=True)
+def scatter_isect_grads(
+    ids: IArr,
+    n_per_cam: int,
+    g_xy: Arr,
+    g_conic: Arr,
+    g_opac: Arr,
+    g_feat: Arr,
+    out_xy: Arr,
+    out_conic: Arr,
+    out_opac: Arr,
+    out_feat: Arr,
+) -> None:
+    """Sum per-intersection gradients into their (camera, Gaussian) rows, sequentially in intersection order.
+
+    One thread and a fixed order: the sums do not depend on the thread count (like ``index_add_``).
+
+    Args:
+        ids: (I,) int64 flat ``camera * N + gaussian`` index of each intersection.
+        n_per_cam: N.
+        g_xy: (I, 2) per-intersection dL/dxy (from :func:`raster_bwd`).
+        g_conic: (I, 3) per-intersection dL/dconic.
+        g_opac: (I,) per-intersection dL/dopacity.
+        g_feat: (I, D) per-intersection dL/dfeat.
+        out_xy: (C * N, 2) written: dL/dxy.
+        out_conic: (C * N, 3) written: dL/dconic.
+        out_opac: (N,) written: dL/dopacity (summed over cameras too).
+        out_feat: (C * N, D) written: dL/dfeat.
+    """
+    out_xy[:] = 0.0
+    out_conic[:] = 0.0
+    out_opac[:] = 0.0
+    out_feat[:] = 0.0
+    D = g_feat.shape[1]
+    for k in range(ids.shape[0]):
+        g = ids[k]
+        out_xy[g, 0] += g_xy[k, 0]
+        out_xy[g, 1] += g_xy[k, 1]
+        out_conic[g, 0] += g_conic[k, 0]
+        out_conic[g, 1] += g_conic[k, 1]
+        out_conic[g, 2] += g_conic[k, 2]
+        out_opac[g % n_per_cam] += g_opac[k]
+        for d in range(D):
+            out_feat[g, d] += g_feat[k, d]

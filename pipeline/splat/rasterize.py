@@ -254,16 +254,16 @@ def rasterization(
         )
     else:
         offsets, flatten_ids = bin_gaussians_cpu(proj, tiles_x, tiles_y)
-        gauss = flatten_ids % N
-        # index_select, not x[ids]: the backward of advanced indexing on CPU (index_put_ with accumulate) sums
-        # the per-intersection gradients in a thread-dependent order; index_select's (index_add_) does not.
+        # The kernels gather through flatten_ids themselves and sum the per-intersection gradients back in
+        # intersection order on one thread (deterministic, like index_select's index_add_ backward).
         render, alphas = composite_cpu(
-            torch.index_select(xy_flat, 0, flatten_ids),
-            torch.index_select(conic_flat, 0, flatten_ids),
-            torch.index_select(opacities, 0, gauss),
-            torch.index_select(feat_flat, 0, flatten_ids),
-            torch.index_select(proj.extents.reshape(C * N, 2), 0, flatten_ids),
+            xy_flat,
+            conic_flat,
+            opacities,
+            feat_flat,
+            proj.extents.reshape(C * N, 2),
             offsets,
+            flatten_ids,
             C,
             width,
             height,

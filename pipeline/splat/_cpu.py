@@ -54,7 +54,7 @@ def bin_gaussians_cpu(proj: Projection, tiles_x: int, tiles_y: int) -> tuple[Ten
     return torch.from_numpy(offsets), torch.from_numpy(ids)
 
 
-_TILE_CHUNK = 1  # tiles per work item of the parallel kernels (numba's default 0 = static split)
+_TILE_CHUNK = 1  # tiles (or Gaussian blocks) per work item of the parallel kernels (numba's default 0 = static split)
 _warned_omp = False
 
 
@@ -287,31 +287,34 @@ class ProjectCPU(torch.autograd.Function):
         visible = np.empty((C, N), dtype=np.bool_)
         rects = np.empty((C, N, 4), dtype=np.int64)
         colors = np.empty((C, N, 3 if sh_degree >= 0 else 0), dtype=dtype)
-        project_fwd(
-            _np(means),
-            _np(quats),
-            _np(scales),
-            _np(opacities),
-            _np(viewmats),
-            _np(Ks),
-            _np(coeffs),
-            sh_constants(dtype),
-            sh_degree,
-            width,
-            height,
-            near_plane,
-            far_plane,
-            eps2d,
-            tile_size,
-            means2d,
-            conics,
-            depths,
-            extents,
-            radii,
-            visible,
-            rects,
-            colors,
-        )
+        # Blocks of Gaussians handed out dynamically, like the tiles: on a shared machine a static split
+        # waits for whichever thread was preempted.
+        with numba.parallel_chunksize(_TILE_CHUNK):
+            project_fwd(
+                _np(means),
+                _np(quats),
+                _np(scales),
+                _np(opacities),
+                _np(viewmats),
+                _np(Ks),
+                _np(coeffs),
+                sh_constants(dtype),
+                sh_degree,
+                width,
+                height,
+                near_plane,
+                far_plane,
+                eps2d,
+                tile_size,
+                means2d,
+                conics,
+                depths,
+                extents,
+                radii,
+                visible,
+                rects,
+                colors,
+            )
         ctx.save_for_backward(means, quats, scales, coeffs, viewmats, Ks)
         ctx.opts = (sh_degree, width, height, near_plane, far_plane, eps2d)
         outs = tuple(
@@ -337,29 +340,32 @@ class ProjectCPU(torch.autograd.Function):
         g_quats = np.empty(tuple(quats.shape), dtype=dtype)
         g_scales = np.empty(tuple(scales.shape), dtype=dtype)
         g_coeffs = np.empty(tuple(coeffs.shape) if sh_degree >= 0 else (0, 0, 3), dtype=dtype)
-        project_bwd(
-            _np(means),
-            _np(quats),
-            _np(scales),
-            _np(viewmats),
-            _np(Ks),
-            _np(coeffs),
-            sh_constants(dtype),
-            sh_degree,
-            width,
-            height,
-            near_plane,
-            far_plane,
-            eps2d,
-            _np(v_means2d).astype(dtype, copy=False),
-            _np(v_conics).astype(dtype, copy=False),
-            _np(v_depths).astype(dtype, copy=False),
-            _np(v_colors).astype(dtype, copy=False),
-            g_means,
-            g_quats,
-            g_scales,
-            g_coeffs,
-        )
+        # Blocks of Gaussians handed out dynamically, like the tiles: on a shared machine a static split
+        # waits for whichever thread was preempted.
+        with numba.parallel_chunksize(_TILE_CHUNK):
+            project_bwd(
+                _np(means),
+                _np(quats),
+                _np(scales),
+                _np(viewmats),
+                _np(Ks),
+                _np(coeffs),
+                sh_constants(dtype),
+                sh_degree,
+                width,
+                height,
+                near_plane,
+                far_plane,
+                eps2d,
+                _np(v_means2d).astype(dtype, copy=False),
+                _np(v_conics).astype(dtype, copy=False),
+                _np(v_depths).astype(dtype, copy=False),
+                _np(v_colors).astype(dtype, copy=False),
+                g_means,
+                g_quats,
+                g_scales,
+                g_coeffs,
+            )
         return (
             torch.from_numpy(g_means),
             torch.from_numpy(g_quats),

@@ -24,6 +24,7 @@ import shutil
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from pipeline.core import integrity
 from pipeline.core.cache import MANIFEST, Cache
@@ -147,7 +148,7 @@ def pull(cache: Cache, src: Path) -> tuple[list[Entry], int]:
     """
     if not (src / "objects").is_dir():
         raise InputError(f"{src}: not a pipeline remote (no objects/ folder)")
-    entries: list[tuple[Path, dict[str, object]]] = []
+    entries: list[tuple[Path, dict[str, Any]]] = []
     for mf in sorted((src / "objects").glob(f"*/*/{MANIFEST}")):
         try:
             manifest = json.loads(mf.read_text())
@@ -186,7 +187,7 @@ def pull(cache: Cache, src: Path) -> tuple[list[Entry], int]:
         git = manifest.get("git") or {}
         out.append(Entry(str(manifest["stage"]), key, str(manifest.get("recipe", "")),
                          str(git.get("commit", "unknown")) if isinstance(git, dict) else "unknown",
-                         int(manifest.get("bytes", 0))))  # type: ignore[arg-type]
+                         int(manifest.get("bytes", 0))))
     for recipe, key in recipes.items():
         if cache.lookup(key) is not None:
             cache.write_recipe(recipe, key)

@@ -3,8 +3,8 @@
 Each cell is an ``evaluate`` node (cached on its own, so an interrupted sweep resumes where it stopped, and
 ``--executor ray`` fans the cells out). A cell's artefact holds all the report reads (rows, start and goal poses,
 driven paths), so ``pipeline push sweep DIR --stage evaluate`` saves the finished cells and, on a fresh machine
-at the same code, ``pipeline pull DIR`` makes the sweep run only the cells that are missing. ``demo`` is the same on the small env with one DB size and a few
-trials, end to end from a cold cache.
+at the same code, ``pipeline pull DIR`` makes the sweep run only the cells that are missing. ``demo`` is the
+same on the small env with one DB size and a few trials, end to end from a cold cache.
 """
 
 from __future__ import annotations

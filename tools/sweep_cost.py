@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     cached = 0
     for item in Runner(Cache(a.cache), None, verbose=False).plan(root):
         node, cfg, stage = item.node, item.node.config, item.node.name
-        if item.action == "cached":
+        if item.action != "run":  # cached, or not needed (what uses it is cached by recipe)
             cached += 1
             continue
         trials = int(_node_field(node, "trials") or 0)

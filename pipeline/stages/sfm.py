@@ -69,6 +69,8 @@ def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
 
     with ctx.open_input("explore") as r:
         ex = read_explore(r)
+        # a recorded log has no ground truth: its "truth" is the robot's odometry
+        reference = "odometry" if "gsplatvnm.log" in r.metadata() else "truth"
     rgb, T_gt, odom, t_ns = ex["rgb"], ex["T_world_cam"], ex["odom"], ex["t_ns"]
     names = [f"{i:05d}" for i in range(len(rgb))]
     try:
@@ -119,7 +121,7 @@ def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
             w.write("/sfm/poses", fx.pose_in_frame(model.poses[name], t, "sfm"), t)
         w.write("/sfm/points", fx.point_cloud(model.points_xyz, model.points_rgb, 0, "sfm"), 0)
     ctx.log(f"registered {st.num_registered}/{st.num_images}, {st.num_points} points, "
-            f"{st.mean_reprojection_error_px:.2f} px; vs truth: ATE {ev.ate_rmse_m * 100:.1f} cm, "
+            f"{st.mean_reprojection_error_px:.2f} px; vs {reference}: ATE {ev.ate_rmse_m * 100:.1f} cm, "
             f"rot {ev.rot_err_mean_deg:.2f} deg, odometry scale error {100 * scale_err:.1f} %")
 
 

@@ -88,7 +88,9 @@ def test_from_a_ros2_bag_and_two_of_its_images_to_a_topomap(sim: tuple[Path, dic
     args = ["-p", f"log={log}", "-p", "db_size=40", "-p", f"start_image={tmp_path / 'start.png'}",
             "-p", f"goal_image={tmp_path / 'goal.png'}", "-p", "method=gsplatvnm", "-p", "iterations=200",
             "-p", "cap_max=3000", "-p", "n_trials=40"]
+    capsys.readouterr()
     assert main(["run", "targets", *args, "--cache", str(cache)]) == 0
+    assert "vs odometry: ATE" in capsys.readouterr().err, "a log's sfm is compared with its odometry, not a truth"
     assert "scene" not in {a.stage for a in Cache(cache).iter_artefacts()}, "no scene for a log"
     with McapReader(Path(show_manifest("sfm", cache, args, capsys)["artefact"])) as r:
         st = r.first("/sfm/stats", pb.SfmStats)

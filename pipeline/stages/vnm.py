@@ -74,7 +74,8 @@ class VnmStageConfig:
     rounds: DAgger rounds after the first model (data=track): round r rolls the round r-1 model out in
         dagger_scenes training scenes (``trackdata driver=policy``, dagger_frames frames each), the expert
         labels every visited state, and training goes on from the round r-1 weights on all data so far for
-        dagger_steps steps.
+        dagger_steps steps. With ``init`` set, round 0 is that checkpoint itself (DAgger on top of a shipped
+        model), not a model trained from it.
     resume_dir: keep the training state in this folder (``vnm-<key>.pt``, every checkpoint_every steps) and
         resume from it: a run longer than a session goes on where the last one stopped, to the same weights.
     time_budget_s: with resume_dir, stop after this many seconds of training (state saved, the stage fails
@@ -186,6 +187,14 @@ def _track_dep(cfg: VnmStageConfig, k: int, seed: int, frames: int, driver: str,
                              "trackdata.driver": driver, **extra})
 
 
+def _previous(cfg: VnmStageConfig, r: int) -> dict[str, str]:
+    """The parameters of DAgger round r's previous model: round r - 1; round 0 is ``init`` itself when set."""
+    p = {"vnm.rounds": str(r - 1)}
+    if r == 1 and cfg.init.strip():
+        p["vnm.checkpoint"] = cfg.init
+    return p
+
+
 def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
     if not cfg.trains:
         return {}
@@ -195,11 +204,11 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
                  "trackdata.off_path": cfg.track_off_path}
         deps = {f"track{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", **noise) for k in range(cfg.num_scenes)}
         for r in range(1, cfg.rounds + 1):  # DAgger: the states of the round r-1 policy
-            prev = {"vnm.rounds": str(r - 1), "trackdata.off_path": cfg.track_off_path}
+            prev = {**_previous(cfg, r), "trackdata.off_path": cfg.track_off_path}
             deps.update({f"dagger{r}-{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", **prev)
                          for k in range(cfg.dagger_scenes)})
         if cfg.rounds:
-            deps["previous"] = Dep("vnm", {"vnm.rounds": str(cfg.rounds - 1)})
+            deps["previous"] = Dep("vnm", _previous(cfg, cfg.rounds))
         return deps
     return {
         f"traj{k}": Dep("explore", {"env": f"train-{k}", "seed": str(k), "db_size": str(cfg.traj_len),

@@ -41,6 +41,21 @@ def test_dagger_rounds_resolve_to_the_previous_rounds_models() -> None:
     assert root.inputs["previous"].config.rounds == 1
 
 
+def test_dagger_on_top_of_a_checkpoint_takes_it_as_round_zero() -> None:
+    """With vnm.init, round 0 is the init checkpoint itself (loaded, not trained), both as the previous model and
+    as the driver of the DAgger drives."""
+    load_stages()
+    params = {"vnm.checkpoint": "none", "vnm.init": "datasets/checkpoints/nomad.pt", "vnm.data": "track",
+              "num_scenes": "2", "vnm.rounds": "1", "dagger_scenes": "1", "vnm.track_off_path": "rejoin"}
+    root = resolve("vnm", params)
+    prev = root.inputs["previous"]
+    assert prev.config.rounds == 0 and not prev.config.trains and prev.inputs == {}
+    assert prev.config.checkpoint == "datasets/checkpoints/nomad.pt"
+    drivers = [n.inputs["vnm"] for n in topo_order(root) if n.name == "trackdata" and n.config.driver == "policy"]
+    assert drivers == [prev], "the DAgger drives are driven by the same round-0 model"
+    assert all(n.config.off_path == "rejoin" for n in topo_order(root) if n.name == "trackdata")
+
+
 def test_trackdata_refuses_non_training_scenes(cache_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", "trackdata", "-p", "env=val-0", "--cache", str(cache_dir)]) == 2
     assert "trackdata.env" in capsys.readouterr().err

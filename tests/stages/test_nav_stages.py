@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ from pipeline.cli import main
 from pipeline.geometry import matrix_to_pose2d
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
+from pipeline.stages.plan import PlanConfig
 from pipeline.stages.targets import read_targets
 from tests.conftest import show_manifest
 
@@ -167,9 +169,12 @@ def test_gsplatvnm_replan_relocalises_replans_and_follows_the_new_targets(
         step = next(s for s in steps if s.episode == loc.episode and s.timestamp == loc.timestamp)
         assert (loc.truth.x, loc.truth.y) == (step.pose_gt.x, step.pose_gt.y), "scored at the robot's true pose"
         if plan.ok:  # A* from the new estimate to the goal estimate, in the splat's frame
-            assert (plan.poses[0].x, plan.poses[0].y) == pytest.approx((loc.estimate.x, loc.estimate.y), abs=0.05)
+            # each end at its estimate, or at the free cell nearest to it when the estimate lies in an (inflated)
+            # obstacle: the planner snaps such endpoints within plan.snap_radius
             g = goals[plan.episode]
-            assert (plan.poses[-1].x, plan.poses[-1].y) == pytest.approx((g.x, g.y), abs=0.05)
+            snap = PlanConfig().snap_radius + 0.05
+            assert math.hypot(plan.poses[0].x - loc.estimate.x, plan.poses[0].y - loc.estimate.y) <= snap
+            assert math.hypot(plan.poses[-1].x - g.x, plan.poses[-1].y - g.y) <= snap
         else:
             assert plan.reason
     assert len(set(subgoals)) > 1

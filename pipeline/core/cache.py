@@ -167,11 +167,7 @@ class Cache:
 
     def write_recipe(self, recipe: str, key: str) -> None:
         """File the artefact ``key`` under the recipe key that made it (atomic; the last writer wins)."""
-        d = self.root / "recipes" / recipe[:2]
-        d.mkdir(parents=True, exist_ok=True)
-        tmp = d / f".{recipe}.{os.getpid()}.{secrets.token_hex(4)}"
-        tmp.write_text(key + "\n")
-        os.replace(tmp, d / recipe)
+        write_recipe_record(self.root, recipe, key)
 
     def lookup_recipe(self, recipe: str) -> str | None:
         """The key filed under ``recipe`` whose artefact is published, else None."""
@@ -213,6 +209,15 @@ class Cache:
             if pid is None or not _alive(pid):
                 out.append(d)
         return out
+
+
+def write_recipe_record(root: Path, recipe: str, key: str) -> None:
+    """``root/recipes/<rk[:2]>/<rk>`` = ``key``, written atomically (a cache's or a remote folder's record)."""
+    d = root / "recipes" / recipe[:2]
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f".{recipe}.{os.getpid()}.{secrets.token_hex(4)}"
+    tmp.write_text(key + "\n")
+    os.replace(tmp, d / recipe)
 
 
 def _alive(pid: int) -> bool:

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.core import integrity
-from pipeline.core.cache import MANIFEST, Cache
+from pipeline.core.cache import MANIFEST, Cache, write_recipe_record
 from pipeline.core.runner import PlanItem
 from pipeline.errors import InputError
 
@@ -58,14 +58,6 @@ def _copy_tree(src: Path, dst: Path) -> None:
         os.rename(tmp, dst)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _write_recipe(root: Path, recipe: str, key: str) -> None:
-    d = root / "recipes" / recipe[:2]
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / f".{recipe}.{os.getpid()}.{secrets.token_hex(4)}"
-    tmp.write_text(key + "\n")
-    os.replace(tmp, d / recipe)
 
 
 def read_index(root: Path) -> dict[str, dict[str, str]]:
@@ -124,7 +116,7 @@ def push(cache: Cache, plan: Iterable[PlanItem], dest: Path, stages: set[str] | 
         target = dest / "objects" / art.key[:2] / art.key
         if not (target / MANIFEST).is_file():
             _copy_tree(art.dir, target)
-        _write_recipe(dest, recipe, art.key)
+        write_recipe_record(dest, recipe, art.key)
         git = art.manifest.get("git") or {}
         entry = Entry(art.stage, art.key, recipe, str(git.get("commit", "unknown")), int(art.manifest.get("bytes", 0)))
         index[art.key] = {"stage": entry.stage, "key": entry.key, "recipe": recipe, "commit": entry.commit,

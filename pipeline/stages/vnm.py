@@ -45,8 +45,9 @@ OFFICIAL_METRES_PER_UNIT = 0.05
 @dataclass(frozen=True)
 class VnmStageConfig:
     """Args:
-    model: lite (frozen ImageNet Lite0 trunk + trainable heads, 112x64; the CPU default), small (all
-        trainable, 64x64) or full (published nomad.yaml, 96x96).
+    model: lite (frozen ImageNet Lite0 trunk + trainable heads, 112x64; the CPU default), lite-fine (the
+        same trunk cut after block 4: 40x8x14 features, twice the spatial resolution), small (all trainable,
+        64x64) or full (published nomad.yaml, 96x96).
     data: goals (goal drives: shortest-path drives from random poses to random goals, where the goal decides
         the motion), explore (frontier exploration runs, as the image DBs) or track (tracking drives, the
         ``trackdata`` stage: target sequences 0.5 m apart along shortest paths, the expert driving them with
@@ -90,7 +91,7 @@ class VnmStageConfig:
         bare state dict, 0.125 (sim full speed x 0.5 s) when trained here.
     """
 
-    model: Literal["lite", "small", "full"] = "lite"
+    model: Literal["lite", "lite-fine", "small", "full"] = "lite"
     data: Literal["goals", "explore", "track"] = "goals"
     num_scenes: int = 6
     traj_len: int = 300
@@ -221,7 +222,8 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
 def _model_config(name: str) -> Any:
     from pipeline.vnm.model import NomadConfig
 
-    return {"lite": NomadConfig.lite, "small": NomadConfig.small}.get(name, NomadConfig)()
+    return {"lite": NomadConfig.lite, "lite-fine": NomadConfig.lite_fine,
+            "small": NomadConfig.small}.get(name, NomadConfig)()
 
 
 def _load_given(cfg: VnmStageConfig) -> tuple[NoMaD, float, dict[str, Any]]:

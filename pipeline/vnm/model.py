@@ -128,6 +128,12 @@ class NomadConfig:
             encoder="lite0-frozen",
         )
 
+    @staticmethod
+    def lite_fine() -> NomadConfig:
+        """:meth:`lite` cut after block 4 instead of 10: 40x8x14 trunk features (twice the spatial resolution,
+        each cell ~9 deg of the 120 deg view instead of ~17 deg) for finer waypoints, at the same token size."""
+        return replace(NomadConfig.lite(), feature_block=4)
+
     @property
     def frozen_features(self) -> bool:
         """True for the frozen-trunk encoder (inputs may be images or cached trunk features)."""

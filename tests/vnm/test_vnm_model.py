@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -232,12 +233,15 @@ def test_pickled_module_checkpoint_needs_opt_in(tiny_config, tmp_path: Path) -> 
     assert all(torch.equal(sd0[k], sd1[k]) for k in sd0)
 
 
-def test_lite_config_accepts_images_or_cached_features(tmp_path: Path) -> None:
-    cfg = NomadConfig.lite()
+@pytest.mark.parametrize(("make", "shape"), [(NomadConfig.lite, (112, 4, 7)), (NomadConfig.lite_fine, (40, 8, 14))])
+def test_lite_config_accepts_images_or_cached_features(
+    tmp_path: Path, make: Callable[[], NomadConfig], shape: tuple[int, int, int]
+) -> None:
+    cfg = make()
     m = build_model_seeded(cfg, 0).eval()
     ve = m.vision_encoder
     c, fh, fw = ve.feature_shape
-    assert (c, fh, fw) == (112, 4, 7) and ve.trunk is not None
+    assert (c, fh, fw) == shape and ve.trunk is not None
     assert not any(k.startswith("vision_encoder.trunk") for k in m.state_dict()), "frozen trunk in the state dict"
     assert count_parameters(m) < 3_000_000
     g = torch.Generator().manual_seed(0)

@@ -14,11 +14,19 @@ smaller error with the true goal than masked or with a wrong one (ratio < 1). Ex
     .venv/bin/python tools/probe_vnm.py                              # the shipped checkpoint on `small`
     .venv/bin/python tools/probe_vnm.py --checkpoint my.pt --env medium --samples 128
     .venv/bin/python tools/probe_vnm.py --mode goals          # held-out goal drives instead of exploration
+    .venv/bin/python tools/probe_vnm.py --mode track --env val-0  # tracking drives (the training data's kind)
+
+``--mode track`` samples states of tracking drives (``pipeline.sim.tracks``: the expert with DART noise, its
+noise-free labels) with a goal drawn as in training (a target view within ``max_dist_cat`` steps) and adds two
+reference rows: ``constant``, the mean label for every example (a model that ignores its inputs), and the
+heading error of waypoint 4. In a ``train-<k>`` env this measures how well the model fits its training data's
+kind of states; in ``val-<k>`` how that carries to unseen scenes.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -34,7 +42,8 @@ from pipeline.sim.occupancy import OccupancyGrid  # noqa: E402
 from pipeline.sim.render import CameraConfig, Renderer  # noqa: E402
 from pipeline.sim.robot import RobotConfig  # noqa: E402
 from pipeline.sim.scenes import build_scene  # noqa: E402
-from pipeline.vnm.dataset import DatasetConfig, NomadDataset, Trajectory  # noqa: E402
+from pipeline.sim.tracks import TrackConfig, tracking_drives  # noqa: E402
+from pipeline.vnm.dataset import DatasetConfig, NomadDataset, TrackDataset, TrackSequence, Trajectory  # noqa: E402
 from pipeline.vnm.diffusion import DDPMScheduler, naction_to_waypoints  # noqa: E402
 from pipeline.vnm.model import NoMaD, load_checkpoint  # noqa: E402
 
@@ -56,6 +65,55 @@ def _waypoints(model: NoMaD, cond: torch.Tensor, k: int, seed: int) -> torch.Ten
     return naction_to_waypoints(n).reshape(cond.shape[0], k, mc.len_traj_pred, 2)
 
 
+def _heading_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Absolute angle (deg) between the directions of waypoint vectors a and b (..., 2)."""
+    d = torch.atan2(a[..., 1], a[..., 0]) - torch.atan2(b[..., 1], b[..., 0])
+    return torch.rad2deg(torch.remainder(d + math.pi, 2 * math.pi) - math.pi).abs()
+
+
+def _probe_tracks(model: NoMaD, renderer: Renderer, robot: RobotConfig, grid: OccupancyGrid,
+                  args: argparse.Namespace) -> int:
+    """The fit of the waypoints on states of tracking drives (goal drawn as in training)."""
+    drives = tracking_drives(renderer, grid, robot, TrackConfig(num_frames=args.frames, seed=args.seed))
+    seqs = [TrackSequence(frames=e.frames, actions=e.actions, target_steps=e.target_steps,
+                          target_passed=e.target_passed, target_images=e.target_images,
+                          metric_waypoint_spacing=SIM_METRES_PER_UNIT) for e in drives]
+    mc = model.config
+    ds = TrackDataset(seqs, DatasetConfig(context_size=mc.context_size, len_traj_pred=mc.len_traj_pred,
+                                          image_size=mc.image_size), negative_prob=0.0)
+    rng = np.random.default_rng(args.seed)
+    batch = ds.batch(rng.choice(len(ds), min(args.samples * 2, len(ds)), replace=False), rng)
+    keep = torch.nonzero(batch.action_mask > 0).squeeze(1)[: args.samples]
+    obs, goal, actions = batch.obs[keep], batch.goal[keep], batch.actions[keep]
+    n = len(keep)
+    wrong = goal[torch.roll(torch.arange(n), max(1, n // 3))]
+    mpu = args.metres_per_unit
+    print(f"checkpoint={args.checkpoint} env={args.env} data=track examples={n} (goal: a target within "
+          f"{ds.cfg.max_dist_cat} steps) draws={args.draws}; label endpoint median "
+          f"{float(actions[:, -1].norm(dim=-1).median()) * mpu:.3f} m")
+    head = ["condition", "endpoint err m", "mean wp err m", "heading err deg", "vs masked"]
+    print(" | ".join(f"{h:>15}" for h in head))
+    print("-+-".join("-" * 15 for _ in head))
+    k = min(3, mc.len_traj_pred - 1)
+    rows: dict[str, float] = {}
+
+    def show(name: str, wp: torch.Tensor) -> None:
+        err = (wp - actions[:, None]).norm(dim=-1) * mpu
+        end = float(err[..., -1].median())
+        rows[name] = end
+        ref = rows.get("masked", end)
+        print(" | ".join(f"{c:>15}" for c in (name, f"{end:.3f}", f"{float(err.median()):.3f}",
+                                              f"{float(_heading_deg(wp[..., k, :], actions[:, None, k]).median()):.1f}",
+                                              f"{end / ref:.3f}")))
+
+    with torch.inference_mode():
+        for name, g, m in (("masked", goal, 1), ("goal", goal, 0), ("wrong goal", wrong, 0)):
+            cond = model("vision_encoder", obs_img=obs, goal_img=g, input_goal_mask=torch.full((n,), m))
+            show(name, _waypoints(model, cond, args.draws, args.seed))
+        show("constant", actions.mean(0, keepdim=True)[:, None].expand(n, 1, -1, -1))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the probe; returns the exit code."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -68,8 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--draws", type=int, default=4, help="diffusion samples per example")
     ap.add_argument("--metres-per-unit", type=float, default=SIM_METRES_PER_UNIT)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--mode", choices=("frontier", "goals"), default="frontier",
-                    help="held-out data: a frontier-exploration run or goal drives (pipeline.sim.drives)")
+    ap.add_argument("--mode", choices=("frontier", "goals", "track"), default="frontier",
+                    help="data: a frontier-exploration run, goal drives (pipeline.sim.drives) or tracking drives "
+                         "(pipeline.sim.tracks, the training data's kind)")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
@@ -81,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     renderer = Renderer(scene, CameraConfig(width=args.width, height=args.height))
     robot = RobotConfig()
     grid = OccupancyGrid.from_scene(scene, robot.radius)
+    if args.mode == "track":
+        return _probe_tracks(model, renderer, robot, grid, args)
     if args.mode == "goals":
         frames = list(goal_drives(scene, renderer, robot, grid, DriveConfig(num_frames=args.frames, seed=args.seed)))
     else:

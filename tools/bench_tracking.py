@@ -12,6 +12,10 @@ whose closest node is within one node of the true nearest target, and the median
 the target path. Each checkpoint after the first is compared with the first episode by episode (exact
 McNemar test on the discordant pairs): a difference with p >= 0.05 is noise at this sample size.
 Test envs (``--envs small,medium,large``) are for reporting a shipped checkpoint, never for tuning.
+
+``--compare BASE.csv OTHER.csv ...`` runs nothing: it pairs ``episodes.csv`` files that tracking runs wrote
+(their sidecars, e.g. under ``datasets/results/``) by (env, episode) and prints each file's SR against the
+first one's with the same exact McNemar test.
 """
 
 from __future__ import annotations
@@ -35,9 +39,34 @@ def mcnemar_exact(a: list[bool], b: list[bool]) -> tuple[int, int, float]:
     return only_a, only_b, (1.0 if n == 0 else float(binomtest(min(only_a, only_b), n, 0.5).pvalue))
 
 
+def compare_csv(paths: list[Path]) -> int:
+    """Paired comparison of tracking ``episodes.csv`` files against the first; returns the exit code."""
+    runs = []
+    for p in paths:
+        try:
+            with p.open(newline="") as f:
+                runs.append({(r["env"], r["episode"]): r["success"] == "True" for r in csv.DictReader(f)})
+        except (OSError, KeyError) as e:
+            print(f"bench_tracking: {p}: not a tracking episodes.csv ({e})", file=sys.stderr)
+            return 2
+    base = runs[0]
+    print(f"{'file':>40} | episodes | SR | only base / only this | McNemar p")
+    for p, run in zip(paths, runs, strict=True):
+        keys = sorted(set(base) & set(run))
+        sr = sum(run[k] for k in keys) / max(1, len(keys))
+        if run is base:
+            print(f"{p.name:>40} | {len(keys):8d} | {sr:.2f} | (base)")
+            continue
+        a, b, pv = mcnemar_exact([base[k] for k in keys], [run[k] for k in keys])
+        print(f"{p.name:>40} | {len(keys):8d} | {sr:.2f} | {a} / {b} | {pv:.3f}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--cache", type=Path, required=True)
+    ap.add_argument("--cache", type=Path, default=None, help="the cache (required unless --compare)")
+    ap.add_argument("--compare", type=Path, nargs="+", default=None, metavar="EPISODES_CSV",
+                    help="compare tracking episodes.csv files (the first is the base); runs nothing")
     ap.add_argument("--checkpoint", action="append", default=[], help="vnm.checkpoint value (default: shipped)")
     ap.add_argument("--scenes", type=int, default=8)
     ap.add_argument("--first-scene", type=int, default=0)
@@ -50,6 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--md", type=Path, default=None)
     ap.add_argument("--csv", type=Path, default=None)
     args = ap.parse_args(argv)
+    if args.compare:
+        return compare_csv(args.compare)
+    if args.cache is None:
+        ap.error("--cache is required (or --compare)")
 
     from pipeline.config import parse_assignments
     from pipeline.core.cache import Cache

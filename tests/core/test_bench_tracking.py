@@ -1,0 +1,51 @@
+"""tools/bench_tracking.py --compare: tracking episodes.csv files paired by (env, episode), exact McNemar."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+from tests.conftest import ROOT
+
+
+def _tool() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("bench_tracking", ROOT / "tools" / "bench_tracking.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _csv(path: Path, rows: list[tuple[str, int, bool]]) -> Path:
+    lines = ["env,episode,success,spl"] + [f"{e},{i},{ok},0.5" for e, i, ok in rows]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_compare_pairs_episodes_and_tests_the_discordant_ones(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    tool = _tool()
+    # base: 8 of 10 reached; other: the same but 6 base successes lost and one failure won (and an extra
+    # episode the base never ran, which must not count).
+    base = [("val-0", i, i < 8) for i in range(10)]
+    other = [("val-0", i, (i >= 6) if i < 8 else i == 8) for i in range(10)] + [("val-1", 0, True)]
+    a, b = _csv(tmp_path / "base.csv", base), _csv(tmp_path / "other.csv", other)
+    assert tool.main(["--compare", str(a), str(b)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    row = [line for line in out if line.strip().startswith("other.csv")][0].split("|")
+    assert int(row[1]) == 10 and row[2].strip() == "0.30"
+    assert row[3].strip() == "6 / 1"
+    assert float(row[4]) == pytest.approx(0.125)  # binomial two-sided, 1 of 7
+
+
+def test_compare_refuses_a_file_that_is_not_an_episodes_csv(tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    tool = _tool()
+    bad = tmp_path / "rows.csv"
+    bad.write_text("env,method\nsmall,oracle\n")
+    assert tool.main(["--compare", str(bad), str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "rows.csv" in err[0] and "episodes.csv" in err[0]

@@ -1,9 +1,11 @@
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
@@ -11,6 +13,15 @@ ROOT = Path(__file__).resolve().parents[1]
 PLUGIN = "tests.core.fixture_stages"
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def load_tool(name: str) -> ModuleType:
+    """Import ``tools/<name>.py`` (scripts, not a package) as a module."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def cli_env(**extra: str) -> dict[str, str]:

@@ -31,12 +31,11 @@ from pipeline.sim.occupancy import OccupancyGrid  # noqa: E402
 from pipeline.sim.render import CameraConfig, Renderer  # noqa: E402
 from pipeline.sim.robot import RobotConfig  # noqa: E402
 from pipeline.sim.scenes import build_scene  # noqa: E402
-from pipeline.sim.tracks import TrackConfig, tracking_drives  # noqa: E402
-from pipeline.vnm.dataset import DatasetConfig, TrackDataset, TrackSequence  # noqa: E402
+from pipeline.vnm.dataset import TrackSequence  # noqa: E402
 from pipeline.vnm.model import NoMaD, load_checkpoint  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from probe_vnm import SIM_METRES_PER_UNIT, _waypoints  # noqa: E402
+from probe_vnm import SIM_METRES_PER_UNIT, _waypoints, track_dataset, track_sequences  # noqa: E402
 
 
 def _drives(env: str, frames: int, seed: int) -> list[TrackSequence]:
@@ -44,18 +43,12 @@ def _drives(env: str, frames: int, seed: int) -> list[TrackSequence]:
     scene = build_scene(env)
     robot = RobotConfig()
     renderer = Renderer(scene, CameraConfig(width=128, height=72))
-    grid = OccupancyGrid.from_scene(scene, robot.radius)
-    return [TrackSequence(frames=e.frames, actions=e.actions, target_steps=e.target_steps,
-                          target_passed=e.target_passed, target_images=e.target_images,
-                          metric_waypoint_spacing=SIM_METRES_PER_UNIT)
-            for e in tracking_drives(renderer, grid, robot, TrackConfig(num_frames=frames, seed=seed))]
+    return track_sequences(renderer, OccupancyGrid.from_scene(scene, robot.radius), robot, frames, seed)
 
 
 def _conditioned(model: NoMaD, seqs: list[TrackSequence], n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(conditioning vectors (N, D), labels (N, T * 2) in units) of n states with an action label."""
-    mc = model.config
-    ds = TrackDataset(seqs, DatasetConfig(context_size=mc.context_size, len_traj_pred=mc.len_traj_pred,
-                                          image_size=mc.image_size), negative_prob=0.0)
+    ds = track_dataset(model, seqs)
     ds.use_features(model.vision_encoder.features)
     rng = np.random.default_rng(seed)
     b = ds.batch(rng.choice(len(ds), min(n, len(ds)), replace=False), rng)

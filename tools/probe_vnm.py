@@ -17,9 +17,9 @@ smaller error with the true goal than masked or with a wrong one (ratio < 1). Ex
     .venv/bin/python tools/probe_vnm.py --mode track --env val-0  # tracking drives (the training data's kind)
 
 ``--mode track`` samples states of tracking drives (``pipeline.sim.tracks``: the expert with DART noise, its
-noise-free labels) with a goal drawn as in training (a target view within ``max_dist_cat`` steps) and adds two
-reference rows: ``constant``, the mean label for every example (a model that ignores its inputs), and the
-heading error of waypoint 4. In a ``train-<k>`` env this measures how well the model fits its training data's
+noise-free labels) with a goal drawn as in training (a target view within ``max_dist_cat`` steps); it adds a
+reference row, ``constant`` (the mean label for every example: a model that ignores its inputs), and a column,
+the heading error of waypoint 4. In a ``train-<k>`` env this measures how well the model fits its training data's
 kind of states; in ``val-<k>`` how that carries to unseen scenes.
 """
 
@@ -46,6 +46,7 @@ from pipeline.sim.tracks import TrackConfig, tracking_drives  # noqa: E402
 from pipeline.vnm.dataset import DatasetConfig, NomadDataset, TrackDataset, TrackSequence, Trajectory  # noqa: E402
 from pipeline.vnm.diffusion import DDPMScheduler, naction_to_waypoints  # noqa: E402
 from pipeline.vnm.model import NoMaD, load_checkpoint  # noqa: E402
+from pipeline.vnm.train import TrainConfig  # noqa: E402
 
 SIM_METRES_PER_UNIT = 0.125
 
@@ -71,16 +72,25 @@ def _heading_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.rad2deg(torch.remainder(d + math.pi, 2 * math.pi) - math.pi).abs()
 
 
+def track_sequences(renderer: Renderer, grid: OccupancyGrid, robot: RobotConfig, frames: int,
+                    seed: int) -> list[TrackSequence]:
+    """Tracking drives (the expert with DART noise, as ``trackdata`` records them), one sequence per episode."""
+    return [TrackSequence(frames=e.frames, actions=e.actions, target_steps=e.target_steps,
+                          target_passed=e.target_passed, target_images=e.target_images,
+                          metric_waypoint_spacing=SIM_METRES_PER_UNIT)
+            for e in tracking_drives(renderer, grid, robot, TrackConfig(num_frames=frames, seed=seed))]
+
+
+def track_dataset(model: NoMaD, seqs: list[TrackSequence]) -> TrackDataset:
+    """Samples of the sequences as training draws them for this model (no negatives)."""
+    return TrackDataset(seqs, TrainConfig(model=model.config).dataset_config(), negative_prob=0.0)
+
+
 def _probe_tracks(model: NoMaD, renderer: Renderer, robot: RobotConfig, grid: OccupancyGrid,
                   args: argparse.Namespace) -> int:
     """The fit of the waypoints on states of tracking drives (goal drawn as in training)."""
-    drives = tracking_drives(renderer, grid, robot, TrackConfig(num_frames=args.frames, seed=args.seed))
-    seqs = [TrackSequence(frames=e.frames, actions=e.actions, target_steps=e.target_steps,
-                          target_passed=e.target_passed, target_images=e.target_images,
-                          metric_waypoint_spacing=SIM_METRES_PER_UNIT) for e in drives]
     mc = model.config
-    ds = TrackDataset(seqs, DatasetConfig(context_size=mc.context_size, len_traj_pred=mc.len_traj_pred,
-                                          image_size=mc.image_size), negative_prob=0.0)
+    ds = track_dataset(model, track_sequences(renderer, grid, robot, args.frames, args.seed))
     rng = np.random.default_rng(args.seed)
     batch = ds.batch(rng.choice(len(ds), min(args.samples * 2, len(ds)), replace=False), rng)
     keep = torch.nonzero(batch.action_mask > 0).squeeze(1)[: args.samples]

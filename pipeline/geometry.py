@@ -115,3 +115,12 @@ def matrix_from_quat_xyzw(q: F64) -> F64:
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def to_metric(sim3: F64, T: F64) -> F64:
+    """Apply a Sim(3) ``[[sR, t], [0, 1]]`` (4, 4) to a rigid pose ``T`` (4, 4), keeping it rigid (rotation
+    unscaled): e.g. an SfM camera pose into the splat's metric frame, or a splat pose into the world."""
+    s = float(np.cbrt(np.linalg.det(sim3[:3, :3])))
+    out = sim3 @ T
+    out[:3, :3] /= s
+    return out

@@ -19,7 +19,9 @@ Units are those of the :class:`~pipeline.nav.ellipsoid.EllipsoidSet` (world metr
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -185,3 +187,27 @@ def build_clearance_map(ellipsoids: EllipsoidSet, grid: GridSpec, cfg: Clearance
         clearance = np.full((grid.ny, grid.nx), np.inf)
     occupied = clearance <= cfg.robot_radius
     return ClearanceMap(grid, obstacle, clearance, occupied, float(cfg.robot_radius))
+
+
+def splat_clearance_map(model: Any, T_db: NDArray[np.float64], extra_xy: Sequence[tuple[float, float]],
+                        resolution: float, margin: float, confidence_scale: float, opacity_min: float,
+                        cfg: ClearanceConfig) -> ClearanceMap:
+    """The clearance map of a splat (SAFER-Splat ellipsoids in the robot's height band, inflated by its radius)
+    over the DB cameras' bounding box and ``extra_xy`` (e.g. the pose estimates), grown by ``margin``.
+
+    Args:
+        model: the splat (:class:`~pipeline.splat.model.GaussianModel`).
+        T_db: (N, 4, 4) its training (DB) cameras ``T_splat_cam``.
+        extra_xy: more points (splat frame) the grid must cover.
+        resolution: cell size (m).
+        margin: growth of the covered box (m).
+        confidence_scale, opacity_min: how Gaussians become ellipsoids (:meth:`EllipsoidSet.from_splat`).
+        cfg: the height band and robot radius.
+    """
+    from pipeline.geometry import matrix_to_pose2d
+
+    xy = np.array([matrix_to_pose2d(T)[:2] for T in T_db])
+    pts = np.concatenate([xy, np.asarray(extra_xy, dtype=np.float64).reshape(-1, 2)])
+    lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+    grid = GridSpec.from_bounds(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), resolution)
+    return build_clearance_map(EllipsoidSet.from_splat(model, confidence_scale, opacity_min), grid, cfg)

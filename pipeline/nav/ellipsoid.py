@@ -36,6 +36,7 @@ import itertools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -244,6 +245,16 @@ class EllipsoidSet:
         axes = np.maximum(axes, _AXIS_FLOOR_RATIO * axes[:, :1])
         R = np.take_along_axis(R, order[:, None, :], axis=2)
         return cls(mu, R, axes, cfg.knn_seed)
+
+    @classmethod
+    def from_splat(cls, model: Any, confidence_scale: float = 1.0, opacity_min: float = 0.0) -> EllipsoidSet:
+        """The collision ellipsoids of a :class:`~pipeline.splat.model.GaussianModel` (its stored log-scales and
+        opacity logits activated), in the splat's frame."""
+        return cls.from_gaussians(
+            model.means.detach().numpy().astype(np.float64), model.quats.detach().numpy().astype(np.float64),
+            np.exp(model.log_scales.detach().numpy().astype(np.float64)),
+            1.0 / (1.0 + np.exp(-model.opacity_logits.detach().numpy().astype(np.float64))),
+            EllipsoidConfig(confidence_scale=confidence_scale, opacity_min=opacity_min))
 
     def __len__(self) -> int:
         return int(self.centers.shape[0])

@@ -170,8 +170,8 @@ def export_report(src: ExportSource, out: Path, opts: ExportOptions) -> list[Wri
 
 
 def _evaluate_report(src: ExportSource, out: Path) -> Written:
+    from pipeline.artefacts.evaluate import read_rows
     from pipeline.report import write_report
-    from pipeline.stages.evaluate import read_rows
 
     with src.open() as r:
         rows = read_rows(r)
@@ -364,7 +364,7 @@ def export_colmap(src: ExportSource, out: Path, opts: ExportOptions) -> list[Wri
     """
     import pycolmap
 
-    from pipeline.stages.sfm import COLMAP_FILES, read_sfm
+    from pipeline.artefacts.sfm import COLMAP_FILES, read_sfm
 
     with src.open() as r:
         sf = read_sfm(r)
@@ -373,7 +373,7 @@ def export_colmap(src: ExportSource, out: Path, opts: ExportOptions) -> list[Wri
         rec = pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError/ValueError
         raise InputError(f"{model_dir}: the COLMAP model does not load: {e}") from None
-    rec.transform(sim3d(sf["sim3"]))
+    rec.transform(sim3d(sf.sim3))
     wanted: dict[int, list[tuple[int, str]]] = {}  # explore image index -> (COLMAP image id, name stem)
     for image_id, image in rec.images.items():
         stem = Path(str(image.name)).stem
@@ -547,8 +547,8 @@ def export_topomaps(src: ExportSource, out: Path, opts: ExportOptions) -> list[W
 
     from PIL import Image
 
+    from pipeline.artefacts.targets import read_targets
     from pipeline.io.schemas import pb
-    from pipeline.stages.targets import read_targets
 
     with src.open() as r:
         seqs = read_targets(r)

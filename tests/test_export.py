@@ -69,8 +69,8 @@ def test_colmap_export_is_in_the_metric_frame_and_names_its_images(
         cache: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import pycolmap
 
-    from pipeline.stages.explore import read_explore
-    from pipeline.stages.sfm import read_sfm
+    from pipeline.artefacts.explore import read_explore
+    from pipeline.artefacts.sfm import read_sfm
 
     out = tmp_path / "colmap"
     capsys.readouterr()
@@ -81,17 +81,17 @@ def test_colmap_export_is_in_the_metric_frame_and_names_its_images(
     with McapReader(_artefact("sfm", cache, SFM, capsys)) as r:
         sf = read_sfm(r)
     with McapReader(_artefact("explore", cache, SFM, capsys)) as r:
-        t_ns = read_explore(r, with_images=False)["t_ns"]
+        t_ns = read_explore(r, with_images=False).t_ns
         jpegs = [bytes(m.data) for _, m in r.messages("/camera/image")]
 
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
-    assert rec.num_reg_images() == len(sf["poses"]) == sf["stats"].num_registered > 0
-    S = sf["sim3"]
+    assert rec.num_reg_images() == len(sf.poses) == sf.stats.num_registered > 0
+    S = sf.sim3
     for image_id in rec.reg_image_ids():
         image = rec.image(image_id)
         i = int(Path(image.name).stem)
         assert image.name == f"{i:05d}.jpg"
-        T = sf["poses"][int(t_ns[i])]  # T_sfm_cam
+        T = sf.poses[int(t_ns[i])]  # T_sfm_cam
         expected = S[:3, :3] @ T[:3, 3] + S[:3, 3]
         np.testing.assert_allclose(image.projection_center(), expected, atol=1e-6)
         assert (out / "images" / image.name).read_bytes() == jpegs[i], "not the explore artefact's JPEG"
@@ -99,7 +99,7 @@ def test_colmap_export_is_in_the_metric_frame_and_names_its_images(
     assert names == {p.name for p in (out / "images").iterdir()}
     ids = sorted(rec.points3D)
     xyz = np.array([rec.points3D[i].xyz for i in ids])
-    np.testing.assert_allclose(xyz, sf["xyz"].astype(np.float64) @ S[:3, :3].T + S[:3, 3], atol=1e-5)
+    np.testing.assert_allclose(xyz, sf.xyz.astype(np.float64) @ S[:3, :3].T + S[:3, 3], atol=1e-5)
 
     # Readers of the plain COLMAP binary layout (nerfstudio, graphdeco) see the same poses and names.
     legacy = _legacy_images_bin(out / "sparse" / "0" / "images.bin")
@@ -112,7 +112,7 @@ def test_colmap_export_is_in_the_metric_frame_and_names_its_images(
         x, y, z, w = image.cam_from_world().rotation.quat
         np.testing.assert_allclose(qvec, [w, x, y, z], atol=1e-12)
     cam_id, model_id, width, height = struct.unpack_from("<iiQQ", (out / "sparse/0/cameras.bin").read_bytes(), 8)
-    assert (model_id, width, height) == (1, sf["width"], sf["height"])  # PINHOLE
+    assert (model_id, width, height) == (1, sf.width, sf.height)  # PINHOLE
 
 
 def test_splat_ply_z_up_as_stored_and_y_up_rotated_consistently(

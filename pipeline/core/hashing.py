@@ -87,6 +87,9 @@ def digest_of_files(files: dict[str, dict[str, int | str]]) -> str:
 
 # The runner itself: how artefacts are produced and cached, not what they contain.
 CLOSURE_EXCLUDE = ("pipeline.core", "pipeline.cli", "pipeline.__main__")
+# ... except what the runner executes around every stage and that changes results: the thread state it settles
+# before each stage (numba's OpenMP layer resets torch's thread count, which changes float reduction order).
+CLOSURE_ALWAYS = ("pipeline.core.threads",)
 
 
 @cache
@@ -179,8 +182,9 @@ def code_closure(roots: tuple[str, ...]) -> dict[str, str]:
     A root counts whole (a package: all of its modules). A module reached through ``from m import f`` counts
     with what runs on import plus the imports inside ``f`` and the top-level definitions ``f`` mentions; each
     module counted contributes the hash of its whole file. Dynamic imports are not seen: declare such modules
-    in the stage's ``code``. The runner (:data:`CLOSURE_EXCLUDE`) is left out: it decides how artefacts are
-    stored, not what they contain.
+    in the stage's ``code`` (or ``code_for``). The runner (:data:`CLOSURE_EXCLUDE`) is left out: it decides how
+    artefacts are stored, not what they contain; but :data:`CLOSURE_ALWAYS`, which it runs around every stage
+    and which changes results, is in every closure of ``pipeline`` code.
 
     Args:
         roots: dotted module or package names (a stage's own module and its declared ``code``).
@@ -205,6 +209,10 @@ def code_closure(roots: tuple[str, ...]) -> dict[str, str]:
                 rel = rel[:-1] if rel[-1] == "__init__" else rel
                 todo.append((".".join((root, *rel)), None))
     hashes: dict[str, str] = {}
+    for name in CLOSURE_ALWAYS if "pipeline" in {r.split(".")[0] for r in roots} else ():
+        found = _module_file(name)
+        if found is not None:
+            hashes[name] = source_hash(found[0])
     demanded: dict[str, frozenset[str] | None] = {}
     while todo:
         name, names = todo.pop()

@@ -38,7 +38,7 @@ def _components(spec: StageSpec, cfg: Any, inputs: Mapping[str, str]) -> dict[st
         "format": KEY_FORMAT,
         "stage": spec.name,
         "version": spec.version,
-        "code": code_closure(tuple(sorted(set(spec.code)))),
+        "code": code_closure(spec.code_modules(cfg)),
         "config": spec.key_config(cfg),
         "inputs": {name: inputs[name] for name in sorted(inputs)},
         "libs": {lib: library_version(lib) for lib in sorted(set(spec.libs))},

@@ -46,6 +46,8 @@ class StageSpec:
         version: bumped by hand when results change for reasons the source hash cannot see.
         code: modules/packages whose source is part of the cache key (the stage's own module always is), with
             every module they import, transitively (:func:`pipeline.core.hashing.code_closure`).
+        code_for: more such modules as a function of the config (e.g. the ``targets`` stage's method module,
+            which it imports by name): the key covers the code this config can execute, not every variant's.
         libs: distributions whose versions are part of the cache key.
         topics: ``{topic: schema}`` the main artefact must contain (checked after the run and when read).
         description: one line for ``pipeline ls``/``--help``.
@@ -71,6 +73,12 @@ class StageSpec:
     external: Callable[[Any], Mapping[str, str]] | None = None
     operational: tuple[str, ...] = ()
     resources: Callable[[Any], Mapping[str, float]] | None = None
+    code_for: Callable[[Any], tuple[str, ...]] | None = None
+
+    def code_modules(self, cfg: Any) -> tuple[str, ...]:
+        """The cache key's code roots for ``cfg``: ``code`` plus ``code_for(cfg)``, sorted, unique."""
+        extra = self.code_for(cfg) if self.code_for is not None else ()
+        return tuple(sorted({*self.code, *extra}))
 
     def key_config(self, cfg: Any) -> dict[str, Any]:
         """The config as it enters the cache key: every field but the ``operational`` ones."""
@@ -97,6 +105,7 @@ def stage(
     external: Callable[[Any], Mapping[str, str]] | None = None,
     operational: tuple[str, ...] = (),
     resources: Callable[[Any], Mapping[str, float]] | None = None,
+    code_for: Callable[[Any], tuple[str, ...]] | None = None,
 ) -> Callable[[Callable[[StageContext, Any], None]], Callable[[StageContext, Any], None]]:
     """Register a stage function (decorator).
 
@@ -130,6 +139,7 @@ def stage(
             external=external,
             operational=tuple(operational),
             resources=resources,
+            code_for=code_for,
         )
         return fn
 

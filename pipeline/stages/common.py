@@ -1,4 +1,5 @@
-"""Pieces shared by several stages: camera settings, loading a scene artefact, file digests for the key."""
+"""Config pieces shared by several stages (not a stage): the camera fields, env names, a user mesh's digest for
+the key, and the traversability grid of a scene."""
 
 from __future__ import annotations
 
@@ -6,12 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-from numpy.typing import NDArray
-
 from pipeline.core.hashing import sha256_file
-from pipeline.core.stage import Artefact
-from pipeline.errors import ConfigError, InputError
+from pipeline.errors import ConfigError
 
 if TYPE_CHECKING:
     from pipeline.sim.occupancy import OccupancyGrid
@@ -42,21 +39,6 @@ class CameraFields:
             raise ConfigError(str(e)) from None
 
 
-def same_aspect(w: int, h: int, width: int, height: int, tol: float = 0.01) -> bool:
-    """True when a ``w`` x ``h`` image has the aspect of ``width`` x ``height`` (within ``tol``, relative), so
-    that :func:`resize_rgb` does not distort it."""
-    return abs(w / h - width / height) <= tol * width / height
-
-
-def resize_rgb(rgb: NDArray[np.uint8], width: int, height: int) -> NDArray[np.uint8]:
-    """(H, W, 3) uint8 image resized to (height, width, 3) by box filtering (returned as is if already that size)."""
-    from PIL import Image
-
-    if rgb.shape[1] == width and rgb.shape[0] == height:
-        return rgb
-    return np.array(Image.fromarray(rgb).resize((width, height), Image.Resampling.BOX))
-
-
 def is_mesh_path(env: str) -> bool:
     return env.lower().endswith((".glb", ".gltf", ".obj", ".ply"))
 
@@ -69,23 +51,6 @@ def env_file_digest(env: str) -> dict[str, str]:
     if not p.is_file():
         raise ConfigError(f"env: mesh file {p} not found")
     return {"env_file": sha256_file(p)}
-
-
-SCENE_TOPICS = {"/scene/info": "gsplatvnm.SceneInfo", "/scene/occupancy": "foxglove.Grid"}
-SCENE_FILES = ("scene.json", "mesh.ply", "texture.png")
-
-
-def load_scene(art: Artefact) -> Scene:
-    """The :class:`~pipeline.sim.scenes.Scene` stored in a ``scene`` artefact (sidecars verified)."""
-    from pipeline.sim.scenes import Scene
-
-    with art.open() as r:
-        for name in SCENE_FILES:
-            r.sidecar(name)
-    try:
-        return Scene.load(art.dir / "scene")
-    except ValueError as e:
-        raise InputError(f"{art.mcap}: scene sidecars unusable: {e}") from None
 
 
 def scene_grid(scene: Scene, robot_radius: float, resolution: float) -> OccupancyGrid:

@@ -14,20 +14,14 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.artefacts.episodes import METADATA, TOPICS, write_episode
+from pipeline.artefacts.scene import load_scene
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError, InputError
 from pipeline.io import messages as fx
-from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.common import CameraFields, load_scene, scene_grid
-
-EPISODE_TOPICS = {
-    "/episodes": "gsplatvnm.Episode",
-    "/episodes/start_image": "foxglove.CompressedImage",
-    "/episodes/goal_image": "foxglove.CompressedImage",
-    "/camera/calibration": "foxglove.CameraCalibration",
-}
+from pipeline.stages.common import CameraFields, scene_grid
 
 
 @dataclass(frozen=True)
@@ -76,7 +70,7 @@ def _image_digests(cfg: EpisodesConfig) -> dict[str, str]:
 
 
 @stage("episodes", config=EpisodesConfig, deps=lambda cfg: {} if cfg.from_images else {"scene": Dep("scene")},
-       topics=EPISODE_TOPICS, code=("pipeline.sim",), libs=("numpy", "open3d", "pillow"), external=_image_digests,
+       topics=TOPICS, code=("pipeline.sim",), libs=("numpy", "open3d", "pillow"), external=_image_digests,
        description="start/goal poses and images (goal images rendered at the goal pose), or the user's two images")
 def episodes_stage(ctx: StageContext, cfg: EpisodesConfig) -> None:
     if cfg.from_images:
@@ -93,15 +87,10 @@ def episodes_stage(ctx: StageContext, cfg: EpisodesConfig) -> None:
     with ctx.writer() as w:
         w.write("/camera/calibration", fx.camera_calibration(renderer.K, cam.width, cam.height, 0, "camera"), 0)
         for e in eps:
-            t = e.index * 1_000_000_000
             s, g = e.start, e.goal
-            w.write("/episodes", pb.Episode(timestamp=timestamp(t), index=e.index,
-                                            start=pb.Pose2D(x=s[0], y=s[1], yaw=s[2]),
-                                            goal=pb.Pose2D(x=g[0], y=g[1], yaw=g[2]),
-                                            geodesic_m=e.geodesic, euclidean_m=e.euclidean), t)
-            for topic, pose in (("/episodes/start_image", s), ("/episodes/goal_image", g)):
-                rgb = renderer.render_pose(*pose).rgb
-                w.write(topic, fx.compressed_image(fx.encode_png(rgb), "png", t, f"episode/{e.index}"), t)
+            ep = pb.Episode(index=e.index, start=pb.Pose2D(x=s[0], y=s[1], yaw=s[2]),
+                            goal=pb.Pose2D(x=g[0], y=g[1], yaw=g[2]), geodesic_m=e.geodesic, euclidean_m=e.euclidean)
+            write_episode(w, ep, renderer.render_pose(*s).rgb, renderer.render_pose(*g).rgb)
     ctx.log(f"{len(eps)} episodes, geodesic {min(e.geodesic for e in eps):.1f}-{max(e.geodesic for e in eps):.1f} m")
 
 
@@ -114,7 +103,7 @@ def load_view(path: str, width: int, height: int, field: str) -> NDArray[np.uint
     """
     from PIL import Image
 
-    from pipeline.stages.common import resize_rgb, same_aspect
+    from pipeline.io.images import resize_rgb, same_aspect
 
     try:
         with Image.open(Path(path).expanduser()) as im:
@@ -134,11 +123,9 @@ def _user_episode(ctx: StageContext, cfg: EpisodesConfig) -> None:
              for role in ("start", "goal")}
     unknown = pb.Pose2D(x=math.nan, y=math.nan, yaw=math.nan)
     with ctx.writer() as w:
-        w.add_metadata("gsplatvnm.episodes", {"source": "images", "start_image": cfg.start_image,
-                                              "goal_image": cfg.goal_image, "ground_truth": "none"})
+        w.add_metadata(METADATA, {"source": "images", "start_image": cfg.start_image,
+                                  "goal_image": cfg.goal_image, "ground_truth": "none"})
         w.write("/camera/calibration", fx.camera_calibration(cam.K, cam.width, cam.height, 0, "camera"), 0)
-        w.write("/episodes", pb.Episode(timestamp=timestamp(0), index=0, start=unknown, goal=unknown,
-                                        geodesic_m=math.nan, euclidean_m=math.nan), 0)
-        for role, rgb in views.items():
-            w.write(f"/episodes/{role}_image", fx.compressed_image(fx.encode_png(rgb), "png", 0, "episode/0"), 0)
+        write_episode(w, pb.Episode(index=0, start=unknown, goal=unknown, geodesic_m=math.nan, euclidean_m=math.nan),
+                      views["start"], views["goal"])
     ctx.log(f"one episode from {cfg.start_image} -> {cfg.goal_image} (poses unknown: localize estimates them)")

@@ -19,61 +19,39 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.artefacts.evaluate import TOPICS
+from pipeline.artefacts.rollout import read_outcomes
+from pipeline.artefacts.scene import scene_name
+from pipeline.artefacts.targets import final_nodes, read_info
 from pipeline.core.stage import Dep, StageContext, stage
-from pipeline.io.mcap_io import McapReader, timestamp
+from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.targets import METHOD
-
-SPLAT_METHODS = ("gsplatvnm", "splat-oracle", "gsplatvnm-replan")  # the splat is their map (storage)
-
-EVALUATE_TOPICS = {"/evaluate/rows": "gsplatvnm.EvaluationRow", "/evaluate/summary": "gsplatvnm.Scalars",
-                   "/evaluate/episodes": "gsplatvnm.Episode", "/evaluate/trajectory": "gsplatvnm.Plan"}
+from pipeline.methods import get_method
 
 
 @dataclass(frozen=True)
 class EvaluateConfig:
-    """Args:
-    method: gsplatvnm | itg | no-itg | oracle | splat-oracle | gsplatvnm-replan (must match the targets'
-        method: set the global `method`).
-    """
-
-    method: METHOD = "gsplatvnm"
+    """Args: none: the method and its map's bytes come from the targets artefact (``gsplatvnm.targets``)."""
 
 
 def _deps(cfg: EvaluateConfig) -> dict[str, Dep]:
-    deps = {"rollout": Dep("rollout"), "targets": Dep("targets"), "scene": Dep("scene"), "explore": Dep("explore"),
+    del cfg
+    return {"rollout": Dep("rollout"), "targets": Dep("targets"), "scene": Dep("scene"), "explore": Dep("explore"),
             "episodes": Dep("episodes")}
-    if cfg.method in SPLAT_METHODS:
-        deps["splat"] = Dep("splat")
-    return deps
 
 
-def storage_bytes(ctx: StageContext, method: str) -> int:
-    """Bytes of the map representation the method needs at run time (the paper's Table II)."""
-    if method in SPLAT_METHODS:
-        with ctx.open_input("splat") as r:
-            return int(r.first("/splat/info", pb.SplatInfo).ply_bytes)
-    if method == "oracle":
-        return 0
-    with ctx.open_input("explore") as r:  # the DB images themselves
-        images = sum(len(m.data) for _, m in r.messages("/camera/image"))
-    if method == "itg":  # plus the graph
-        with ctx.open_input("targets") as r:
-            images += r.sidecar("itg.bin").stat().st_size
-    return images
-
-
-@stage("evaluate", config=EvaluateConfig, deps=_deps, topics=EVALUATE_TOPICS,
+@stage("evaluate", config=EvaluateConfig, deps=_deps, topics=TOPICS,
        description="SR, SPL, PE-SR, VF-SR, path length, steps and storage for one env x DB size x method")
 def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
     with ctx.open_input("scene") as r:
-        env = r.first("/scene/info", pb.SceneInfo).name
+        env = scene_name(r)
     db_size = int(ctx.input("explore").manifest["components"]["config"]["db_size"])
-    with ctx.open_input("targets") as r:  # the final target node's world pose, per episode with targets
-        final = {p.episode: (p.poses[-1].x, p.poses[-1].y)
-                 for p in r.read_all("/targets/plan_world", pb.Plan) if p.ok and len(p.poses)}
+    with ctx.open_input("targets") as r:
+        info = read_info(r)  # the method, and the bytes of the map it needs at run time (the paper's Table II)
+        final = final_nodes(r)  # the final target node's world pose, per episode with targets
+    method = info.method
     with ctx.open_input("rollout") as r:
-        outcomes = sorted(r.read_all("/rollout/outcome", pb.RolloutOutcome), key=lambda o: o.episode)
+        outcomes = read_outcomes(r)
         radius = float(r.first("/rollout/summary", pb.Scalars).values["success_radius_m"])
         followed: dict[int, bool] = {}
         driven: dict[int, list[pb.Pose2D]] = {}
@@ -89,14 +67,14 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
     with ctx.open_input("targets") as r:  # where the method believed start and goal were
         for m in r.read_all("/targets/localization", pb.PoseEstimate):
             pe[m.episode] = pe.get(m.episode, True) and m.pe_success
-    storage = storage_bytes(ctx, cfg.method)
+    storage = info.storage_bytes
     rows = []
     with ctx.writer() as w:
         for o in outcomes:
             row = pb.EvaluationRow(
-                timestamp=timestamp(o.episode * 1_000_000_000), env=env, db_size=db_size, method=cfg.method,
+                timestamp=timestamp(o.episode * 1_000_000_000), env=env, db_size=db_size, method=method,
                 episode=o.episode, success=o.success, spl=o.spl,
-                pe_success=pe.get(o.episode, cfg.method in ("oracle", "splat-oracle")),
+                pe_success=pe.get(o.episode, get_method(method).world_targets),
                 vf_success=followed.get(o.episode, False),
                 path_length_m=o.path_length_m, steps=o.steps, sim_time_s=0.5 * o.steps, storage_bytes=storage,
                 final_distance_m=o.final_distance_m, reason=o.reason, min_distance_m=o.min_distance_m)
@@ -107,11 +85,11 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
                 w.write("/evaluate/episodes", episodes[o.episode], t)
             w.write("/evaluate/trajectory", pb.Plan(
                 timestamp=timestamp(t), episode=o.episode, poses=driven.get(o.episode, []),
-                length_m=o.path_length_m, ok=o.success, reason=o.reason, method=cfg.method), t)
+                length_m=o.path_length_m, ok=o.success, reason=o.reason, method=method), t)
         w.write("/evaluate/summary", pb.Scalars(timestamp=timestamp(0),
                                                 values={**summarize(rows), "success_radius_m": radius}), 0)
     s = summarize(rows)
-    ctx.log(f"{env} DB {db_size} {cfg.method}: SR {s['sr']:.2f} SPL {s['spl']:.2f} PE-SR {s['pe_sr']:.2f} "
+    ctx.log(f"{env} DB {db_size} {method}: SR {s['sr']:.2f} SPL {s['spl']:.2f} PE-SR {s['pe_sr']:.2f} "
             f"VF-SR {s['vf_sr']:.2f} storage {storage / 1e6:.1f} MB")
 
 
@@ -131,8 +109,4 @@ def summarize(rows: list[pb.EvaluationRow]) -> dict[str, float]:
         "steps": mean([r.steps for r in rows]),
         "storage_bytes": float(rows[0].storage_bytes),
     }
-
-
-def read_rows(reader: McapReader) -> list[pb.EvaluationRow]:
-    return reader.read_all("/evaluate/rows", pb.EvaluationRow)
 

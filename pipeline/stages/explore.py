@@ -19,25 +19,15 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from foxglove_schemas_protobuf.Odometry_pb2 import Odometry
-from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 
+from pipeline.artefacts.explore import LOG_METADATA, TOPICS, ExploreWriter
+from pipeline.artefacts.scene import load_scene
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.geometry import pose2d_to_matrix
-from pipeline.io import messages as fx
-from pipeline.io.mcap_io import seconds_to_ns, timestamp, timestamp_ns
-from pipeline.io.schemas import pb
-from pipeline.stages.common import CameraFields, load_scene, scene_grid
-
-EXPLORE_TOPICS = {
-    "/camera/image": "foxglove.CompressedImage",
-    "/camera/calibration": "foxglove.CameraCalibration",
-    "/tf": "foxglove.FrameTransform",
-    "/odom": "foxglove.Odometry",
-    "/robot": "gsplatvnm.RobotState",
-}
+from pipeline.io.mcap_io import seconds_to_ns
+from pipeline.stages.common import CameraFields, scene_grid
 
 
 @dataclass(frozen=True)
@@ -113,7 +103,7 @@ def log_digest(log: str) -> dict[str, str]:
     return {"log": sha256_file(p)}
 
 
-@stage("explore", config=ExploreStageConfig, deps=_deps, topics=EXPLORE_TOPICS,
+@stage("explore", config=ExploreStageConfig, deps=_deps, topics=TOPICS,
        code=("pipeline.sim", "pipeline.ingest"), libs=("numpy", "open3d", "pillow", "rosbags"),
        external=lambda cfg: log_digest(cfg.log),
        description="exploration image DB: images, camera, poses, odometry (simulated, or from a robot log)")
@@ -131,10 +121,9 @@ def explore_stage(ctx: StageContext, cfg: ExploreStageConfig) -> None:
     renderer = Renderer(scene, cam)
     robot = RobotConfig(radius=cfg.robot_radius, odom_noise_v=cfg.odom_noise_v, odom_noise_w=cfg.odom_noise_w)
     grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
-    K = renderer.K
-    encode = fx.encode_png if cfg.image_format == "png" else fx.encode_jpeg
     with ctx.writer() as w, ctx.progress(cfg.db_size, "explore") as advance:
-        w.write("/camera/calibration", fx.camera_calibration(K, cam.width, cam.height, 0, "camera"), 0)
+        out = ExploreWriter(w, cfg.image_format)
+        out.calibration(renderer.K, cam.width, cam.height)
         if cfg.mode == "goals":
             dcfg = DriveConfig(num_frames=cfg.db_size, seed=cfg.seed, min_goal_m=cfg.goal_min_m,
                                max_goal_m=cfg.goal_max_m)
@@ -143,23 +132,11 @@ def explore_stage(ctx: StageContext, cfg: ExploreStageConfig) -> None:
             frames = explore(scene, renderer, robot, grid,
                              ExploreConfig(db_size=cfg.db_size, seed=cfg.seed, initial_spin=cfg.initial_spin))
         for fr in frames:
-            t = seconds_to_ns(fr.t)
             if fr.index == 0 and not np.isfinite(fr.depth[: fr.depth.shape[0] // 2]).any():
                 ctx.log(f"warning: scene {scene.name}: no wall in the first frame (nothing above the horizon is "
                         "hit: the camera is above the scene; for a mesh check scene.up_axis / scene.floor_z)")
-            w.write("/camera/image", fx.compressed_image(encode(fr.rgb), cfg.image_format, t, "camera"), t)
-            if cfg.depth:
-                w.write("/camera/depth", fx.raw_depth(fr.depth, t, "camera"), t)
-            w.write("/tf", fx.frame_transform(fr.T_world_cam, t, "world", "camera"), t)
-            ox, oy, oyaw = fr.odom
-            w.write("/odom", Odometry(timestamp=timestamp(t), frame_id="odom", body_frame_id="base_link",
-                                      pose=fx.pose_in_frame(pose2d_to_matrix(ox, oy, oyaw), t, "odom").pose,
-                                      linear_velocity=Vector3(x=fr.cmd[0]), angular_velocity=Vector3(z=fr.cmd[1])), t)
-            gx, gy, gyaw = fr.pose_gt
-            w.write("/robot", pb.RobotState(timestamp=timestamp(t), step=fr.index,
-                                            pose_gt=pb.Pose2D(x=gx, y=gy, yaw=gyaw),
-                                            odom=pb.Pose2D(x=ox, y=oy, yaw=oyaw), v=fr.cmd[0], w=fr.cmd[1],
-                                            segment=fr.segment), t)
+            out.frame(seconds_to_ns(fr.t), fr.index, fr.rgb, fr.T_world_cam, fr.odom, fr.pose_gt, fr.cmd[0],
+                      fr.cmd[1], segment=fr.segment, depth=fr.depth if cfg.depth else None)
             advance()
 
 
@@ -167,7 +144,7 @@ def _ingest(ctx: StageContext, cfg: ExploreStageConfig) -> None:
     """The explore artefact of a recorded log (see the module docstring)."""
     from pipeline.geometry import camera_pose
     from pipeline.ingest import LogConfig, read_log
-    from pipeline.stages.common import resize_rgb, same_aspect
+    from pipeline.io.images import resize_rgb, same_aspect
 
     lcfg = LogConfig(image_topic=cfg.log_image_topic, camera_info_topic=cfg.log_camera_info_topic,
                      odom_topic=cfg.log_odom_topic, odom_frame=cfg.log_odom_frame, base_frame=cfg.log_base_frame,
@@ -181,16 +158,16 @@ def _ingest(ctx: StageContext, cfg: ExploreStageConfig) -> None:
     K = np.diag([sx, sy, 1.0]) @ intr.K
     for note in log.notes:
         ctx.log(f"log: {note}")
-    encode = fx.encode_png if cfg.image_format == "png" else fx.encode_jpeg
     n = len(log.rgb)
     with ctx.writer() as w, ctx.progress(n, "ingest") as advance:
-        w.add_metadata("gsplatvnm.log", {
+        out = ExploreWriter(w, cfg.image_format)
+        w.add_metadata(LOG_METADATA, {
             "path": str(cfg.log), "kind": log.kind, "image_topic": log.image_topic,
             "camera_info_topic": log.camera_info_topic, "odom_topic": log.odom_topic, "frames": str(n),
             "source_size": f"{intr.width}x{intr.height}",
             "camera_mount": "tf" if log.T_base_cam is not None else f"level at cam_height={cfg.cam_height}",
             "ground_truth": "none: pose_gt and /tf are the log's odometry", "notes": " | ".join(log.notes)})
-        w.write("/camera/calibration", fx.camera_calibration(K, cfg.width, cfg.height, 0, "camera"), 0)
+        out.calibration(K, cfg.width, cfg.height)
         t0 = int(log.t_ns[0])
         prev = None
         for i in range(n):
@@ -201,47 +178,12 @@ def _ingest(ctx: StageContext, cfg: ExploreStageConfig) -> None:
             else:
                 T = camera_pose(x, y, yaw, cfg.cam_height)
             rgb = resize_rgb(log.rgb[i], cfg.width, cfg.height)
-            w.write("/camera/image", fx.compressed_image(encode(rgb), cfg.image_format, t, "camera"), t)
-            w.write("/tf", fx.frame_transform(T, t, "world", "camera"), t)
             dt = 0.0 if prev is None else (t - prev[0]) * 1e-9
             v = 0.0 if prev is None or dt <= 0 else float(np.hypot(x - prev[1], y - prev[2]) / dt)
             wz = 0.0 if prev is None or dt <= 0 else float(np.angle(np.exp(1j * (yaw - prev[3]))) / dt)
             prev = (t, x, y, yaw)
-            w.write("/odom", Odometry(timestamp=timestamp(t), frame_id="odom", body_frame_id="base_link",
-                                      pose=fx.pose_in_frame(pose2d_to_matrix(x, y, yaw), t, "odom").pose,
-                                      linear_velocity=Vector3(x=v), angular_velocity=Vector3(z=wz)), t)
-            w.write("/robot", pb.RobotState(timestamp=timestamp(t), step=i, pose_gt=pb.Pose2D(x=x, y=y, yaw=yaw),
-                                            odom=pb.Pose2D(x=x, y=y, yaw=yaw), v=v, w=wz, segment=0), t)
+            out.frame(t, i, rgb, T, (x, y, yaw), (x, y, yaw), v, wz)
             advance()
     ctx.log(f"log {cfg.log} ({log.kind}): {n} frames from '{log.image_topic}', intrinsics from "
             f"'{log.camera_info_topic}', odometry from '{log.odom_topic}'")
 
-
-def read_explore(reader, with_images: bool = True):  # type: ignore[no-untyped-def]
-    """Decode an explore artefact: images (N,H,W,3) uint8, T_world_cam (N,4,4), odom (N,3), pose_gt (N,3), K.
-
-    Returns:
-        dict with keys ``rgb`` (or None), ``T_world_cam``, ``odom``, ``pose_gt``, ``segment`` (N,) (the
-        continuous-motion segment of each frame), ``t_ns``, ``K``, ``width``, ``height``.
-    """
-    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
-    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
-
-    cal = reader.first("/camera/calibration", CameraCalibration)
-    tfs = reader.read_all("/tf", FrameTransform)
-    states = reader.read_all("/robot", pb.RobotState)
-    rgb = None
-    if with_images:
-        rgb = np.stack([fx.decode_image(m, f"{reader.path}: topic '/camera/image'")
-                        for _, m in reader.messages("/camera/image")])
-    return {
-        "rgb": rgb,
-        "T_world_cam": np.stack([fx.frame_transform_to_matrix(m) for m in tfs]),
-        "odom": np.array([[s.odom.x, s.odom.y, s.odom.yaw] for s in states]),
-        "pose_gt": np.array([[s.pose_gt.x, s.pose_gt.y, s.pose_gt.yaw] for s in states]),
-        "segment": np.array([s.segment for s in states], dtype=np.int64),
-        "t_ns": np.array([timestamp_ns(m.timestamp) for m in tfs], dtype=np.int64),
-        "K": fx.calibration_to_K(cal),
-        "width": int(cal.width),
-        "height": int(cal.height),
-    }

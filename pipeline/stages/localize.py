@@ -8,96 +8,23 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
+from pipeline.artefacts import episodes as episodes_art
+from pipeline.artefacts.explore import read_explore
+from pipeline.artefacts.localize import TOPICS
+from pipeline.artefacts.scene import scene_name, success_radius
+from pipeline.artefacts.sfm import world_from_splat
+from pipeline.artefacts.splat import pose_searcher
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
-from pipeline.geometry import matrix_to_pose2d
+from pipeline.geometry import matrix_to_pose2d, to_metric
 from pipeline.io import messages as fx
-from pipeline.io.mcap_io import McapReader, timestamp, timestamp_ns
+from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.common import resize_rgb
-from pipeline.stages.splat import load_splat, to_metric
-
-LOCALIZE_TOPICS = {"/localize/estimates": "gsplatvnm.PoseEstimate"}
-
-
-@dataclass(frozen=True)
-class SplatCamera:
-    """Renders planar poses from a splat with the DB cameras' mean height and attitude."""
-
-    rig: Any  # pipeline.nav.camera.CameraRig
-    K: NDArray[np.float64]
-    width: int
-    height: int
-    backend: str = "auto"
-
-    def render(self, model: Any, poses: NDArray[np.float64], batch: int = 8) -> NDArray[np.uint8]:
-        """(B, H, W, 3) uint8 renders of planar poses (B, 3) in the splat frame."""
-        from pipeline.splat.model import render
-
-        act = model.activated() if hasattr(model, "activated") else model
-        q = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-        out = []
-        for i in range(0, len(q), batch):
-            vm = self.rig.viewmats(q[i:i + batch]).astype(np.float32)
-            rgb, _ = render(act, vm, self.K.astype(np.float32), self.width, self.height, backend=self.backend)
-            rgb = rgb.reshape(-1, self.height, self.width, 3)
-            out.append((rgb.clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8))
-        return np.concatenate(out) if out else np.zeros((0, self.height, self.width, 3), np.uint8)
-
-
-def splat_cameras(reader: McapReader) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """Timestamps (N,) and poses (N, 4, 4) ``T_splat_cam`` of the splat's training (DB) cameras."""
-    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
-
-    msgs = reader.read_all("/splat/cameras", PoseInFrame)
-    t = np.array([timestamp_ns(m.timestamp) for m in msgs], dtype=np.int64)
-    return t, np.stack([fx.pose_to_matrix(m.pose) for m in msgs])
-
-
-def splat_camera(reader: McapReader, cfg: Any = None, scale: float = 1.0, width: int | None = None) -> SplatCamera:
-    """The :class:`SplatCamera` of a splat artefact: its training intrinsics, rescaled by ``scale`` or to an
-    image ``width`` (same aspect ratio)."""
-    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
-
-    from pipeline.nav.camera import CameraRig
-
-    _, T = splat_cameras(reader)
-    cal = reader.first("/camera/calibration", CameraCalibration)
-    K = fx.calibration_to_K(cal)
-    if width is not None:
-        scale = width / cal.width
-    W, H = max(8, round(cal.width * scale)), max(8, round(cal.height * scale))
-    K[0] *= W / cal.width
-    K[1] *= H / cal.height
-    backend = getattr(cfg, "backend", "auto") if cfg is not None else "auto"
-    return SplatCamera(rig=CameraRig.from_training_cameras(T), K=K, width=W, height=H, backend=backend)
-
-
-def world_from_splat(sfm_reader: McapReader) -> NDArray[np.float64]:
-    """Similarity (4, 4) from the splat's metric frame to the simulator's world, fitted to ground truth.
-
-    For evaluation only (PE-SR, pose errors): the navigation itself never sees it.
-    """
-    from pipeline.stages.sfm import read_sfm
-
-    sf = read_sfm(sfm_reader)
-    return sf["gt_sim3"] @ np.linalg.inv(sf["sim3"])
-
-
-def ellipsoids(model: Any, confidence_scale: float, opacity_min: float) -> Any:
-    from pipeline.nav.ellipsoid import EllipsoidConfig, EllipsoidSet
-
-    return EllipsoidSet.from_gaussians(
-        model.means.detach().numpy().astype(np.float64), model.quats.detach().numpy().astype(np.float64),
-        np.exp(model.log_scales.detach().numpy().astype(np.float64)),
-        1.0 / (1.0 + np.exp(-model.opacity_logits.detach().numpy().astype(np.float64))),
-        EllipsoidConfig(confidence_scale=confidence_scale, opacity_min=opacity_min))
 
 
 @dataclass(frozen=True)
@@ -160,16 +87,6 @@ class LocalizeConfig:
             raise ConfigError("localize.metric=lpips needs localize.lpips_trunk and localize.lpips_lin files")
 
 
-def _metric(cfg: LocalizeConfig) -> Any:
-    from pipeline.nav.perceptual import EfficientNetPerceptual, LpipsAlex, SsimDistance
-
-    if cfg.metric == "lpips":
-        return LpipsAlex.from_files(cfg.lpips_trunk, cfg.lpips_lin)
-    if cfg.metric == "ssim":
-        return SsimDistance()
-    return EfficientNetPerceptual()
-
-
 def _external(cfg: LocalizeConfig) -> dict[str, str]:
     from pipeline.core.hashing import sha256_file
 
@@ -188,25 +105,24 @@ def _external(cfg: LocalizeConfig) -> dict[str, str]:
 @stage("localize", config=LocalizeConfig,
        deps=lambda cfg: {"splat": Dep("splat"), "episodes": Dep("episodes"), "explore": Dep("explore"),
                          "sfm": Dep("sfm"), **({} if cfg.log else {"scene": Dep("scene")})},
-       topics=LOCALIZE_TOPICS, code=("pipeline.nav", "pipeline.splat"), libs=("numpy", "torch", "optuna", "numba"),
+       topics=TOPICS, code=("pipeline.nav", "pipeline.splat"), libs=("numpy", "torch", "optuna", "numba"),
        external=_external, description="start/goal pose search in the splat (perceptual loss + collision, TPE)")
 def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
-    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-
     from pipeline.nav.posesearch import pose_error
-    from pipeline.stages.explore import read_explore
 
     with ctx.open_input("sfm") as r:
         W_from_S = world_from_splat(r)
     with ctx.open_input("explore") as r:
         ex = read_explore(r)
     with ctx.open_input("episodes") as r:
-        episodes = r.read_all("/episodes", pb.Episode)
-        images = {role: {int(m.frame_id.split("/")[1]): fx.decode_image(m, f"{r.path}: topic '/episodes/{role}_image'")
-                         for m in r.read_all(f"/episodes/{role}_image", CompressedImage)}
-                  for role in ("start", "goal")}
-    radius = success_radius(ctx, cfg.success_radius)
-    queries = [(ep, role) for ep in episodes for role in ("start", "goal")]
+        episodes = episodes_art.read_episodes(r)
+        images = {role: episodes_art.read_images(r, role) for role in episodes_art.ROLES}
+    env = None
+    if "scene" in ctx.inputs:
+        with ctx.open_input("scene") as r:
+            env = scene_name(r)
+    radius = success_radius(env, cfg.success_radius)
+    queries = [(ep, role) for ep in episodes for role in episodes_art.ROLES]
     with ctx.open_input("splat") as r:
         searcher = pose_searcher(r, ex, cfg, coarse=bool(queries))
     if searcher.bank is not None:
@@ -235,99 +151,3 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
                                                             f"episode/{ep.index}/{role}"), t)
             advance()
     ctx.record_timing("search_s_per_query", t_total / max(1, len(queries)))
-
-
-@dataclass
-class PoseSearcher:
-    """The pose search over one splat, set up once for any number of query images: the fine and coarse
-    renderers, the perceptual metrics, the DB descriptors (retrieval seeds), the collision test and the coarse
-    lattice (:func:`pipeline.nav.posesearch.build_coarse_bank`). Used by ``localize`` for the episodes' start
-    and goal images and by the ``gsplatvnm-replan`` rollouts to re-localise the robot's current view."""
-
-    cam: SplatCamera
-    coarse_cam: SplatCamera
-    act: Any  # the activated splat
-    metric: Any
-    desc_model: Any
-    coarse_metric: Any
-    collide: Any
-    db_poses: NDArray[np.float64]
-    db_desc: NDArray[np.float64]
-    scfg: Any  # PoseSearchConfig
-    batch_size: int
-    bank: Any = None  # CoarseBank | None
-    bank_seconds: float = 0.0
-
-    def search(self, rgb: NDArray[np.uint8], seed: int | None = None) -> Any:
-        """The :class:`pipeline.nav.posesearch.PoseEstimate` (splat frame) of one (H, W, 3) image, searched
-        with the localize settings (``seed`` replaces their sampler seed)."""
-        from dataclasses import replace
-
-        from pipeline.nav.posesearch import search_pose
-
-        target = resize_rgb(rgb, self.cam.width, self.cam.height)
-        scfg = self.scfg if seed is None else replace(self.scfg, seed=int(seed))
-        return search_pose(target, lambda q: self.cam.render(self.act, q, self.batch_size), self.collide,
-                           self.db_poses, self.db_desc, scfg, metric=self.metric, descriptor_model=self.desc_model,
-                           coarse_render_fn=self._coarse_render, coarse_metric=self.coarse_metric,
-                           coarse_bank=self.bank)
-
-    def _coarse_render(self, q: NDArray[np.float64]) -> NDArray[np.uint8]:
-        return self.coarse_cam.render(self.act, q, 2 * self.batch_size)
-
-
-def pose_searcher(splat: McapReader, explore: dict[str, Any], cfg: LocalizeConfig, coarse: bool = True) -> PoseSearcher:
-    """Set up the pose search of ``cfg`` over a splat artefact and its exploration DB.
-
-    Args:
-        splat: the open splat artefact.
-        explore: :func:`pipeline.stages.explore.read_explore` of the DB the splat was trained on.
-        cfg: the localize settings.
-        coarse: build the coarse lattice now (when ``cfg.grid_spacing`` > 0).
-    """
-    from pipeline.nav.perceptual import EfficientNetPerceptual, PerceptualConfig
-    from pipeline.nav.posesearch import PoseSearchConfig, build_coarse_bank, make_collision_fn
-
-    model = load_splat(splat)
-    cam = splat_camera(splat, cfg, cfg.render_scale)
-    coarse_cam = splat_camera(splat, cfg, cfg.coarse_scale)
-    t_db, T_db = splat_cameras(splat)
-    metric = _metric(cfg)
-    idx = {int(t): i for i, t in enumerate(explore["t_ns"])}
-    db_rgb = np.stack([resize_rgb(explore["rgb"][idx[int(t)]], cam.width, cam.height) for t in t_db])
-    db_poses = np.array([matrix_to_pose2d(T) for T in T_db])
-    desc_model = metric if isinstance(metric, EfficientNetPerceptual) else EfficientNetPerceptual()
-    db_desc = np.concatenate([desc_model.descriptor(db_rgb[i:i + 16]) for i in range(0, len(db_rgb), 16)])
-    ells = ellipsoids(model, cfg.confidence_scale, cfg.opacity_min)
-    collide = make_collision_fn(ells.in_band(0.1, 1.2), cam.rig.height, cfg.robot_radius)
-    scfg = PoseSearchConfig(n_trials=cfg.n_trials, batch_size=cfg.batch_size, seed=cfg.seed, n_seeds=cfg.n_seeds,
-                            refine_fraction=cfg.refine_fraction, grid_spacing=cfg.grid_spacing,
-                            grid_yaws=cfg.grid_yaws, grid_keep=cfg.grid_keep)
-    coarse_metric = EfficientNetPerceptual(PerceptualConfig(size=(cfg.coarse_height, cfg.coarse_width)))
-    out = PoseSearcher(cam=cam, coarse_cam=coarse_cam, act=model.activated(), metric=metric, desc_model=desc_model,
-                       coarse_metric=coarse_metric, collide=collide, db_poses=db_poses, db_desc=db_desc, scfg=scfg,
-                       batch_size=cfg.batch_size)
-    if coarse and cfg.grid_spacing > 0:  # the coarse lattice is the same for every query: render it once
-        t0 = time.perf_counter()
-        out.bank = build_coarse_bank(out._coarse_render, coarse_metric, collide, db_poses, scfg)
-        out.bank_seconds = time.perf_counter() - t0
-    return out
-
-
-def scene_name(ctx: StageContext) -> str:
-    """The name of the stage's ``scene`` input (``large`` gets the 1 m success radius)."""
-    with ctx.open_input("scene") as r:
-        return str(r.first("/scene/info", pb.SceneInfo).name)
-
-
-def success_radius(ctx: StageContext, configured: float | None) -> float:
-    """The configured success radius, or the paper's: 1.0 m on ``large``, else 0.5 m (0.5 m without a scene)."""
-    if configured is not None:
-        return configured
-    return 1.0 if "scene" in ctx.inputs and scene_name(ctx) == "large" else 0.5
-
-
-def read_estimates(reader: McapReader) -> dict[tuple[int, str], Any]:
-    """``{(episode, role): PoseEstimate message}``."""
-    return {(m.episode, m.role): m for m in reader.read_all("/localize/estimates", pb.PoseEstimate)}
-

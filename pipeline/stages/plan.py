@@ -3,21 +3,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from pipeline.artefacts.localize import read_estimates
+from pipeline.artefacts.plan import TOPICS, clearance_map, planner_config
+from pipeline.artefacts.splat import FRAME as SPLAT_FRAME
+from pipeline.artefacts.splat import load_splat, splat_cameras
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
-from pipeline.geometry import matrix_to_pose2d
 from pipeline.io import messages as fx
-from pipeline.io.mcap_io import McapReader, timestamp
+from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.localize import ellipsoids, read_estimates, splat_cameras
-from pipeline.stages.splat import SPLAT_FRAME, load_splat
-
-PLAN_TOPICS = {"/plan/paths": "gsplatvnm.Plan", "/plan/occupancy": "foxglove.Grid"}
 
 
 @dataclass(frozen=True)
@@ -53,15 +50,8 @@ class PlanConfig:
         check_range("plan", "band_high", self.band_high, self.band_low, 10.0)
 
 
-@dataclass(frozen=True)
-class PlannedPath:
-    poses: NDArray[np.float64]
-    ok: bool
-    reason: str
-
-
 @stage("plan", config=PlanConfig, deps=lambda cfg: {"localize": Dep("localize"), "splat": Dep("splat")},
-       topics=PLAN_TOPICS, code=("pipeline.nav",), libs=("numpy", "scipy"),
+       topics=TOPICS, code=("pipeline.nav",), libs=("numpy", "scipy"),
        description="collision-aware A* in the splat between the estimated start and goal")
 def plan_stage(ctx: StageContext, cfg: PlanConfig) -> None:
     from pipeline.nav.astar import plan_path
@@ -93,43 +83,3 @@ def plan_stage(ctx: StageContext, cfg: PlanConfig) -> None:
                 timestamp=timestamp(t), episode=e, ok=True, method="astar", length_m=float(p.length),
                 poses=[pb.Pose2D(x=float(x), y=float(y), yaw=float(a)) for x, y, a in p.poses]), t)
     ctx.log(f"{n_ok}/{len(episodes)} episodes planned on a {grid.nx}x{grid.ny} grid")
-
-
-def clearance_map(model: Any, T_db: NDArray[np.float64], extra_xy: list[tuple[float, float]], cfg: PlanConfig) -> Any:
-    """The splat's clearance map (SAFER-Splat ellipsoids in the robot's height band, inflated by its radius)
-    over the DB cameras' bounding box and ``extra_xy`` (the pose estimates), grown by ``cfg.margin``.
-
-    Args:
-        model: the splat.
-        T_db: (N, 4, 4) its training (DB) cameras ``T_splat_cam``.
-        extra_xy: more points (splat frame) the grid must cover.
-        cfg: the plan settings.
-
-    Returns:
-        A :class:`pipeline.nav.clearance.ClearanceMap`.
-    """
-    from pipeline.nav.clearance import ClearanceConfig, GridSpec, build_clearance_map
-
-    xy = np.array([matrix_to_pose2d(T)[:2] for T in T_db])
-    pts = np.concatenate([xy, np.asarray(extra_xy, dtype=np.float64).reshape(-1, 2)])
-    lo, hi = pts.min(axis=0) - cfg.margin, pts.max(axis=0) + cfg.margin
-    grid = GridSpec.from_bounds(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), cfg.resolution)
-    return build_clearance_map(ellipsoids(model, cfg.confidence_scale, cfg.opacity_min), grid,
-                               ClearanceConfig(z_min=cfg.band_low, z_max=cfg.band_high,
-                                               robot_radius=cfg.robot_radius))
-
-
-def planner_config(cfg: PlanConfig) -> Any:
-    """The A* settings (:class:`pipeline.nav.astar.PlannerConfig`) of ``cfg``."""
-    from pipeline.nav.astar import PlannerConfig
-
-    return PlannerConfig(proximity_weight=cfg.proximity_weight, proximity_margin=cfg.proximity_margin,
-                         spacing=cfg.spacing, snap_radius=cfg.snap_radius)
-
-
-def read_plans(reader: McapReader) -> dict[int, PlannedPath]:
-    out = {}
-    for m in reader.read_all("/plan/paths", pb.Plan):
-        poses = np.array([[q.x, q.y, q.yaw] for q in m.poses], dtype=np.float64).reshape(-1, 3)
-        out[m.episode] = PlannedPath(poses=poses, ok=m.ok, reason=m.reason)
-    return out

@@ -33,29 +33,25 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.artefacts import episodes as episodes_art
+from pipeline.artefacts import targets as targets_art
+from pipeline.artefacts.rollout import METADATA, TOPICS
+from pipeline.artefacts.scene import load_scene, scene_name, success_radius
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapWriter, seconds_to_ns, timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.common import CameraFields, load_scene, scene_grid
-from pipeline.stages.targets import METHOD
+from pipeline.methods import get_method
+from pipeline.stages.common import CameraFields, scene_grid
 
 if TYPE_CHECKING:
+    from pipeline.artefacts.targets import TargetSequence
+    from pipeline.artefacts.vnm import LoadedVnm
     from pipeline.nav.replan import ReplanConfig, Replanner
     from pipeline.sim.occupancy import OccupancyGrid
     from pipeline.sim.render import Renderer
-    from pipeline.stages.targets import TargetSequence
-    from pipeline.stages.vnm import LoadedVnm
-
-ROLLOUT_TOPICS = {
-    "/rollout/outcome": "gsplatvnm.RolloutOutcome",
-    "/rollout/summary": "gsplatvnm.Scalars",
-}
-ROLLOUT_METADATA = "gsplatvnm.rollout"
-LARGE_ENV_RADIUS = 1.0  # paper: 1.0 m on skokloster-castle (our `large`), 0.5 m elsewhere
-DEFAULT_RADIUS = 0.5
 
 
 @dataclass(frozen=True)
@@ -107,7 +103,7 @@ class RolloutConfig(CameraFields):
         rounding) but not on the other episodes; 1 runs them one by one. ``tools/bench_vnm.py --lanes``.
     """
 
-    method: METHOD = "gsplatvnm"
+    method: str = "gsplatvnm"
     replan_patience: int = 60
     replan_max: int = 3
     advance_min_m: float = 0.0
@@ -138,6 +134,7 @@ class RolloutConfig(CameraFields):
     lanes: int = 8
 
     def __post_init__(self) -> None:
+        get_method(self.method)  # raises, naming the known methods
         check_range("rollout", "lanes", self.lanes, 1, 1024)
         check_range("rollout", "replan_patience", self.replan_patience, 0, 1_000_000)
         check_range("rollout", "replan_max", self.replan_max, 0, 1000)
@@ -157,13 +154,6 @@ class RolloutConfig(CameraFields):
         check_range("rollout", "mppi_lambda", self.mppi_lambda, 1e-9, 1e9)
         if self.crop_aspect is not None:
             check_range("rollout", "crop_aspect", self.crop_aspect, 0.1, 10.0)
-
-
-def success_radius_for(env_name: str, configured: float | None) -> float:
-    """The success radius: the configured one, else 1.0 m on ``large`` and 0.5 m elsewhere (paper)."""
-    if configured is not None:
-        return float(configured)
-    return LARGE_ENV_RADIUS if env_name == "large" else DEFAULT_RADIUS
 
 
 def spl(success: bool, geodesic: float, path_length: float) -> float:
@@ -470,30 +460,25 @@ def run_episodes(
 
 def _deps(cfg: RolloutConfig) -> dict[str, Dep]:
     deps = {"scene": Dep("scene"), "episodes": Dep("episodes"), "targets": Dep("targets"), "vnm": Dep("vnm")}
-    if cfg.method == "gsplatvnm-replan":
+    if get_method(cfg.method).replans:
         deps.update({name: Dep(name) for name in ("splat", "explore", "localize", "plan", "sfm")})
     return deps
 
 
 def _recovery(ctx: StageContext, cfg: RolloutConfig, targets: Mapping[int, TargetSequence]) -> Recovery:
     """The gsplatvnm-replan recovery over this rollout's splat, with the localize and plan stages' settings."""
-    from pipeline.geometry import matrix_to_pose2d
+    from pipeline.artefacts import recorded_config
+    from pipeline.artefacts.explore import read_explore
+    from pipeline.artefacts.localize import read_estimates
+    from pipeline.artefacts.plan import clearance_map, planner_config
+    from pipeline.artefacts.sfm import world_from_splat
+    from pipeline.artefacts.splat import load_splat, pose_searcher, splat_camera, splat_cameras
+    from pipeline.geometry import matrix_to_pose2d, to_metric
     from pipeline.nav.astar import plan_path
     from pipeline.nav.replan import ReplanConfig, Replanner
-    from pipeline.stages.explore import read_explore
-    from pipeline.stages.localize import (
-        LocalizeConfig,
-        pose_searcher,
-        read_estimates,
-        splat_camera,
-        splat_cameras,
-        world_from_splat,
-    )
-    from pipeline.stages.plan import PlanConfig, clearance_map, planner_config
-    from pipeline.stages.splat import load_splat, to_metric
 
-    lcfg = LocalizeConfig(**ctx.input("localize").manifest["components"]["config"])
-    plcfg = PlanConfig(**ctx.input("plan").manifest["components"]["config"])
+    lcfg = recorded_config(ctx.input("localize"))  # the localize and plan stages' own settings
+    plcfg = recorded_config(ctx.input("plan"))
     with ctx.open_input("explore") as r:
         ex = read_explore(r)
     with ctx.open_input("localize") as r:
@@ -502,7 +487,7 @@ def _recovery(ctx: StageContext, cfg: RolloutConfig, targets: Mapping[int, Targe
         searcher = pose_searcher(r, ex, lcfg)
         model = load_splat(r)
         _, T_db = splat_cameras(r)
-        cam = splat_camera(r, cfg, width=cfg.width)  # the targets stage's camera (the robot's resolution)
+        cam = splat_camera(r, width=cfg.width)  # the targets stage's camera (the robot's resolution)
     with ctx.open_input("sfm") as r:
         W_from_S = world_from_splat(r)
     cmap = clearance_map(model, T_db, [(m.estimate.x, m.estimate.y) for m in est.values()], plcfg)
@@ -523,34 +508,33 @@ def _recovery(ctx: StageContext, cfg: RolloutConfig, targets: Mapping[int, Targe
     return Recovery(replanner, ReplanConfig(patience=cfg.replan_patience, max_replans=cfg.replan_max), to_world)
 
 
-@stage("rollout", config=RolloutConfig, deps=_deps, topics=ROLLOUT_TOPICS,
+@stage("rollout", config=RolloutConfig, deps=_deps, topics=TOPICS,
        code=("pipeline.vnm", "pipeline.sim"), libs=("numpy", "torch", "open3d", "pillow"),
        description="closed-loop NoMaD + MPPI rollouts in the simulator following the target sequences")
 def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
+    from pipeline.artefacts.vnm import load_vnm
     from pipeline.sim.render import Renderer
-    from pipeline.stages.targets import read_targets
-    from pipeline.stages.vnm import load_vnm
     from pipeline.vnm.threads import single_thread
 
     scene = load_scene(ctx.input("scene"))
     with ctx.input("scene").open() as r:
-        env_name = r.first("/scene/info", pb.SceneInfo).name
+        env_name = scene_name(r)
     with ctx.open_input("episodes") as r:
-        episodes = r.read_all("/episodes", pb.Episode)
+        episodes = episodes_art.read_episodes(r)
     with ctx.open_input("targets") as r:
-        targets = read_targets(r)
-    method = str(ctx.input("targets").manifest.get("components", {}).get("config", {}).get("method", ""))
+        targets = targets_art.read_targets(r)
+        method = targets_art.read_info(r).method
     if method != cfg.method:
         raise ConfigError(f"rollout.method: {cfg.method!r}, but the targets are {method!r}'s: set the global "
                           f"`method` (-p method={method}) so that both agree")
     vnm = load_vnm(ctx.input("vnm"))
     grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
     renderer = Renderer(scene, cfg.camera())
-    radius = success_radius_for(env_name, cfg.success_radius)
-    if cfg.localization == "truth" and method not in ("oracle", "splat-oracle"):
+    radius = success_radius(env_name, cfg.success_radius)
+    if cfg.localization == "truth" and not get_method(method).world_targets:
         raise ConfigError(f"rollout.localization=truth: needs targets at world poses (method oracle or "
                           f"splat-oracle), not {method}")
-    recovery = _recovery(ctx, cfg, targets) if cfg.method == "gsplatvnm-replan" else None
+    recovery = _recovery(ctx, cfg, targets) if get_method(method).replans else None
     with single_thread(), ctx.writer() as w, ctx.progress(len(episodes), f"rollout ({method or 'targets'})") as advance:
         w.write("/camera/calibration",
                 fx.camera_calibration(renderer.K, cfg.width, cfg.height, 0, "camera"), 0)
@@ -568,7 +552,7 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
         # Wall-clock times stay out of the artefact (deterministic outputs); they go to the log.
         control_ms = float(np.mean([r.control_ms for r in ran])) if ran else 0.0
         w.write("/rollout/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=summary), 0)
-        w.add_metadata(ROLLOUT_METADATA, {"env": env_name, "method": method, "success_radius_m": radius,
+        w.add_metadata(METADATA, {"env": env_name, "method": method, "success_radius_m": radius,
                                           "success_rule": cfg.success_rule,
                                           "metres_per_unit": vnm.metres_per_unit, **summary})
     ctx.log(f"{env_name}/{method}: SR {summary['success_rate']:.2f}, SPL {summary['spl']:.2f} over "
@@ -576,7 +560,3 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
     if recovery is not None:
         ctx.log(f"{recovery.count} re-plans, {recovery.seconds / max(1, recovery.count):.1f} s each")
 
-
-def read_outcomes(reader: Any) -> list[Any]:
-    """The RolloutOutcome messages of a rollout artefact, in episode order."""
-    return sorted(reader.read_all("/rollout/outcome", pb.RolloutOutcome), key=lambda o: o.episode)

@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+from pipeline.artefacts.scene import FILES, TOPICS
 from pipeline.config import check_range
 from pipeline.core.stage import StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.common import SCENE_FILES, SCENE_TOPICS, env_file_digest, is_mesh_path, scene_grid
+from pipeline.stages.common import env_file_digest, is_mesh_path, scene_grid
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ class SceneConfig:
 MESH_SCENE_MAX_TRIANGLES = 200_000
 
 
-@stage("scene", config=SceneConfig, topics=SCENE_TOPICS, code=("pipeline.sim",), libs=("numpy", "open3d"),
+@stage("scene", config=SceneConfig, topics=TOPICS, code=("pipeline.sim",), libs=("numpy", "open3d"),
        external=lambda cfg: env_file_digest(cfg.env),
        description="build the scene (mesh + texture sidecars), its occupancy grid and metadata")
 def scene_stage(ctx: StageContext, cfg: SceneConfig) -> None:
@@ -82,7 +83,7 @@ def scene_stage(ctx: StageContext, cfg: SceneConfig) -> None:
     )
     with ctx.writer() as w:
         for p in paths:
-            assert p.name in SCENE_FILES
+            assert p.name in FILES
             media = {"ply": "application/x-ply", "png": "image/png", "json": "application/json"}[p.suffix[1:]]
             w.add_sidecar(p.name, p, media)
         w.write("/scene/info", info, 0)

@@ -9,21 +9,14 @@ from typing import Literal
 
 import numpy as np
 
+from pipeline.artefacts.explore import is_log, read_explore
+from pipeline.artefacts.sfm import COLMAP_FILES, TOPICS
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.io import messages as fx
-from pipeline.io.mcap_io import timestamp, timestamp_ns
+from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.explore import read_explore
-
-SFM_TOPICS = {
-    "/sfm/poses": "foxglove.PoseInFrame",
-    "/sfm/points": "foxglove.PointCloud",
-    "/camera/calibration": "foxglove.CameraCalibration",
-    "/sfm/stats": "gsplatvnm.SfmStats",
-}
-COLMAP_FILES = ("cameras.bin", "images.bin", "points3D.bin")
 
 
 @dataclass(frozen=True)
@@ -58,7 +51,7 @@ class SfmStageConfig:
         check_range("sfm", "min_registered_fraction", self.min_registered_fraction, 0.0, 1.0)
 
 
-@stage("sfm", config=SfmStageConfig, deps=lambda cfg: {"explore": Dep("explore")}, topics=SFM_TOPICS,
+@stage("sfm", config=SfmStageConfig, deps=lambda cfg: {"explore": Dep("explore")}, topics=TOPICS,
        code=("pipeline.sfm",), libs=("numpy", "pycolmap"),
        resources=lambda cfg: {"num_cpus": cfg.num_threads if cfg.num_threads > 0 else 2, "memory": 2 * 2**30},
        description="pycolmap SfM: poses, sparse points, Sim(3) to metres from odometry, quality gates")
@@ -70,8 +63,8 @@ def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
     with ctx.open_input("explore") as r:
         ex = read_explore(r)
         # a recorded log has no ground truth: its "truth" is the robot's odometry
-        reference = "odometry" if "gsplatvnm.log" in r.metadata() else "truth"
-    rgb, T_gt, odom, t_ns = ex["rgb"], ex["T_world_cam"], ex["odom"], ex["t_ns"]
+        reference = "odometry" if is_log(r) else "truth"
+    rgb, T_gt, odom, t_ns = ex.images, ex.T_world_cam, ex.odom, ex.t_ns
     names = [f"{i:05d}" for i in range(len(rgb))]
     try:
         scfg = SfmConfig(camera_model=cfg.camera_model, pairing=cfg.pairing, mapper=cfg.mapper,
@@ -89,7 +82,7 @@ def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
                 seen.add(step)
                 advance()
 
-        res = run_sfm(list(rgb), names, ex["K"], odom, scfg, Path(tmp), on_progress=on_progress)
+        res = run_sfm(list(rgb), names, ex.K, odom, scfg, Path(tmp), on_progress=on_progress)
         for f in COLMAP_FILES:
             dst = ctx.path(f"colmap/{f}")
             dst.write_bytes((res.model_dir / f).read_bytes())
@@ -134,21 +127,3 @@ def _camera_K(model: str, params: tuple[float, ...]) -> np.ndarray:
         fy_ = params[0] if model == "SIMPLE_RADIAL" else params[1]
     return np.array([[fx_, 0.0, cx], [0.0, fy_, cy], [0.0, 0.0, 1.0]])
 
-
-def read_sfm(reader) -> dict:  # type: ignore[no-untyped-def, type-arg]
-    """Decode an sfm artefact: poses (t_ns -> T_sfm_cam), points, K, the metric_from_sfm Sim(3) (4x4, from
-    odometry) and the world_from_sfm Sim(3) fitted to ground truth (``gt_sim3``, for evaluation only)."""
-    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
-    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
-    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
-
-    stats = reader.first("/sfm/stats", pb.SfmStats)
-    poses = {timestamp_ns(m.timestamp): fx.pose_to_matrix(m.pose)
-             for m in reader.read_all("/sfm/poses", PoseInFrame)}
-    xyz, rgb = fx.point_cloud_to_numpy(reader.first("/sfm/points", PointCloud))
-    sim, gt = np.eye(4), np.eye(4)
-    sim[:3, :4] = np.asarray(stats.sim3_rowmajor_3x4, dtype=np.float64).reshape(3, 4)
-    gt[:3, :4] = np.asarray(stats.gt_sim3_rowmajor_3x4, dtype=np.float64).reshape(3, 4)
-    cal = reader.first("/camera/calibration", CameraCalibration)
-    return {"poses": poses, "xyz": xyz, "rgb": rgb, "K": fx.calibration_to_K(cal), "width": cal.width,
-            "height": cal.height, "sim3": sim, "gt_sim3": gt, "scale": stats.scale, "stats": stats}

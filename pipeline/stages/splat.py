@@ -8,23 +8,18 @@ from typing import Any, Literal
 
 import numpy as np
 
+from pipeline.artefacts.explore import read_explore
+from pipeline.artefacts.sfm import read_sfm
+from pipeline.artefacts.splat import COMPACT, FRAME, METADATA, PLY, TOPICS
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import InputError
+from pipeline.geometry import to_metric
 from pipeline.io import messages as fx
+from pipeline.io.images import resize_rgb
 from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.common import resize_rgb
-from pipeline.stages.explore import read_explore
-from pipeline.stages.sfm import read_sfm
 
-SPLAT_TOPICS = {
-    "/splat/info": "gsplatvnm.SplatInfo",
-    "/splat/cameras": "foxglove.PoseInFrame",
-    "/splat/train": "gsplatvnm.Scalars",
-    "/camera/calibration": "foxglove.CameraCalibration",
-}
-SPLAT_FRAME = "splat"  # metric (odometry-scaled, z up) frame the splat lives in
 _WALL_CLOCK = ("elapsed_s",)  # curve keys that are wall-clock timings (kept out of the deterministic MCAP)
 
 
@@ -59,14 +54,6 @@ class SplatStageConfig:
         check_range("splat", "train_scale", self.train_scale, 0.05, 1.0)
 
 
-def to_metric(sim3: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """Apply a Sim(3) ``[[sR, t], [0, 1]]`` to a rigid pose, keeping it rigid (rotation unscaled)."""
-    s = float(np.cbrt(np.linalg.det(sim3[:3, :3])))
-    out = sim3 @ T
-    out[:3, :3] /= s
-    return out
-
-
 def _resize(rgb: np.ndarray, scale: float) -> tuple[np.ndarray, int, int]:
     n, h, w, _ = rgb.shape
     W, H = max(8, round(w * scale)), max(8, round(h * scale))
@@ -84,7 +71,7 @@ def _perceptual_fn() -> Any:
 
 
 @stage("splat", config=SplatStageConfig, deps=lambda cfg: {"sfm": Dep("sfm"), "explore": Dep("explore")},
-       topics=SPLAT_TOPICS, code=("pipeline.splat",), libs=("numpy", "torch", "numba"),
+       topics=TOPICS, code=("pipeline.splat",), libs=("numpy", "torch", "numba"),
        resources=lambda cfg: {"num_cpus": 1, "num_gpus": 1} if cfg.backend == "gsplat" else {"num_cpus": 1},
        description="3D Gaussian Splatting from SfM (metric frame), standard 3DGS PLY sidecar, held-out metrics")
 def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
@@ -98,17 +85,19 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
         ex = read_explore(r)
     with ctx.open_input("sfm") as r:
         sf = read_sfm(r)
-    idx = {int(t): i for i, t in enumerate(ex["t_ns"])}
-    times = sorted(sf["poses"])
+    idx = {int(t): i for i, t in enumerate(ex.t_ns)}
+    times = sorted(sf.poses)
     if len(times) < 3:
         raise InputError(f"{ctx.input('sfm').mcap}: only {len(times)} registered images")
+    if sf.rgb is None:
+        raise InputError(f"{ctx.input('sfm').mcap}: topic '/sfm/points' has no colours")
     sel = [idx[t] for t in times]
-    T_metric = np.stack([to_metric(sf["sim3"], sf["poses"][t]) for t in times])
-    xyz = (sf["sim3"][:3, :3] @ sf["xyz"].astype(np.float64).T).T + sf["sim3"][:3, 3]
-    images, W, H = _resize(ex["rgb"][sel], cfg.train_scale)
-    K = sf["K"].copy()
-    K[0] *= W / sf["width"]
-    K[1] *= H / sf["height"]
+    T_metric = np.stack([to_metric(sf.sim3, sf.poses[t]) for t in times])
+    xyz = (sf.sim3[:3, :3] @ sf.xyz.astype(np.float64).T).T + sf.sim3[:3, 3]
+    images, W, H = _resize(ex.images[sel], cfg.train_scale)
+    K = sf.K.copy()
+    K[0] *= W / sf.width
+    K[1] *= H / sf.height
     viewmats = np.linalg.inv(T_metric).astype(np.float32)
     Ks = np.repeat(K[None].astype(np.float32), len(sel), axis=0)
     tcfg = TrainConfig(iterations=cfg.iterations, sh_degree=cfg.sh_degree, strategy=cfg.strategy,
@@ -118,11 +107,11 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
                        refine_start_iter=min(500, cfg.iterations // 4),
                        refine_stop_iter=int(cfg.iterations * 0.8))
     with ctx.progress(cfg.iterations, "splat training") as advance:
-        res = train(images, viewmats, Ks, xyz.astype(np.float32), sf["rgb"], tcfg,
+        res = train(images, viewmats, Ks, xyz.astype(np.float32), sf.rgb, tcfg,
                     on_step=lambda *a, **k: advance(), perceptual=_perceptual_fn())
-    ply = ctx.path("splat.ply")
+    ply = ctx.path(PLY)
     write_ply(res.model, ply)
-    gsc = ctx.path("splat.gsc")
+    gsc = ctx.path(COMPACT)
     write_compact(res.model, gsc)
     rep = storage_report(res.model)
     info = pb.SplatInfo(
@@ -133,12 +122,12 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
     )
     ctx.record_timing("train_s", res.elapsed_s)
     with ctx.writer() as w:
-        info.ply_sha256 = w.add_sidecar("splat.ply", ply, "application/x-ply")
-        w.add_sidecar("splat.gsc", gsc, "application/x-gsplatvnm-compact")
+        info.ply_sha256 = w.add_sidecar(PLY, ply, "application/x-ply")
+        w.add_sidecar(COMPACT, gsc, "application/x-gsplatvnm-compact")
         w.write("/splat/info", info, 0)
         w.write("/camera/calibration", fx.camera_calibration(K, W, H, 0, "camera"), 0)
         for t, T in zip(times, T_metric, strict=True):
-            w.write("/splat/cameras", fx.pose_in_frame(T, t, SPLAT_FRAME), t)
+            w.write("/splat/cameras", fx.pose_in_frame(T, t, FRAME), t)
         for row in res.curve:
             step = int(row["step"])
             vals = {k: float(v) for k, v in row.items() if k not in ("step", *_WALL_CLOCK) and
@@ -154,17 +143,10 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
                                                                  f"heldout/{j}"), t)
             w.write("/splat/heldout/truth", fx.compressed_image(fx.encode_png(images[i]), "png", t,
                                                                 f"heldout/{j}"), t)
-        w.add_metadata("gsplatvnm.splat", {"frame": SPLAT_FRAME, "train_config": dataclasses.asdict(tcfg),
+        w.add_metadata(METADATA, {"frame": FRAME, "train_config": dataclasses.asdict(tcfg),
                                            "heldout": {k: v for k, v in res.eval.items()
                                                        if isinstance(v, (int, float, str))}})
     ctx.log(f"{res.model.num_gaussians} Gaussians, held-out PSNR {info.heldout_psnr:.2f} dB SSIM "
             f"{info.heldout_ssim:.3f} perceptual {res.eval.get('perceptual', float('nan')):.3f}, "
             f"{res.elapsed_s:.0f} s, PLY {rep.ply_bytes / 1e6:.1f} MB")
-
-
-def load_splat(reader):  # type: ignore[no-untyped-def]
-    """The trained :class:`~pipeline.splat.model.GaussianModel` of a splat artefact (sidecar verified)."""
-    from pipeline.splat.ply import read_ply
-
-    return read_ply(reader.sidecar("splat.ply"))
 

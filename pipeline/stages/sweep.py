@@ -18,7 +18,7 @@ import numpy as np
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.io.schemas import pb
-from pipeline.stages.targets import METHODS, PAPER_METHODS
+from pipeline.methods import method_names, paper_methods
 
 SWEEP_TOPICS = {"/sweep/rows": "gsplatvnm.EvaluationRow"}
 
@@ -58,7 +58,7 @@ class SweepConfig:
 
     envs: tuple[str, ...] = ("small", "medium", "large")
     db_sizes: tuple[str, ...] = ("small:300/500/1000", "medium:500/800/1000", "large:300/1000/2000/3000")
-    methods: tuple[str, ...] = PAPER_METHODS
+    methods: tuple[str, ...] = paper_methods()
     trials: int = 20
     max_steps: int = 500
     global_mapper_above: int = 1500
@@ -68,8 +68,8 @@ class SweepConfig:
         if self.global_mapper_above < 0:
             raise ConfigError(f"sweep.global_mapper_above: {self.global_mapper_above} is negative")
         for m in self.methods:
-            if m not in METHODS:
-                raise ConfigError(f"sweep.methods: unknown method {m!r}; known: {', '.join(METHODS)}")
+            if m not in method_names():
+                raise ConfigError(f"sweep.methods: unknown method {m!r}; known: {', '.join(method_names())}")
 
 
 def cells(cfg: SweepConfig, extra: dict[str, str] | None = None) -> dict[str, Dep]:

@@ -11,7 +11,7 @@ expert's waypoints and its steps to every target. Who drives is ``driver``:
 
 Only ``train-<k>`` scenes are accepted. Output ``trackdata.mcap``: ``/trackdata/summary`` (Scalars) and the
 arrays as ``.npy`` sidecars (frames, poses, per-frame episode, actions, target steps and passed flags, target
-images, poses and episode), read back by :func:`read_tracks`.
+images, poses and episode), read back by :func:`pipeline.artefacts.trackdata.read_tracks`.
 """
 
 from __future__ import annotations
@@ -22,19 +22,18 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.artefacts.scene import load_scene
+from pipeline.artefacts.trackdata import TOPICS, TrackData, write_tracks
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
-from pipeline.errors import ConfigError, InputError
-from pipeline.io.mcap_io import McapReader, timestamp
+from pipeline.errors import ConfigError
+from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.common import CameraFields, load_scene, scene_grid
+from pipeline.stages.common import CameraFields, scene_grid
 
 if TYPE_CHECKING:
     from pipeline.sim.tracks import TrackEpisode
 
-TRACKDATA_TOPICS = {"/trackdata/summary": "gsplatvnm.Scalars"}
-ARRAYS = ("frames", "poses", "episode", "actions", "target_steps", "target_passed", "target_images",
-          "target_poses", "target_episode")
 
 
 @dataclass(frozen=True)
@@ -132,15 +131,12 @@ def _save(ctx: StageContext, w: Any, episodes: list[TrackEpisode]) -> dict[str, 
         passed[row : row + n, :m] = e.target_passed
         row += n
     arrays["target_steps"], arrays["target_passed"] = steps, passed
-    for name in ARRAYS:
-        p = ctx.path(f"{name}.npy")
-        np.save(p, arrays[name], allow_pickle=False)
-        w.add_sidecar(f"{name}.npy", p, "application/x-npy")
+    write_tracks(ctx.path, w, TrackData(**arrays))
     return {"frames": float(len(arrays["frames"])), "episodes": float(len(episodes)),
             "targets": float(len(arrays["target_poses"]))}
 
 
-@stage("trackdata", config=TrackDataConfig, deps=_deps, topics=TRACKDATA_TOPICS,
+@stage("trackdata", config=TrackDataConfig, deps=_deps, topics=TOPICS,
        code=("pipeline.sim",), libs=("numpy", "open3d", "torch"),
        description="tracking drives in a training scene labelled by the expert (DART noise or DAgger policy)")
 def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
@@ -161,7 +157,7 @@ def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
 
     driver = None
     if cfg.driver == "policy":
-        from pipeline.stages.vnm import load_vnm
+        from pipeline.artefacts.vnm import load_vnm
 
         driver = PolicyDriver(load_vnm(ctx.input("vnm")), cfg.seed, cfg.policy_max_frames)
         tcfg = replace(tcfg, max_episode_frames=cfg.policy_max_frames + 1)
@@ -179,18 +175,3 @@ def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
         w.write("/trackdata/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=summary), 0)
     ctx.log(f"{cfg.env}: {int(summary['episodes'])} episodes, {int(summary['frames'])} frames ({cfg.driver})")
 
-
-def read_tracks(reader: McapReader) -> dict[str, NDArray[Any]]:
-    """The arrays of a ``trackdata`` artefact (sidecars verified), by name (:data:`ARRAYS`).
-
-    Raises:
-        InputError: a sidecar is missing, altered or not a readable array.
-    """
-    out = {}
-    for name in ARRAYS:
-        p = reader.sidecar(f"{name}.npy")
-        try:
-            out[name] = np.load(p, allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise InputError(f"{p}: unreadable array ({e})") from None
-    return out

@@ -24,13 +24,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.artefacts.tracking import METADATA, TOPICS
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
 
-TRACKING_TOPICS = {"/tracking/summary": "gsplatvnm.Scalars", "/tracking/episodes": "gsplatvnm.Scalars"}
-TRACKING_METADATA = "gsplatvnm.tracking"
 END_CLASSES = ("reached", "stopped early", "max_steps", "no targets")
 
 
@@ -188,7 +187,7 @@ def report_markdown(rows: list[EpisodeTracking], title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-@stage("tracking", config=TrackingConfig, deps=_deps, topics=TRACKING_TOPICS,
+@stage("tracking", config=TrackingConfig, deps=_deps, topics=TOPICS,
        description="tracking benchmark: rollouts on val scenes, SR (Wilson), end classes, node accuracy")
 def tracking_stage(ctx: StageContext, cfg: TrackingConfig) -> None:
     rows: list[EpisodeTracking] = []
@@ -229,6 +228,6 @@ def tracking_stage(ctx: StageContext, cfg: TrackingConfig) -> None:
                 "median_path_distance_m": row.median_path_distance_m}), i)
         w.add_sidecar("report.md", md_path, "text/markdown")
         w.add_sidecar("episodes.csv", csv_path, "text/csv")
-        w.add_metadata(TRACKING_METADATA, {"envs": [row.env for row in rows], "method": cfg.method,
+        w.add_metadata(METADATA, {"envs": [row.env for row in rows], "method": cfg.method,
                                            "end_classes": list(END_CLASSES)})
     ctx.log("\n" + md)

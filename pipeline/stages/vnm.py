@@ -18,19 +18,18 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from pipeline.artefacts.vnm import CHECKPOINT_SIDECAR, TOPICS, load_vnm
+from pipeline.artefacts.vnm import METADATA as VNM_METADATA
 from pipeline.config import check_range
 from pipeline.core.hashing import sha256_file
-from pipeline.core.stage import Artefact, Dep, StageContext, stage
+from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError, InputError, PipelineError
-from pipeline.io.mcap_io import McapReader, timestamp
+from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
 
 if TYPE_CHECKING:
     from pipeline.vnm.model import NoMaD
 
-VNM_TOPICS = {"/vnm/info": "gsplatvnm.Scalars"}
-VNM_METADATA = "gsplatvnm.vnm"
-CHECKPOINT_SIDECAR = "nomad.pt"
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CHECKPOINT = "datasets/checkpoints/nomad.pt"
 TRAIN_WORDS = ("", "none", "train")
@@ -249,7 +248,7 @@ def _load_given(cfg: VnmStageConfig) -> tuple[NoMaD, float, dict[str, Any]]:
 
 def _tracks(ctx: StageContext, cfg: VnmStageConfig) -> list[Any]:
     """The tracking drives of every ``track*`` / ``dagger*`` input, one TrackSequence per episode."""
-    from pipeline.stages.trackdata import read_tracks
+    from pipeline.artefacts.trackdata import read_tracks
     from pipeline.vnm.dataset import TrackSequence
 
     out = []
@@ -257,13 +256,13 @@ def _tracks(ctx: StageContext, cfg: VnmStageConfig) -> list[Any]:
                        key=lambda n: (n.startswith("dagger"), n)):
         with ctx.open_input(name) as r:
             a = read_tracks(r)
-        for e in np.unique(a["episode"]):
-            fr, tg = a["episode"] == e, a["target_episode"] == e
+        for e in np.unique(a.episode):
+            fr, tg = a.episode == e, a.target_episode == e
             m = int(tg.sum())
-            out.append(TrackSequence(frames=a["frames"][fr], actions=a["actions"][fr].astype(np.float64),
-                                     target_steps=a["target_steps"][fr][:, :m].astype(np.float64),
-                                     target_passed=a["target_passed"][fr][:, :m],
-                                     target_images=a["target_images"][tg],
+            out.append(TrackSequence(frames=a.frames[fr], actions=a.actions[fr].astype(np.float64),
+                                     target_steps=a.target_steps[fr][:, :m].astype(np.float64),
+                                     target_passed=a.target_passed[fr][:, :m],
+                                     target_images=a.target_images[tg],
                                      metric_waypoint_spacing=SIM_METRIC_WAYPOINT_SPACING, name=f"{name}/{e}"))
     return out
 
@@ -271,7 +270,7 @@ def _tracks(ctx: StageContext, cfg: VnmStageConfig) -> list[Any]:
 def _trajectories(ctx: StageContext, cfg: VnmStageConfig) -> list[Any]:
     if cfg.data == "track":
         return _tracks(ctx, cfg)
-    from pipeline.stages.explore import read_explore
+    from pipeline.artefacts.explore import read_explore
     from pipeline.vnm.dataset import Trajectory
 
     mc = _model_config(cfg.model)
@@ -280,17 +279,17 @@ def _trajectories(ctx: StageContext, cfg: VnmStageConfig) -> list[Any]:
     for k in range(cfg.num_scenes):
         with ctx.open_input(f"traj{k}") as r:
             ex = read_explore(r)
-        seg = ex["segment"]
+        seg = ex.segment
         cuts = [0, *(np.flatnonzero(np.diff(seg)) + 1).tolist(), len(seg)]
         for a, b in zip(cuts[:-1], cuts[1:], strict=True):  # one trajectory per continuous segment
             if b - a > min_len:
-                out.append(Trajectory(images=ex["rgb"][a:b], poses=ex["pose_gt"][a:b],
+                out.append(Trajectory(images=ex.images[a:b], poses=ex.pose_gt[a:b],
                                       metric_waypoint_spacing=SIM_METRIC_WAYPOINT_SPACING,
                                       name=f"train-{k}" + (f"/{int(seg[a])}" if len(cuts) > 2 else "")))
     return out
 
 
-@stage("vnm", config=VnmStageConfig, deps=_deps, topics=VNM_TOPICS, external=_external,
+@stage("vnm", config=VnmStageConfig, deps=_deps, topics=TOPICS, external=_external,
        code=("pipeline.vnm",), libs=("numpy", "torch"), operational=RESUME_FIELDS,
        resources=lambda cfg: {"num_cpus": 1, "memory": 4 * 2**30} if cfg.trains else {"num_cpus": 1},
        description="NoMaD trained on training-scene exploration runs (or a given checkpoint), nomad.pt")
@@ -391,35 +390,3 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
     ctx.log(f"{'trained' if cfg.trains else 'loaded'} NoMaD in {time.time() - t0:.0f} s "
             f"({int(info['num_parameters'])} parameters), {mpu} m/unit"
             + (f", final loss {final['loss']:.4f}" if final else ""))
-
-
-@dataclass(frozen=True)
-class LoadedVnm:
-    """A ``vnm`` artefact opened for navigation: the model (eval mode) and its waypoint scale."""
-
-    model: NoMaD
-    metres_per_unit: float
-    checkpoint: Path
-
-
-def load_vnm(art: Artefact) -> LoadedVnm:
-    """Load the NoMaD model of a ``vnm`` artefact (sidecar verified, strict key check).
-
-    Raises:
-        InputError: the sidecar or its metadata is missing or unusable.
-    """
-    import json
-
-    from pipeline.vnm.errors import CheckpointError
-    from pipeline.vnm.model import load_checkpoint
-
-    with McapReader(art.mcap, VNM_TOPICS) as r:
-        path = r.sidecar(CHECKPOINT_SIDECAR)
-        meta = r.metadata().get(VNM_METADATA)
-    if meta is None or "metres_per_unit" not in meta:
-        raise InputError(f"{art.mcap}: metadata record {VNM_METADATA!r} with metres_per_unit is missing")
-    try:
-        model = load_checkpoint(path)
-    except CheckpointError as e:
-        raise InputError(f"{art.mcap}: {e}") from None
-    return LoadedVnm(model=model, metres_per_unit=float(json.loads(meta["metres_per_unit"])), checkpoint=path)

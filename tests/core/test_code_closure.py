@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.core import hashing
-from pipeline.core.hashing import code_closure
+from pipeline.core.hashing import CLOSURE_ALWAYS, code_closure
 
 
 def _forget() -> None:
@@ -98,10 +98,37 @@ def test_a_package_root_counts_whole_and_a_missing_root_is_an_error(pkg: Path) -
 
 def test_pipeline_stages_include_the_helpers_they_import() -> None:
     from pipeline.core.stage import get_stage, load_stages
+    from pipeline.stages.targets import TargetsConfig
 
     load_stages()
-    targets = code_closure(tuple(sorted(set(get_stage("targets").code))))
-    assert "pipeline.baselines.itg" in targets  # the ITG baseline is not in the stage's declared code
-    assert not any(m.startswith("pipeline.core") for m in targets)
+    spec = get_stage("targets")
+    itg = code_closure(spec.code_modules(TargetsConfig(method="itg")))
+    assert "pipeline.baselines.itg" in itg  # the method's builder imports it; the stage module does not
+    assert not any(m.startswith("pipeline.core") and m not in CLOSURE_ALWAYS for m in itg)
     sfm = code_closure(tuple(sorted(set(get_stage("sfm").code))))
     assert "pipeline.sim.drives" not in sfm  # sfm reads explore's artefact, it never drives the robot
+
+
+def test_a_methods_key_covers_its_own_builder_only() -> None:
+    """Oracle targets never run the pose search, the splat or the ITG: editing those does not recompute them."""
+    from pipeline.core.stage import get_stage, load_stages
+    from pipeline.stages.targets import TargetsConfig
+
+    load_stages()
+    spec = get_stage("targets")
+    oracle = code_closure(spec.code_modules(TargetsConfig(method="oracle")))
+    gsplat = code_closure(spec.code_modules(TargetsConfig(method="gsplatvnm")))
+    assert "pipeline.methods.oracle" in oracle and "pipeline.methods.gsplatvnm" not in oracle
+    for absent in ("pipeline.nav.searcher", "pipeline.nav.posesearch", "pipeline.baselines.itg", "pipeline.splat.ply",
+                   "pipeline.stages.localize", "pipeline.vnm.model"):
+        assert absent not in oracle, absent
+    assert "pipeline.sim.render" in oracle and "pipeline.splat.ply" in gsplat
+
+
+def test_every_key_covers_the_thread_state_the_runner_settles() -> None:
+    from pipeline.core.stage import iter_specs, load_stages
+
+    load_stages()
+    for spec in iter_specs():
+        closure = code_closure(spec.code_modules(spec.config()))
+        assert set(CLOSURE_ALWAYS) <= set(closure), spec.name

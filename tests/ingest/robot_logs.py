@@ -31,10 +31,10 @@ def _pose_msgs(ts: Any, T: NDArray[np.float64]) -> tuple[Any, Any]:
     return Q, T[:3, 3]
 
 
-def write_log(path: Path, ex: dict[str, Any], fmt: str, *, image: str = "compressed", odom: str = "topic",
+def write_log(path: Path, ex: Any, fmt: str, *, image: str = "compressed", odom: str = "topic",
               encoding: str = "bgr8", odom_hz: float = 10.0, extra_images: bool = True, mount: bool = True,
               cam_height: float = 0.4) -> Path:
-    """Write ``ex`` (a :func:`pipeline.stages.explore.read_explore` dict) as a robot log.
+    """Write ``ex`` (a :class:`pipeline.artefacts.explore.ExploreDB`) as a robot log.
 
     Args:
         path: the bag (``.bag``, ``.mcap`` or ``.db3`` by ``fmt``).
@@ -59,7 +59,7 @@ def write_log(path: Path, ex: dict[str, Any], fmt: str, *, image: str = "compres
                         else StoragePlugin.SQLITE3)
     ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
     t_off = 1_700_000_000_000_000_000  # a wall clock, as a robot's
-    rgb, odo, t_ns, K = ex["rgb"], ex["odom"], ex["t_ns"], ex["K"]
+    rgb, odo, t_ns, K = ex.rgb, ex.odom, ex.t_ns, ex.K
     h, w = rgb.shape[1:3]
     with writer:
         ctype = "sensor_msgs/msg/CompressedImage" if image == "compressed" else "sensor_msgs/msg/Image"

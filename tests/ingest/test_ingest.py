@@ -3,19 +3,21 @@ maps; bad logs fail in one line naming the file and topic."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from pipeline.artefacts.explore import TOPICS as EXPLORE_TOPICS
+from pipeline.artefacts.explore import read_explore
 from pipeline.cli import main
 from pipeline.core.cache import Cache
 from pipeline.geometry import camera_pose
 from pipeline.ingest import LogConfig, LogError, read_log
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
-from pipeline.stages.explore import EXPLORE_TOPICS, read_explore
 from tests.conftest import show_manifest
 from tests.ingest.robot_logs import write_log
 
@@ -50,14 +52,14 @@ def test_a_robot_bag_becomes_the_explore_artefact_it_was_recorded_from(
     _, ex = sim
     log = write_log(tmp_path / ("log.bag" if fmt == "ros1" else "bag"), ex, fmt, **kw)
     got = _ingest(log, tmp_path / "c", capsys)
-    assert got["rgb"].shape == ex["rgb"].shape, "4 Hz camera sampled at 0.5 s: the 40 DB frames"
-    assert np.array_equal(got["t_ns"], ex["t_ns"]), "the DB clock starts at the first frame"
-    assert np.allclose(got["odom"], ex["odom"], atol=1e-9) and np.allclose(got["K"], ex["K"])
+    assert got.rgb.shape == ex.rgb.shape, "4 Hz camera sampled at 0.5 s: the 40 DB frames"
+    assert np.array_equal(got.t_ns, ex.t_ns), "the DB clock starts at the first frame"
+    assert np.allclose(got.odom, ex.odom, atol=1e-9) and np.allclose(got.K, ex.K)
     # A log's world is its odometry frame: the camera poses are the odometry's, through the mount.
-    expect = np.stack([camera_pose(x, y, yaw, 0.4) for x, y, yaw in ex["odom"]])
-    assert np.allclose(got["T_world_cam"], expect, atol=1e-9), "camera poses from odometry + mount"
-    assert np.allclose(got["pose_gt"], ex["odom"], atol=1e-9), "no ground truth in a log: pose_gt is odometry"
-    assert np.abs(got["rgb"].astype(int) - ex["rgb"]).mean() < 1.0, "the same frames (up to a JPEG re-encoding)"
+    expect = np.stack([camera_pose(x, y, yaw, 0.4) for x, y, yaw in ex.odom])
+    assert np.allclose(got.T_world_cam, expect, atol=1e-9), "camera poses from odometry + mount"
+    assert np.allclose(got.pose_gt, ex.odom, atol=1e-9), "no ground truth in a log: pose_gt is odometry"
+    assert np.abs(got.rgb.astype(int) - ex.rgb).mean() < 1.0, "the same frames (up to a JPEG re-encoding)"
 
 
 def test_a_foxglove_mcap_and_the_ros2_bag_file_itself_are_read(sim: tuple[Path, dict[str, Any]],
@@ -65,11 +67,11 @@ def test_a_foxglove_mcap_and_the_ros2_bag_file_itself_are_read(sim: tuple[Path, 
     path, ex = sim
     fox = read_log(path, LogConfig(max_frames=40))
     assert fox.kind == "foxglove" and fox.odom_topic == "/odom" and len(fox.rgb) == 40
-    assert np.allclose(fox.odom, ex["odom"], atol=1e-9)
+    assert np.allclose(fox.odom, ex.odom, atol=1e-9)
     bag = write_log(tmp_path / "bag", ex, "ros2-mcap")
     inner = read_log(bag / "bag.mcap", LogConfig(max_frames=10, start_s=2.0))
     assert inner.kind == "ros2" and len(inner.rgb) == 10
-    assert inner.t_ns[0] - int(ex["t_ns"][0]) - 1_700_000_000_000_000_000 == 2_000_000_000, "start_s skips 2 s"
+    assert inner.t_ns[0] - int(ex.t_ns[0]) - 1_700_000_000_000_000_000 == 2_000_000_000, "start_s skips 2 s"
 
 
 def test_from_a_ros2_bag_and_two_of_its_images_to_a_topomap(sim: tuple[Path, dict[str, Any]], tmp_path: Path,
@@ -83,7 +85,7 @@ def test_from_a_ros2_bag_and_two_of_its_images_to_a_topomap(sim: tuple[Path, dic
     _, ex = sim
     log = write_log(tmp_path / "bag", ex, "ros2-mcap")
     for role, k in (("start", 3), ("goal", 30)):
-        Image.fromarray(ex["rgb"][k]).save(tmp_path / f"{role}.png")
+        Image.fromarray(ex.rgb[k]).save(tmp_path / f"{role}.png")
     cache = tmp_path / "c"
     args = ["-p", f"log={log}", "-p", "db_size=40", "-p", f"start_image={tmp_path / 'start.png'}",
             "-p", f"goal_image={tmp_path / 'goal.png'}", "-p", "method=gsplatvnm", "-p", "iterations=200",
@@ -103,7 +105,7 @@ def test_from_a_ros2_bag_and_two_of_its_images_to_a_topomap(sim: tuple[Path, dic
     assert rows[-1]["kind"] == "goal" and rows[-1]["x_m"] == "" and all(r["kind"] == "view" for r in rows[:-1])
     # The last rendered view is where the plan ends: near the goal frame's odometry pose (the truth here).
     end = np.array([float(rows[-2]["x_m"]), float(rows[-2]["y_m"])])
-    assert np.linalg.norm(end - ex["odom"][30, :2]) < 0.6
+    assert np.linalg.norm(end - ex.odom[30, :2]) < 0.6
 
 
 def test_the_log_file_is_in_the_key(sim: tuple[Path, dict[str, Any]], tmp_path: Path,
@@ -113,9 +115,10 @@ def test_the_log_file_is_in_the_key(sim: tuple[Path, dict[str, Any]], tmp_path: 
     cache = tmp_path / "c"
     _ingest(log, cache, capsys)
     log.unlink()
-    write_log(log, {**ex, "rgb": ex["rgb"][:, ::-1].copy()}, "ros1", mount=False)  # another recording, same name
+    flipped = dataclasses.replace(ex, rgb=ex.rgb[:, ::-1].copy())
+    write_log(log, flipped, "ros1", mount=False)  # another recording, same name
     again = _ingest(log, cache, capsys)
-    assert np.abs(again["rgb"].astype(int) - ex["rgb"][:, ::-1]).mean() < 3.0
+    assert np.abs(again.rgb.astype(int) - ex.rgb[:, ::-1]).mean() < 3.0
     assert len([a for a in Cache(cache).iter_artefacts() if a.stage == "explore"]) == 2
 
 

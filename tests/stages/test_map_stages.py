@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.artefacts.sfm import read_sfm
 from pipeline.cli import main
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
-from pipeline.stages.sfm import read_sfm
 from tests.conftest import show_manifest
 
 P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "initial_spin=false"]
@@ -40,7 +40,7 @@ def test_sfm_registers_tiny_in_metres(cache: Path, capsys: pytest.CaptureFixture
         rec = pycolmap.Reconstruction(str(r.sidecar("colmap/images.bin").parent))
         assert rec.num_reg_images() == st.num_registered
     # The odometry Sim(3) puts the cameras at their true height above the floor.
-    heights = [(sf["sim3"] @ T)[2, 3] for T in sf["poses"].values()]
+    heights = [(sf.sim3 @ T)[2, 3] for T in sf.poses.values()]
     assert np.allclose(heights, 0.4, atol=0.03)
 
 

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
+from pipeline.artefacts.targets import read_targets
 from pipeline.cli import main
 from pipeline.geometry import matrix_to_pose2d
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
 from pipeline.stages.plan import PlanConfig
-from pipeline.stages.targets import read_targets
 from tests.conftest import show_manifest
 
 P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "initial_spin=false", "-p", "depth=true", "-p", "iterations=600",
@@ -104,12 +104,12 @@ def test_pose_search_recovers_a_heldout_view(cache: Path, capsys: pytest.Capture
     Views facing a wall at close range (median depth < 1 m) are left out: a single textured wall has no
     parallax to pin the pose down (the notes' "single-wall views" problem), so no image loss can.
     """
+    from pipeline.artefacts.explore import read_explore
+    from pipeline.artefacts.splat import load_splat, splat_camera, splat_cameras
+    from pipeline.io.images import resize_rgb
+    from pipeline.nav.ellipsoid import EllipsoidSet
     from pipeline.nav.perceptual import EfficientNetPerceptual
     from pipeline.nav.posesearch import PoseSearchConfig, make_collision_fn, pose_error, search_pose
-    from pipeline.stages.common import resize_rgb
-    from pipeline.stages.explore import read_explore
-    from pipeline.stages.localize import ellipsoids, splat_camera, splat_cameras
-    from pipeline.stages.splat import load_splat
 
     with McapReader(_artefact("splat", cache, P, capsys)) as r:
         model, cam = load_splat(r), splat_camera(r)
@@ -119,7 +119,7 @@ def test_pose_search_recovers_a_heldout_view(cache: Path, capsys: pytest.Capture
     with McapReader(_artefact("explore", cache, P, capsys)) as r:
         ex = read_explore(r)
         depth = [decode_depth(m) for _, m in r.messages("/camera/depth")]
-    idx = {int(t): i for i, t in enumerate(ex["t_ns"])}
+    idx = {int(t): i for i, t in enumerate(ex.t_ns)}
     poses = np.array([matrix_to_pose2d(T) for T in T_db])
     med = [float(np.median(np.where(np.isfinite(d), d, 10.0))) for d in depth]
     # The training's held-out views (holdout_every=8) that see more than one wall.
@@ -127,12 +127,12 @@ def test_pose_search_recovers_a_heldout_view(cache: Path, capsys: pytest.Capture
     assert len(held) == 2
     train = [k for k in range(len(t_db)) if k % 8 != 0]
     metric = EfficientNetPerceptual()
-    db_rgb = np.stack([resize_rgb(ex["rgb"][idx[int(t_db[k])]], cam.width, cam.height) for k in train])
+    db_rgb = np.stack([resize_rgb(ex.rgb[idx[int(t_db[k])]], cam.width, cam.height) for k in train])
     db_desc = metric.descriptor(db_rgb)
-    collide = make_collision_fn(ellipsoids(model, 1.0, 0.1).in_band(0.1, 1.2), cam.rig.height, 0.18)
+    collide = make_collision_fn(EllipsoidSet.from_splat(model, 1.0, 0.1).in_band(0.1, 1.2), cam.rig.height, 0.18)
     act = model.activated()
     for k in held:
-        target = resize_rgb(ex["rgb"][idx[int(t_db[k])]], cam.width, cam.height)
+        target = resize_rgb(ex.rgb[idx[int(t_db[k])]], cam.width, cam.height)
         est = search_pose(target, lambda q: cam.render(act, q), collide, poses[train], db_desc,
                           PoseSearchConfig(n_trials=300, seed=k), metric=metric)
         pos, yaw = pose_error(est, poses[k])
@@ -146,8 +146,8 @@ def test_gsplatvnm_replan_relocalises_replans_and_follows_the_new_targets(
         cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The recovery method on the tiny splat: a stalled navigator is re-localised in the splat (the localize
     stage's search), A* runs from that estimate to the goal estimate and the navigator follows the new renders."""
-    from pipeline.stages.localize import read_estimates
-    from pipeline.stages.rollout import ROLLOUT_TOPICS
+    from pipeline.artefacts.localize import read_estimates
+    from pipeline.artefacts.rollout import TOPICS as ROLLOUT_TOPICS
 
     assert main(["run", "evaluate", *REPLAN, "--cache", str(cache)]) == 0
     with McapReader(_artefact("localize", cache, P, capsys)) as r:

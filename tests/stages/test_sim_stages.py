@@ -7,12 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.artefacts.explore import TOPICS as EXPLORE_TOPICS
+from pipeline.artefacts.explore import read_explore
 from pipeline.cli import main
 from pipeline.core.cache import Cache
 from pipeline.diff import diff_files
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
-from pipeline.stages.explore import EXPLORE_TOPICS, read_explore
 from tests.conftest import show_manifest
 
 TINY = ["-p", "env=tiny", "-p", "db_size=12", "-p", "width=64", "-p", "height=36"]
@@ -30,11 +31,11 @@ def test_explore_tiny_records_requested_frames_every_half_second(tmp_path: Path,
     with McapReader(Path(man["artefact"]), EXPLORE_TOPICS) as r:
         assert r.counts["/camera/image"] == 12 and r.counts["/camera/depth"] == 12
         ex = read_explore(r)
-        assert ex["rgb"].shape == (12, 36, 64, 3)
-        assert np.all(np.diff(ex["t_ns"]) == 500_000_000) and ex["t_ns"][0] == 0
-        assert ex["rgb"].std() > 10, "images are blank"
-        assert np.allclose(ex["T_world_cam"][:, 2, 3], 0.4), "camera not at 0.4 m"
-        assert np.allclose(ex["odom"][0], 0.0), "odometry starts at its own origin"
+        assert ex.rgb.shape == (12, 36, 64, 3)
+        assert np.all(np.diff(ex.t_ns) == 500_000_000) and ex.t_ns[0] == 0
+        assert ex.rgb.std() > 10, "images are blank"
+        assert np.allclose(ex.T_world_cam[:, 2, 3], 0.4), "camera not at 0.4 m"
+        assert np.allclose(ex.odom[0], 0.0), "odometry starts at its own origin"
     # The scene artefact carries the mesh and textures as verified sidecars.
     scene = _show("scene", cache, "-p", "env=tiny", capsys=capsys)
     with McapReader(Path(scene["artefact"])) as r:
@@ -111,7 +112,7 @@ def test_user_mesh_as_env_and_its_content_in_the_key(tmp_path: Path, capsys: pyt
     man = _show("explore", cache, *args, capsys=capsys)
     with McapReader(Path(man["artefact"]), EXPLORE_TOPICS) as r:
         ex = read_explore(r)
-        assert ex["rgb"].shape == (6, 36, 64, 3) and ex["rgb"].std() > 5
+        assert ex.rgb.shape == (6, 36, 64, 3) and ex.rgb.std() > 5
     _box_room(mesh, 1)  # same path, new content: the scene must be rebuilt
     capsys.readouterr()
     assert main(["run", "explore", *args, "-n", "--cache", str(cache)]) == 0

@@ -10,14 +10,16 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.artefacts.trackdata import TOPICS as TRACKDATA_TOPICS
+from pipeline.artefacts.trackdata import read_tracks
+from pipeline.artefacts.tracking import TOPICS as TRACKING_TOPICS
+from pipeline.artefacts.vnm import TOPICS as VNM_TOPICS
 from pipeline.cli import main
 from pipeline.core.graph import resolve, topo_order
 from pipeline.core.stage import load_stages
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
-from pipeline.stages.trackdata import TRACKDATA_TOPICS, read_tracks
-from pipeline.stages.tracking import TRACKING_TOPICS, distance_to_polyline, end_class
-from pipeline.stages.vnm import VNM_TOPICS
+from pipeline.stages.tracking import distance_to_polyline, end_class
 from tests.conftest import show_manifest
 
 TRACK = ["-p", "vnm.checkpoint=none", "-p", "vnm.data=track", "-p", "num_scenes=1", "-p", "traj_len=24",
@@ -82,12 +84,12 @@ def test_vnm_trains_on_tracking_drives_with_a_dagger_round(tmp_path: Path,
         with McapReader(Path(man["artefact"]), TRACKDATA_TOPICS) as r:
             a = read_tracks(r)
             summary = r.first("/trackdata/summary", pb.Scalars).values
-        n = len(a["frames"])
+        n = len(a.frames)
         assert 1 <= n <= frames and summary["frames"] == n
-        assert a["frames"].shape[1:] == (27, 48, 3) and a["actions"].shape == (n, 8, 2)
-        assert a["target_steps"].shape[0] == n == a["target_passed"].shape[0]
-        assert a["target_images"].shape[0] == len(a["target_poses"]) == len(a["target_episode"])
-        assert set(np.unique(a["episode"])) == set(np.unique(a["target_episode"]))
+        assert a.frames.shape[1:] == (27, 48, 3) and a.actions.shape == (n, 8, 2)
+        assert a.target_steps.shape[0] == n == a.target_passed.shape[0]
+        assert a.target_images.shape[0] == len(a.target_poses) == len(a.target_episode)
+        assert set(np.unique(a.episode)) == set(np.unique(a.target_episode))
 
 
 def test_tracking_benchmark_reports_sr_ends_and_node_accuracy(tmp_path: Path,

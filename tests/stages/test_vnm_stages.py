@@ -9,21 +9,19 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.artefacts.rollout import TOPICS as ROLLOUT_TOPICS
+from pipeline.artefacts.rollout import read_outcomes
+from pipeline.artefacts.scene import success_radius
+from pipeline.artefacts.targets import TargetSequence
+from pipeline.artefacts.vnm import CHECKPOINT_SIDECAR, load_vnm
+from pipeline.artefacts.vnm import TOPICS as VNM_TOPICS
 from pipeline.cli import main
 from pipeline.core.graph import resolve, topo_order
 from pipeline.core.stage import load_stages
 from pipeline.io.mcap_io import McapReader, McapWriter
 from pipeline.io.schemas import pb
-from pipeline.stages.rollout import (
-    ROLLOUT_TOPICS,
-    RolloutConfig,
-    read_outcomes,
-    run_episodes,
-    spl,
-    success_radius_for,
-)
-from pipeline.stages.targets import TargetSequence
-from pipeline.stages.vnm import CHECKPOINT_SIDECAR, DEFAULT_CHECKPOINT, REPO_ROOT, VNM_TOPICS, load_vnm
+from pipeline.stages.rollout import RolloutConfig, run_episodes, spl
+from pipeline.stages.vnm import DEFAULT_CHECKPOINT, REPO_ROOT
 from pipeline.vnm.model import load_checkpoint
 from tests.conftest import show_manifest
 
@@ -112,8 +110,8 @@ def _artefacts(cache: Path) -> list:  # type: ignore[type-arg]
 
 
 def test_success_radius_and_spl() -> None:
-    assert success_radius_for("large", None) == 1.0 and success_radius_for("small", None) == 0.5
-    assert success_radius_for("large", 0.3) == 0.3
+    assert success_radius("large", None) == 1.0 and success_radius("small", None) == 0.5
+    assert success_radius("large", 0.3) == 0.3
     assert spl(True, 2.0, 4.0) == 0.5 and spl(True, 2.0, 1.9) == 1.0 and spl(False, 2.0, 2.0) == 0.0
 
 

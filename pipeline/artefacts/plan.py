@@ -1,0 +1,56 @@
+"""The ``plan`` artefact: A* paths from the estimated start to the estimated goal, in the splat frame.
+
+Topics: ``/plan/paths`` (one Plan per episode: ok/reason, length, poses 0.5 m apart), ``/plan/occupancy`` (the
+clearance grid: 100 obstacle, 50 inflated, 0 free).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipeline.io.mcap_io import McapReader
+from pipeline.io.schemas import pb
+
+TOPICS = {"/plan/paths": "gsplatvnm.Plan", "/plan/occupancy": "foxglove.Grid"}
+
+
+@dataclass(frozen=True)
+class PlannedPath:
+    """One episode's path: poses (M, 3) in the splat frame; ``ok`` False (and ``reason``) when none was found."""
+
+    poses: NDArray[np.float64]
+    ok: bool
+    reason: str
+
+
+def plan_poses(msg: pb.Plan) -> NDArray[np.float64]:
+    """The (M, 3) planar poses of a Plan message."""
+    return np.array([[q.x, q.y, q.yaw] for q in msg.poses], dtype=np.float64).reshape(-1, 3)
+
+
+def read_plans(reader: McapReader) -> dict[int, PlannedPath]:
+    """The planned paths by episode index."""
+    return {m.episode: PlannedPath(poses=plan_poses(m), ok=m.ok, reason=m.reason)
+            for m in reader.read_all("/plan/paths", pb.Plan)}
+
+
+def clearance_map(model: Any, T_db: NDArray[np.float64], extra_xy: list[tuple[float, float]], cfg: Any) -> Any:
+    """The splat's clearance map with the plan settings ``cfg`` (:func:`pipeline.nav.clearance.splat_clearance_map`;
+    ``cfg`` is a :class:`PlanConfig` or the plan artefact's recorded config)."""
+    from pipeline.nav.clearance import ClearanceConfig, splat_clearance_map
+
+    return splat_clearance_map(model, T_db, extra_xy, cfg.resolution, cfg.margin, cfg.confidence_scale,
+                               cfg.opacity_min, ClearanceConfig(z_min=cfg.band_low, z_max=cfg.band_high,
+                                                                robot_radius=cfg.robot_radius))
+
+
+def planner_config(cfg: Any) -> Any:
+    """The A* settings (:class:`pipeline.nav.astar.PlannerConfig`) of the plan settings ``cfg``."""
+    from pipeline.nav.astar import PlannerConfig
+
+    return PlannerConfig(proximity_weight=cfg.proximity_weight, proximity_margin=cfg.proximity_margin,
+                         spacing=cfg.spacing, snap_radius=cfg.snap_radius)

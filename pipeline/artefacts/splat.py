@@ -1,0 +1,83 @@
+"""The ``splat`` artefact: a 3D Gaussian Splatting map in the metric (odometry-scaled, z up) ``splat`` frame.
+
+Sidecars: ``splat.ply`` (the standard graphdeco / Splatfacto layout, sha256 in ``SplatInfo.ply_sha256``) and
+``splat.gsc`` (compact). Topics: ``/splat/info`` (SplatInfo: Gaussians, bytes, held-out metrics),
+``/splat/cameras`` (PoseInFrame ``T_splat_cam`` of the training (DB) cameras), ``/camera/calibration`` (the
+training intrinsics), ``/splat/train`` and ``/splat/eval`` (curves), ``/splat/heldout/*`` (renders and truth).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from numpy.typing import NDArray
+
+from pipeline.io import messages as fx
+from pipeline.io.mcap_io import McapReader, timestamp_ns
+from pipeline.io.schemas import pb
+from pipeline.nav.splatcam import SplatCamera
+
+TOPICS = {
+    "/splat/info": "gsplatvnm.SplatInfo",
+    "/splat/cameras": "foxglove.PoseInFrame",
+    "/splat/train": "gsplatvnm.Scalars",
+    "/camera/calibration": "foxglove.CameraCalibration",
+}
+FRAME = "splat"  # metric (odometry-scaled, z up) frame the splat lives in
+PLY = "splat.ply"
+COMPACT = "splat.gsc"
+METADATA = "gsplatvnm.splat"
+
+
+def load_splat(reader: McapReader) -> Any:
+    """The trained :class:`~pipeline.splat.model.GaussianModel` of an open splat artefact (sidecar verified)."""
+    from pipeline.splat.ply import read_ply
+
+    return read_ply(reader.sidecar(PLY))
+
+
+def read_info(reader: McapReader) -> pb.SplatInfo:
+    """The SplatInfo summary (Gaussians, PLY bytes, held-out PSNR/SSIM)."""
+    return reader.first("/splat/info", pb.SplatInfo)
+
+
+def splat_cameras(reader: McapReader) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Timestamps (N,) and poses (N, 4, 4) ``T_splat_cam`` of the splat's training (DB) cameras."""
+    msgs = reader.read_all("/splat/cameras", PoseInFrame)
+    t = np.array([timestamp_ns(m.timestamp) for m in msgs], dtype=np.int64)
+    return t, np.stack([fx.pose_to_matrix(m.pose) for m in msgs])
+
+
+def splat_camera(reader: McapReader, backend: str = "auto", scale: float = 1.0,
+                 width: int | None = None) -> SplatCamera:
+    """The :class:`~pipeline.nav.splatcam.SplatCamera` of an open splat artefact: its training intrinsics,
+    rescaled by ``scale`` or to an image ``width`` (same aspect ratio), rendering with ``backend``."""
+    from pipeline.nav.camera import CameraRig
+
+    _, T = splat_cameras(reader)
+    cal = reader.first("/camera/calibration", CameraCalibration)
+    K = fx.calibration_to_K(cal)
+    if width is not None:
+        scale = width / cal.width
+    W, H = max(8, round(cal.width * scale)), max(8, round(cal.height * scale))
+    K[0] *= W / cal.width
+    K[1] *= H / cal.height
+    return SplatCamera(rig=CameraRig.from_training_cameras(T), K=K, width=W, height=H, backend=backend)
+
+
+def pose_searcher(reader: McapReader, explore: Any, cfg: Any, coarse: bool = True) -> Any:
+    """The :class:`~pipeline.nav.searcher.PoseSearcher` of the localize settings ``cfg`` over an open splat
+    artefact and the :class:`~pipeline.artefacts.explore.ExploreDB` it was trained on (the DB images of the
+    splat's training cameras, matched by timestamp, seed the retrieval)."""
+    from pipeline.nav import searcher
+
+    model = load_splat(reader)
+    cam = splat_camera(reader, cfg.backend, cfg.render_scale)
+    coarse_cam = splat_camera(reader, cfg.backend, cfg.coarse_scale)
+    t_db, T_db = splat_cameras(reader)
+    idx = {int(t): i for i, t in enumerate(explore.t_ns)}
+    db_rgb = np.stack([explore.images[idx[int(t)]] for t in t_db])
+    return searcher.pose_searcher(model, cam, coarse_cam, T_db, db_rgb, cfg, coarse=coarse)

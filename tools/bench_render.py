@@ -14,18 +14,15 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
-from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from pipeline.sim.occupancy import OccupancyGrid  # noqa: E402
-from pipeline.sim.render import CameraConfig, Renderer  # noqa: E402
-from pipeline.sim.scenes import build_scene  # noqa: E402
+from pipeline.sim.occupancy import OccupancyGrid
+from pipeline.sim.render import CameraConfig, Renderer
+from pipeline.sim.scenes import build_scene
 
 
 def bench_env(env: str, frames: int, antialias: int, width: int, height: int) -> dict[str, float]:

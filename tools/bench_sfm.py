@@ -23,16 +23,14 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from pipeline.sfm import SfmConfig, SfmError, evaluate_poses, gravity_error_deg, run_sfm, scale_error  # noqa: E402
-from pipeline.sim.explore import ExploreConfig, explore  # noqa: E402
-from pipeline.sim.occupancy import OccupancyGrid  # noqa: E402
-from pipeline.sim.render import CameraConfig, Renderer  # noqa: E402
-from pipeline.sim.robot import RobotConfig  # noqa: E402
-from pipeline.sim.scenes import build_scene, scene_extent  # noqa: E402
+from pipeline.sfm import SfmConfig, SfmError, evaluate_poses, gravity_error_deg, run_sfm, scale_error
+from pipeline.sim.explore import ExploreConfig, explore
+from pipeline.sim.occupancy import OccupancyGrid
+from pipeline.sim.render import CameraConfig, Renderer
+from pipeline.sim.robot import RobotConfig
+from pipeline.sim.scenes import build_scene, scene_extent
 
 
 def _row(cells: list[str], widths: list[int]) -> str:

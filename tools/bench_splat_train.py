@@ -10,21 +10,19 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-sys.path.insert(0, os.environ.get("REPO", str(Path(__file__).resolve().parents[1])))
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-from pipeline.splat.model import GaussianModel, activate, render, rgb_to_sh0  # noqa: E402
-from pipeline.splat.ply import read_ply, storage_report, write_ply  # noqa: E402
-from pipeline.splat.rasterize import rasterization  # noqa: E402
-from pipeline.splat.train import TrainConfig, train  # noqa: E402
+from pipeline.splat.model import GaussianModel, activate, render, rgb_to_sh0
+from pipeline.splat.ply import read_ply, storage_report, write_ply
+from pipeline.splat.rasterize import rasterization
+from pipeline.splat.train import TrainConfig, train
 
 
 def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:

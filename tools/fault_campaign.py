@@ -443,7 +443,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--md", type=Path, default=None)
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    sys.path.insert(0, str(ROOT))
     work = args.work or Path(tempfile.mkdtemp(prefix="faults."))
     work.mkdir(parents=True, exist_ok=True)
     parts = set(args.only.split(","))

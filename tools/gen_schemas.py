@@ -6,13 +6,11 @@ fails when they disagree with ``schemas/``.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from pipeline.io.schemas import compile_schemas
 
-from pipeline.io.schemas import compile_schemas  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> int:

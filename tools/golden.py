@@ -14,19 +14,16 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
+from pipeline.core.cache import Cache
+from pipeline.core.graph import resolve, topo_order
+from pipeline.core.stage import load_stages
+from pipeline.diff import Tolerance, diff_files
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from pipeline.core.cache import Cache  # noqa: E402
-from pipeline.core.graph import resolve, topo_order  # noqa: E402
-from pipeline.core.stage import load_stages  # noqa: E402
-from pipeline.diff import Tolerance, diff_files  # noqa: E402
-
 GOLDEN = ROOT / "datasets" / "golden"
 
 # target -> parameters; every artefact of each target's graph is part of the golden set.

@@ -20,22 +20,17 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
+import torch
+from probe_vnm import SIM_METRES_PER_UNIT, _waypoints, track_dataset, track_sequences
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from pipeline.sim.occupancy import OccupancyGrid  # noqa: E402
-from pipeline.sim.render import CameraConfig, Renderer  # noqa: E402
-from pipeline.sim.robot import RobotConfig  # noqa: E402
-from pipeline.sim.scenes import build_scene  # noqa: E402
-from pipeline.vnm.dataset import TrackSequence  # noqa: E402
-from pipeline.vnm.model import NoMaD, load_checkpoint  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from probe_vnm import SIM_METRES_PER_UNIT, _waypoints, track_dataset, track_sequences  # noqa: E402
+from pipeline.sim.occupancy import OccupancyGrid
+from pipeline.sim.render import CameraConfig, Renderer
+from pipeline.sim.robot import RobotConfig
+from pipeline.sim.scenes import build_scene
+from pipeline.vnm.dataset import TrackSequence
+from pipeline.vnm.model import NoMaD, load_checkpoint
 
 
 def _drives(env: str, frames: int, seed: int) -> list[TrackSequence]:

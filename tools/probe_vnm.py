@@ -29,24 +29,21 @@ import argparse
 import math
 import os
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
+import torch
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from pipeline.sim.drives import DriveConfig, goal_drives  # noqa: E402
-from pipeline.sim.explore import ExploreConfig, explore  # noqa: E402
-from pipeline.sim.occupancy import OccupancyGrid  # noqa: E402
-from pipeline.sim.render import CameraConfig, Renderer  # noqa: E402
-from pipeline.sim.robot import RobotConfig  # noqa: E402
-from pipeline.sim.scenes import build_scene  # noqa: E402
-from pipeline.sim.tracks import TrackConfig, tracking_drives  # noqa: E402
-from pipeline.vnm.dataset import DatasetConfig, NomadDataset, TrackDataset, TrackSequence, Trajectory  # noqa: E402
-from pipeline.vnm.diffusion import DDPMScheduler, naction_to_waypoints  # noqa: E402
-from pipeline.vnm.model import NoMaD, load_checkpoint  # noqa: E402
-from pipeline.vnm.train import TrainConfig  # noqa: E402
+from pipeline.sim.drives import DriveConfig, goal_drives
+from pipeline.sim.explore import ExploreConfig, explore
+from pipeline.sim.occupancy import OccupancyGrid
+from pipeline.sim.render import CameraConfig, Renderer
+from pipeline.sim.robot import RobotConfig
+from pipeline.sim.scenes import build_scene
+from pipeline.sim.tracks import TrackConfig, tracking_drives
+from pipeline.vnm.dataset import DatasetConfig, NomadDataset, TrackDataset, TrackSequence, Trajectory
+from pipeline.vnm.diffusion import DDPMScheduler, naction_to_waypoints
+from pipeline.vnm.model import NoMaD, load_checkpoint
+from pipeline.vnm.train import TrainConfig
 
 SIM_METRES_PER_UNIT = 0.125
 

@@ -14,25 +14,23 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
 import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import matplotlib  # noqa: E402
+import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Polygon as MplPolygon
 
-from pipeline.sim.explore import ExploreConfig, ExploreFrame, explore  # noqa: E402
-from pipeline.sim.occupancy import OccupancyGrid  # noqa: E402
-from pipeline.sim.render import CameraConfig, Renderer  # noqa: E402
-from pipeline.sim.robot import RobotConfig  # noqa: E402
-from pipeline.sim.scenes import Scene, build_scene  # noqa: E402
+from pipeline.sim.explore import ExploreConfig, ExploreFrame, explore
+from pipeline.sim.occupancy import OccupancyGrid
+from pipeline.sim.render import CameraConfig, Renderer
+from pipeline.sim.robot import RobotConfig
+from pipeline.sim.scenes import Scene, build_scene
 
 
 def topdown_image(scene: Scene, px_m: float = 0.02) -> tuple[np.ndarray, tuple[float, float, float, float]]:

@@ -9,8 +9,8 @@ import pytest
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from pipeline.sim.occupancy import OccupancyGrid  # noqa: E402
-from pipeline.sim.scenes import Scene, build_scene  # noqa: E402
+from pipeline.sim.occupancy import OccupancyGrid
+from pipeline.sim.scenes import Scene, build_scene
 
 
 @pytest.fixture(scope="session")

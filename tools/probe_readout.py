@@ -23,14 +23,17 @@ import sys
 
 import numpy as np
 import torch
-from probe_vnm import SIM_METRES_PER_UNIT, _waypoints, track_dataset, track_sequences
 
 from pipeline.sim.occupancy import OccupancyGrid
 from pipeline.sim.render import CameraConfig, Renderer
 from pipeline.sim.robot import RobotConfig
 from pipeline.sim.scenes import build_scene
+from pipeline.sim.tracks import TrackConfig, tracking_drives
+from pipeline.stages.vnm import SIM_METRIC_WAYPOINT_SPACING as SIM_METRES_PER_UNIT
 from pipeline.vnm.dataset import TrackSequence
 from pipeline.vnm.model import NoMaD, load_checkpoint
+from pipeline.vnm.navigate import sample_batch
+from pipeline.vnm.train import TrainConfig, make_dataset
 
 
 def _drives(env: str, frames: int, seed: int) -> list[TrackSequence]:
@@ -38,12 +41,14 @@ def _drives(env: str, frames: int, seed: int) -> list[TrackSequence]:
     scene = build_scene(env)
     robot = RobotConfig()
     renderer = Renderer(scene, CameraConfig(width=128, height=72))
-    return track_sequences(renderer, OccupancyGrid.from_scene(scene, robot.radius), robot, frames, seed)
+    grid = OccupancyGrid.from_scene(scene, robot.radius)
+    return [TrackSequence.from_episode(e, SIM_METRES_PER_UNIT)
+            for e in tracking_drives(renderer, grid, robot, TrackConfig(num_frames=frames, seed=seed))]
 
 
 def _conditioned(model: NoMaD, seqs: list[TrackSequence], n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(conditioning vectors (N, D), labels (N, T * 2) in units) of n states with an action label."""
-    ds = track_dataset(model, seqs)
+    ds = make_dataset(seqs, TrainConfig(model=model.config, negative_prob=0.0))  # as training samples, no negatives
     ds.use_features(model.vision_encoder.features)
     rng = np.random.default_rng(seed)
     b = ds.batch(rng.choice(len(ds), min(n, len(ds)), replace=False), rng)
@@ -114,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     with torch.no_grad():
         show("mlp", mlp(x_tr), mlp(x_va))
     with torch.inference_mode():
-        draws = _waypoints(model, x_va, 4, args.seed)  # (N, 4, T, 2)
+        draws = sample_batch(model, x_va, 4, args.seed)  # (N, 4, T, 2)
     show("diffusion (one draw)", None, draws[:, 0].flatten(1))
     show("constant (mean label)", y_tr.mean(0, keepdim=True).expand(len(y_tr), -1),
          y_tr.mean(0, keepdim=True).expand(len(y_va), -1))

@@ -40,27 +40,11 @@ from pipeline.sim.render import CameraConfig, Renderer
 from pipeline.sim.robot import RobotConfig
 from pipeline.sim.scenes import build_scene
 from pipeline.sim.tracks import TrackConfig, tracking_drives
-from pipeline.vnm.dataset import DatasetConfig, NomadDataset, TrackDataset, TrackSequence, Trajectory
-from pipeline.vnm.diffusion import DDPMScheduler, naction_to_waypoints
+from pipeline.stages.vnm import SIM_METRIC_WAYPOINT_SPACING as SIM_METRES_PER_UNIT
+from pipeline.vnm.dataset import DatasetConfig, NomadDataset, TrackSequence, Trajectory
 from pipeline.vnm.model import NoMaD, load_checkpoint
-from pipeline.vnm.train import TrainConfig
-
-SIM_METRES_PER_UNIT = 0.125
-
-
-def _waypoints(model: NoMaD, cond: torch.Tensor, k: int, seed: int) -> torch.Tensor:
-    """(B, k, T, 2) DDPM waypoint samples (units) for contexts (B, D)."""
-    mc = model.config
-    sched = DDPMScheduler(mc.num_diffusion_iters)
-    gen = torch.Generator().manual_seed(seed)
-    x = cond.repeat_interleave(k, 0)
-
-    def eps(s: torch.Tensor, t: int) -> torch.Tensor:
-        out: torch.Tensor = model.noise_pred_net(sample=s, timestep=torch.full((s.shape[0],), t), global_cond=x)
-        return out
-
-    n = sched.sample(eps, (x.shape[0], mc.len_traj_pred, 2), gen)
-    return naction_to_waypoints(n).reshape(cond.shape[0], k, mc.len_traj_pred, 2)
+from pipeline.vnm.navigate import sample_batch
+from pipeline.vnm.train import TrainConfig, make_dataset
 
 
 def _heading_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -69,25 +53,14 @@ def _heading_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.rad2deg(torch.remainder(d + math.pi, 2 * math.pi) - math.pi).abs()
 
 
-def track_sequences(renderer: Renderer, grid: OccupancyGrid, robot: RobotConfig, frames: int,
-                    seed: int) -> list[TrackSequence]:
-    """Tracking drives (the expert with DART noise, as ``trackdata`` records them), one sequence per episode."""
-    return [TrackSequence(frames=e.frames, actions=e.actions, target_steps=e.target_steps,
-                          target_passed=e.target_passed, target_images=e.target_images,
-                          metric_waypoint_spacing=SIM_METRES_PER_UNIT)
-            for e in tracking_drives(renderer, grid, robot, TrackConfig(num_frames=frames, seed=seed))]
-
-
-def track_dataset(model: NoMaD, seqs: list[TrackSequence]) -> TrackDataset:
-    """Samples of the sequences as training draws them for this model (no negatives)."""
-    return TrackDataset(seqs, TrainConfig(model=model.config).dataset_config(), negative_prob=0.0)
-
-
 def _probe_tracks(model: NoMaD, renderer: Renderer, robot: RobotConfig, grid: OccupancyGrid,
                   args: argparse.Namespace) -> int:
     """The fit of the waypoints on states of tracking drives (goal drawn as in training)."""
     mc = model.config
-    ds = track_dataset(model, track_sequences(renderer, grid, robot, args.frames, args.seed))
+    drives = tracking_drives(renderer, grid, robot, TrackConfig(num_frames=args.frames, seed=args.seed))
+    # sampled as training samples tracking drives for this model, without negatives
+    ds = make_dataset([TrackSequence.from_episode(e, SIM_METRES_PER_UNIT) for e in drives],
+                      TrainConfig(model=mc, negative_prob=0.0))
     rng = np.random.default_rng(args.seed)
     batch = ds.batch(rng.choice(len(ds), min(args.samples * 2, len(ds)), replace=False), rng)
     keep = torch.nonzero(batch.action_mask > 0).squeeze(1)[: args.samples]
@@ -116,7 +89,7 @@ def _probe_tracks(model: NoMaD, renderer: Renderer, robot: RobotConfig, grid: Oc
     with torch.inference_mode():
         for name, g, m in (("masked", goal, 1), ("goal", goal, 0), ("wrong goal", wrong, 0)):
             cond = model("vision_encoder", obs_img=obs, goal_img=g, input_goal_mask=torch.full((n,), m))
-            show(name, _waypoints(model, cond, args.draws, args.seed))
+            show(name, sample_batch(model, cond, args.draws, args.seed))
         show("constant", actions.mean(0, keepdim=True)[:, None].expand(n, 1, -1, -1))
     return 0
 
@@ -177,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     with torch.inference_mode():
         for name, g, m in (("masked", goal, 1), ("goal", goal, 0), ("wrong goal", wrong, 0)):
             cond = model("vision_encoder", obs_img=obs, goal_img=g, input_goal_mask=torch.full((n,), m))
-            wp = _waypoints(model, cond, args.draws, args.seed)
+            wp = sample_batch(model, cond, args.draws, args.seed)
             err = (wp - actions[:, None]).norm(dim=-1) * args.metres_per_unit
             end, mean = float(err[..., -1].mean()), float(err.mean())
             d = model("dist_pred_net", obsgoal_cond=cond).squeeze(-1).double().numpy()

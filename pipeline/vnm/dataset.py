@@ -17,6 +17,7 @@ import pickle
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -352,6 +353,16 @@ def load_gnm_dataset(
     return [load_gnm_trajectory(r / n, metric_waypoint_spacing) for n in names]
 
 
+class TrackArrays(Protocol):
+    """The labelled states of one tracking drive, as :class:`pipeline.sim.tracks.TrackEpisode` holds them."""
+
+    frames: NDArray[np.uint8]
+    actions: NDArray[np.float64]
+    target_steps: NDArray[np.float64]
+    target_passed: NDArray[np.bool_]
+    target_images: NDArray[np.uint8]
+
+
 @dataclass(frozen=True, eq=False)
 class TrackSequence:
     """One tracking drive as training data (``pipeline.sim.tracks``): states labelled by an expert.
@@ -390,6 +401,22 @@ class TrackSequence:
     def __len__(self) -> int:
         """Number of states."""
         return int(self.frames.shape[0])
+
+    @classmethod
+    def from_episode(cls, episode: TrackArrays, metric_waypoint_spacing: float, name: str = "") -> TrackSequence:
+        """The training data of a drive recorded in memory (:func:`pipeline.sim.tracks.tracking_drives`' episodes).
+
+        Args:
+            episode: the drive's frames, expert labels and target views (its arrays are shared, not copied).
+            metric_waypoint_spacing: metres per step (action label scale).
+            name: identifier.
+
+        Raises:
+            DatasetError: inconsistent shapes.
+        """
+        return cls(frames=episode.frames, actions=episode.actions, target_steps=episode.target_steps,
+                   target_passed=episode.target_passed, target_images=episode.target_images,
+                   metric_waypoint_spacing=metric_waypoint_spacing, name=name)
 
 
 @dataclass

@@ -493,3 +493,34 @@ def sample_lanes(
     nact = scheduler.sample_lanes(eps_fn, (k, t_len, 2), gens)
     wp = naction_to_waypoints(nact) * metres_per_unit
     return wp.double().numpy().reshape(lanes, k, t_len, 2)
+
+
+@torch.inference_mode()
+def sample_batch(model: NoMaD, conds: torch.Tensor, num_samples: int, seed: int) -> torch.Tensor:
+    """Diffusion-sample waypoint sets for a batch of context vectors, all of its noise from one generator.
+
+    The rows (``num_samples`` per context, context-major) draw their noise from one generator seeded ``seed`` and
+    go through the full noise-prediction network, as a batch of offline examples is scored (the checkpoint
+    probes in ``tools/``). A context's samples therefore depend on the rest of the batch; for samples that do
+    not, use :func:`sample_lanes`.
+
+    Args:
+        model: NoMaD (eval mode).
+        conds: (B, D) context vectors.
+        num_samples: K waypoint sets per context.
+        seed: seed of the generator.
+
+    Returns:
+        (B, K, len_traj_pred, 2) waypoints in label units (robot frame; times ``metres_per_unit`` for metres).
+    """
+    mc = model.config
+    scheduler = DDPMScheduler(mc.num_diffusion_iters)
+    gen = torch.Generator().manual_seed(seed)
+    x = conds.repeat_interleave(num_samples, 0)
+
+    def eps(s: torch.Tensor, t: int) -> torch.Tensor:
+        out: torch.Tensor = model.noise_pred_net(sample=s, timestep=torch.full((s.shape[0],), t), global_cond=x)
+        return out
+
+    nact = scheduler.sample(eps, (x.shape[0], mc.len_traj_pred, 2), gen)
+    return naction_to_waypoints(nact).reshape(conds.shape[0], num_samples, mc.len_traj_pred, 2)

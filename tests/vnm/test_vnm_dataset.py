@@ -201,6 +201,21 @@ def test_track_dataset_labels_from_the_expert() -> None:
                       target_images=np.zeros((1, 4, 4, 3), np.uint8), metric_waypoint_spacing=0.125)
 
 
+
+def test_track_sequence_from_a_recorded_episode() -> None:
+    from pipeline.sim.tracks import TrackEpisode
+
+    t = _track("a")
+    ep = TrackEpisode(frames=t.frames, poses=np.zeros((len(t), 3)), actions=t.actions, target_steps=t.target_steps,
+                      target_passed=t.target_passed, target_images=t.target_images,
+                      target_poses=np.zeros((len(t.target_images), 3)))
+    seq = TrackSequence.from_episode(ep, 0.125, name="ep0")
+    assert seq.name == "ep0" and seq.metric_waypoint_spacing == 0.125 and len(seq) == len(t)
+    for k in ("frames", "actions", "target_steps", "target_passed", "target_images"):
+        assert getattr(seq, k) is getattr(ep, k), f"{k} is shared, not copied"
+    with pytest.raises(DatasetError, match="inconsistent"):
+        TrackSequence.from_episode(TrackEpisode(**{**vars(ep), "actions": ep.actions[1:]}), 0.125)
+
 def test_splat_like_degradation_and_degraded_goals() -> None:
     from pipeline.vnm.images import degrade_like_splat
 

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.vnm.diffusion import DDPMScheduler
 from pipeline.vnm.errors import InputShapeError, VnmConfigError
 from pipeline.vnm.model import NoMaD, build_model_seeded
-from pipeline.vnm.navigate import Navigator, NavigatorConfig, pd_control, sample_lanes
+from pipeline.vnm.navigate import Navigator, NavigatorConfig, pd_control, sample_batch, sample_lanes
 
 
 def constant_distance(model: NoMaD, value: float) -> NoMaD:
@@ -144,6 +145,23 @@ def test_sample_lanes_batches_episodes_without_coupling_them(model: NoMaD, tiny_
     np.testing.assert_array_equal(same[0], same[1])
     with pytest.raises(VnmConfigError, match="2 seeds for 3"):
         sample_lanes(model, nav.scheduler, conds, [1, 2], 4, nav.cfg.metres_per_unit)
+
+
+
+def test_sample_batch_draws_the_whole_batch_from_one_generator(model: NoMaD) -> None:
+    """One context is one lane of :func:`sample_lanes` (same noise order), in units; a batch is seeded as a whole."""
+    sched = DDPMScheduler(model.config.num_diffusion_iters)
+    conds = torch.randn(3, model.config.encoding_size, generator=torch.Generator().manual_seed(0))
+    one = sample_batch(model, conds[:1], 4, 5)
+    assert one.shape == (1, 4, model.config.len_traj_pred, 2)
+    lane = sample_lanes(model, sched, conds[:1], [5], 4, 0.25)
+    np.testing.assert_allclose(one.double().numpy() * 0.25, lane, atol=1e-4)  # FiLM precomputed there: rounding
+    three = sample_batch(model, conds, 4, 5)
+    assert three.shape == (3, 4, model.config.len_traj_pred, 2)
+    assert torch.equal(three, sample_batch(model, conds, 4, 5)), "seeded"
+    assert not torch.allclose(three[0], one[0]), "a context's noise depends on the batch (unlike sample_lanes)"
+    same = sample_batch(model, conds[[0, 0]], 4, 5)
+    assert not torch.allclose(same[0], same[1]), "each context has its own rows of noise"
 
 
 def test_set_targets_follows_a_new_sequence_and_keeps_the_context(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]

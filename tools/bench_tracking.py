@@ -30,12 +30,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def mcnemar_exact(a: list[bool], b: list[bool]) -> tuple[int, int, float]:
     """(a only, b only, two-sided exact p) over paired outcomes."""
-    from scipy.stats import binomtest
+    from pipeline.report import mcnemar_p
 
     only_a = sum(x and not y for x, y in zip(a, b, strict=True))
     only_b = sum(y and not x for x, y in zip(a, b, strict=True))
-    n = only_a + only_b
-    return only_a, only_b, (1.0 if n == 0 else float(binomtest(min(only_a, only_b), n, 0.5).pvalue))
+    return only_a, only_b, mcnemar_p(only_a, only_b)
 
 
 def compare_csv(paths: list[Path]) -> int:

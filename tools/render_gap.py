@@ -24,8 +24,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
-    return float(10 * np.log10(255.0**2 / max(mse, 1e-12)))
+    """PSNR (dB) of one uint8 image against another (:func:`pipeline.splat.metrics.psnr` at peak 255)."""
+    import torch
+
+    from pipeline.splat.metrics import psnr as psnr_t
+
+    return float(psnr_t(torch.from_numpy(a).double(), torch.from_numpy(b).double(), max_val=255.0))
 
 
 def sharpness(a: np.ndarray) -> float:

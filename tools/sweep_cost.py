@@ -15,7 +15,6 @@ kind are listed as unpriced.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections import defaultdict
@@ -23,18 +22,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from pipeline.core.cache import Cache
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _manifests(cache: Path) -> dict[str, dict[str, Any]]:
-    out = {}
-    for f in cache.glob("objects/*/*/manifest.json"):
-        try:
-            m = json.loads(f.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue
-        out[m["key"]] = m
-    return out
+def _manifests(cache: Cache) -> dict[str, dict[str, Any]]:
+    """``{key: manifest}`` of the cache's published entries (an unreadable manifest is left out)."""
+    return {art.key: dict(art.manifest) for art in cache.iter_artefacts() if art.stage != "?"}
 
 
 def _field(ms: Mapping[str, dict[str, Any]], m: dict[str, Any], name: str) -> Any:
@@ -80,7 +75,7 @@ def sfm_seconds(points: list[tuple[int, float]], n: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pipeline.core.cache import Cache
+    from pipeline.config import parse_assignments
     from pipeline.core.graph import resolve
     from pipeline.core.runner import Runner
     from pipeline.core.stage import load_stages
@@ -94,18 +89,18 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     load_stages()
     try:
-        params = dict(p.split("=", 1) for p in a.param)
-        root = resolve(a.target, params)
+        root = resolve(a.target, parse_assignments(a.param))
     except (PipelineError, ValueError) as e:
         print(f"sweep_cost: {e}", file=sys.stderr)
         return 2
-    ms = _manifests(a.cache)
+    cache = Cache(a.cache)
+    ms = _manifests(cache)
     units = unit_costs(ms)
     totals: dict[str, float] = defaultdict(float)
     counts: dict[str, int] = defaultdict(int)
     unpriced: dict[str, int] = defaultdict(int)
     cached = 0
-    for item in Runner(Cache(a.cache), None, verbose=False).plan(root):
+    for item in Runner(cache, None, verbose=False).plan(root):
         node, cfg, stage = item.node, item.node.config, item.node.name
         if item.action != "run":  # cached, or not needed (what uses it is cached by recipe)
             cached += 1

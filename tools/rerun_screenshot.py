@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -31,6 +30,20 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def _free_port_pair() -> int:
+    """A free loopback port ``p`` with ``p + 1`` free too: the web viewer's and its data server's, as
+    :func:`pipeline.replay.viewer_command` assigns them."""
+    for _ in range(100):
+        port = _free_port()
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port + 1))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError("no two adjacent free ports on 127.0.0.1")
 
 
 def _wait_port(port: int, timeout: float) -> bool:
@@ -64,16 +77,18 @@ def screenshot(rrd: Path, out: Path, wait_s: float = 25.0, size: tuple[int, int]
     """
     from playwright.sync_api import sync_playwright
 
+    from pipeline.replay import viewer_command
+
     if not rrd.is_file():
         raise FileNotFoundError(f"{rrd}: no such recording")
-    rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
-    if not Path(rerun).exists():
+    web = _free_port_pair()
+    grpc = web + 1  # viewer_command's data server
+    cmd = viewer_command(rrd, serve=True, port=web, bind="127.0.0.1")
+    if not Path(cmd[0]).exists():
         raise FileNotFoundError("rerun CLI not found (install rerun-sdk)")
     if not Path(chromium).exists():
         raise FileNotFoundError(f"{chromium} not found (apt-get install chromium)")
-    web, grpc = _free_port(), _free_port()
-    proc = subprocess.Popen([rerun, str(rrd), "--serve-web", "--web-viewer-port", str(web), "--port", str(grpc),
-                             "--bind", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)  # the rerun script starts the native viewer as a child
     try:
         if not (_wait_port(web, 30) and _wait_port(grpc, 30)):

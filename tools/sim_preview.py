@@ -12,6 +12,7 @@ room names, no_explore regions hatched, the exploration path coloured by time, t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import time
@@ -44,17 +45,8 @@ def topdown_image(scene: Scene, px_m: float = 0.02) -> tuple[np.ndarray, tuple[f
     top = float(scene.vertices[:, 2].max())
     ceiling = (n[:, 2] < 0) & (P[:, :, 2].min(axis=1) > top - 1e-3)
     keep = ~ceiling
-    s = Scene(
-        scene.name,
-        scene.vertices,
-        scene.triangles[keep],
-        scene.tri_uv[keep],
-        scene.tri_chart[keep],
-        scene.charts,
-        scene.atlas,
-        scene.vertex_colors,
-        scene.wrap,
-        scene.info,
+    s = dataclasses.replace(
+        scene, triangles=scene.triangles[keep], tri_uv=scene.tri_uv[keep], tri_chart=scene.tri_chart[keep]
     )
     r = Renderer(s, CameraConfig(width=8, height=8))
     lo, hi = scene.vertices[:, :2].min(axis=0), scene.vertices[:, :2].max(axis=0)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 F64 = NDArray[np.float64]
 
@@ -65,6 +65,28 @@ def camera_pose(x: float, y: float, yaw: float, cam_height: float, pitch: float 
     # which is down in OpenCV axes, so positive pitch looks down.
     R_pitch = np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
     T[:3, :3] = T[:3, :3] @ R_ROBOT_CAM @ R_pitch
+    return T
+
+
+def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> F64:
+    """4x4 ``T_world_cam`` (OpenCV axes) of a camera at ``eye`` looking at ``target``, image "up" towards ``up``.
+
+    Args:
+        eye: (3,) optical centre (m).
+        target: (3,) point on the optical axis; not on the vertical through ``eye`` (the right axis is
+            ``forward x up``).
+        up: world direction that appears upwards in the image (world z by default).
+
+    Returns:
+        (4, 4) float64 camera-to-world transform: columns right, down, forward and the centre.
+    """
+    e = np.asarray(eye, dtype=np.float64)
+    f = np.asarray(target, dtype=np.float64) - e
+    f /= np.linalg.norm(f)
+    r = np.cross(f, np.asarray(up, dtype=np.float64))
+    r /= np.linalg.norm(r)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = r, np.cross(f, r), f, e
     return T
 
 

@@ -12,6 +12,7 @@ import math
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -19,23 +20,15 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import torch
 
-from pipeline.splat.model import GaussianModel, activate, render, rgb_to_sh0
+from pipeline.geometry import intrinsics_from_fov, look_at
+from pipeline.splat.model import GaussianModel, activate, render, rgb_to_sh0, sh0_to_rgb
 from pipeline.splat.ply import read_ply, storage_report, write_ply
 from pipeline.splat.rasterize import rasterization
 from pipeline.splat.train import TrainConfig, train
 
 
-def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    f = target - eye
-    f = f / np.linalg.norm(f)
-    r = np.cross(f, [0.0, 0.0, 1.0])
-    r /= np.linalg.norm(r)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = r, np.cross(f, r), f, eye
-    return T
-
-
 def make_scene(n: int, w: int, h: int, n_cams: int, sh_degree: int, seed: int = 0):
+    """A random ground-truth splat, its renders from a ring of cameras (90 deg hfov) and noisy init points."""
     g = torch.Generator().manual_seed(seed)
     k = (sh_degree + 1) ** 2
     gt = GaussianModel(
@@ -46,8 +39,7 @@ def make_scene(n: int, w: int, h: int, n_cams: int, sh_degree: int, seed: int = 
         sh0=rgb_to_sh0(torch.rand(n, 3, generator=g))[:, None],
         shN=torch.randn(n, k - 1, 3, generator=g) * 0.05,
     )
-    fx = 0.5 * w / math.tan(math.radians(90) / 2)
-    K = np.array([[fx, 0, w / 2], [0, fx, h / 2], [0, 0, 1.0]], np.float32)
+    K = intrinsics_from_fov(w, h, 90.0).astype(np.float32)
     vms = np.stack(
         [
             np.linalg.inv(look_at(np.array([6 * math.cos(a), 6 * math.sin(a), 1.0]), np.zeros(3)))
@@ -59,67 +51,51 @@ def make_scene(n: int, w: int, h: int, n_cams: int, sh_degree: int, seed: int = 
     images = (imgs.numpy() * 255 + 0.5).astype(np.uint8)
     rng = np.random.default_rng(seed)
     xyz = gt.means.numpy() + rng.normal(0, 0.05, (n, 3))
-    rgb = np.clip(gt.sh0[:, 0].numpy() * 0.2820948 + 0.5, 0, 1)
+    rgb = sh0_to_rgb(gt.sh0[:, 0]).clamp(0, 1).numpy()
     return gt, images, vms, Ks, xyz, rgb
 
 
-def bare_fwd_bwd_ms(model: GaussianModel, vm: np.ndarray, K: np.ndarray, w: int, h: int, reps: int) -> float:
-    params = {k: v.clone().requires_grad_(True) for k, v in model.tensors().items()}
+def _median_ms(fn: Callable[[], object], reps: int) -> float:
+    """Median milliseconds of ``reps`` calls of ``fn`` after one untimed warm-up call."""
     ts = []
     for _ in range(reps + 1):
         t = time.perf_counter()
-        a = activate(params, model.sh_degree)
-        out, _, _ = rasterization(
-            a["means"],
-            a["quats"],
-            a["scales"],
-            a["opacities"],
-            a["colors"],
-            torch.from_numpy(vm)[None],
-            torch.from_numpy(K)[None],
-            w,
-            h,
-            sh_degree=model.sh_degree,
-            backend="cpu",
-        )
-        out.abs().mean().backward()
+        fn()
         ts.append(time.perf_counter() - t)
     return 1000 * float(np.median(ts[1:]))
 
 
+def _bare_rasterize(a: dict, vm: torch.Tensor, K: torch.Tensor, w: int, h: int, sh_degree: int) -> torch.Tensor:
+    """One view of activated parameters ``a`` through :func:`rasterization` itself (no render() helper)."""
+    out, _, _ = rasterization(
+        a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], vm[None], K[None], w, h,
+        sh_degree=sh_degree, backend="cpu",
+    )
+    return out
+
+
+def bare_fwd_bwd_ms(model: GaussianModel, vm: np.ndarray, K: np.ndarray, w: int, h: int, reps: int) -> float:
+    params = {k: v.clone().requires_grad_(True) for k, v in model.tensors().items()}
+    vmt, kt = torch.from_numpy(vm), torch.from_numpy(K)
+
+    def step() -> None:
+        a = activate(params, model.sh_degree)
+        _bare_rasterize(a, vmt, kt, w, h, model.sh_degree).abs().mean().backward()
+
+    return _median_ms(step, reps)
+
+
 def bare_render_ms(model: GaussianModel, vm: np.ndarray, K: np.ndarray, w: int, h: int, reps: int) -> float:
     a = model.activated()
-    vmt, kt = torch.from_numpy(vm)[None], torch.from_numpy(K)[None]
-    ts = []
+    vmt, kt = torch.from_numpy(vm), torch.from_numpy(K)
     with torch.no_grad():
-        for _ in range(reps + 1):
-            t = time.perf_counter()
-            rasterization(
-                a["means"],
-                a["quats"],
-                a["scales"],
-                a["opacities"],
-                a["colors"],
-                vmt,
-                kt,
-                w,
-                h,
-                sh_degree=a["sh_degree"],
-                backend="cpu",
-            )
-            ts.append(time.perf_counter() - t)
-    return 1000 * float(np.median(ts[1:]))
+        return _median_ms(lambda: _bare_rasterize(a, vmt, kt, w, h, a["sh_degree"]), reps)
 
 
 def helper_render_ms(
     model: GaussianModel | dict, vm: np.ndarray, K: np.ndarray, w: int, h: int, reps: int
 ) -> float:
-    ts = []
-    for _ in range(reps + 1):
-        t = time.perf_counter()
-        render(model, vm, K, w, h, backend="cpu")
-        ts.append(time.perf_counter() - t)
-    return 1000 * float(np.median(ts[1:]))
+    return _median_ms(lambda: render(model, vm, K, w, h, backend="cpu"), reps)
 
 
 def main() -> None:

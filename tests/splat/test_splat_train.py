@@ -11,24 +11,12 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.geometry import intrinsics_from_fov, look_at
 from pipeline.splat.model import GaussianModel, render, rgb_to_sh0
 from pipeline.splat.ply import read_ply, write_ply
 from pipeline.splat.train import TrainConfig, TrainConfigError, train
 
 W, H = 48, 36
-
-
-def look_at(eye: list[float], target: list[float]) -> np.ndarray:
-    """T_world_cam (OpenCV axes) of a camera at ``eye`` looking at ``target`` with world z up."""
-    e = np.asarray(eye, float)
-    f = np.asarray(target, float) - e
-    f /= np.linalg.norm(f)
-    r = np.cross(f, [0.0, 0.0, 1.0])
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = r, d, f, e
-    return T
 
 
 def make_scene(n: int = 300, n_cams: int = 10, seed: int = 0):
@@ -42,8 +30,7 @@ def make_scene(n: int = 300, n_cams: int = 10, seed: int = 0):
         sh0=rgb_to_sh0(torch.rand(n, 3, generator=g))[:, None],
         shN=torch.zeros(n, 0, 3),
     )
-    fx = 0.5 * W / math.tan(math.radians(60) / 2)
-    K = np.array([[fx, 0, W / 2], [0, fx, H / 2], [0, 0, 1.0]], np.float32)
+    K = intrinsics_from_fov(W, H, 60.0).astype(np.float32)
     vms = []
     for i in range(n_cams):
         a = 2 * math.pi * i / n_cams

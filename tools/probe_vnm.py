@@ -41,7 +41,7 @@ from pipeline.sim.robot import RobotConfig
 from pipeline.sim.scenes import build_scene
 from pipeline.sim.tracks import TrackConfig, tracking_drives
 from pipeline.stages.vnm import SIM_METRIC_WAYPOINT_SPACING as SIM_METRES_PER_UNIT
-from pipeline.vnm.dataset import DatasetConfig, NomadDataset, TrackSequence, Trajectory
+from pipeline.vnm.dataset import DatasetConfig, TrackSequence, Trajectory
 from pipeline.vnm.model import NoMaD, load_checkpoint
 from pipeline.vnm.navigate import sample_batch
 from pipeline.vnm.train import TrainConfig, make_dataset
@@ -133,8 +133,8 @@ def main(argv: list[str] | None = None) -> int:
             poses = np.array([f.pose_gt for f in fs], dtype=np.float64)
             trajs.append(Trajectory(np.stack([f.rgb for f in fs]), poses, SIM_METRES_PER_UNIT))
     mc = model.config
-    ds = NomadDataset(trajs, DatasetConfig(context_size=mc.context_size, len_traj_pred=mc.len_traj_pred,
-                                            image_size=mc.image_size, negative_mining=False))
+    # sampled as training samples trajectories for this model, without negatives
+    ds = make_dataset(trajs, TrainConfig(model=mc, data=DatasetConfig(negative_mining=False)))
     rng = np.random.default_rng(args.seed)
     batch = ds.batch(rng.choice(len(ds), min(args.samples * 3, len(ds)), replace=False), rng)
     keep = torch.nonzero((batch.distance >= 4) & (batch.distance <= 12)).squeeze(1)[: args.samples]

@@ -12,27 +12,26 @@ room names, no_explore regions hatched, the exploration path coloured by time, t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
-import sys
 import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import matplotlib  # noqa: E402
+import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Polygon as MplPolygon
 
-from pipeline.sim.explore import ExploreConfig, ExploreFrame, explore  # noqa: E402
-from pipeline.sim.occupancy import OccupancyGrid  # noqa: E402
-from pipeline.sim.render import CameraConfig, Renderer  # noqa: E402
-from pipeline.sim.robot import RobotConfig  # noqa: E402
-from pipeline.sim.scenes import Scene, build_scene  # noqa: E402
+from pipeline.sim.explore import ExploreConfig, ExploreFrame, explore
+from pipeline.sim.occupancy import OccupancyGrid
+from pipeline.sim.render import CameraConfig, Renderer
+from pipeline.sim.robot import RobotConfig
+from pipeline.sim.scenes import Scene, build_scene
 
 
 def topdown_image(scene: Scene, px_m: float = 0.02) -> tuple[np.ndarray, tuple[float, float, float, float]]:
@@ -46,17 +45,8 @@ def topdown_image(scene: Scene, px_m: float = 0.02) -> tuple[np.ndarray, tuple[f
     top = float(scene.vertices[:, 2].max())
     ceiling = (n[:, 2] < 0) & (P[:, :, 2].min(axis=1) > top - 1e-3)
     keep = ~ceiling
-    s = Scene(
-        scene.name,
-        scene.vertices,
-        scene.triangles[keep],
-        scene.tri_uv[keep],
-        scene.tri_chart[keep],
-        scene.charts,
-        scene.atlas,
-        scene.vertex_colors,
-        scene.wrap,
-        scene.info,
+    s = dataclasses.replace(
+        scene, triangles=scene.triangles[keep], tri_uv=scene.tri_uv[keep], tri_chart=scene.tri_chart[keep]
     )
     r = Renderer(s, CameraConfig(width=8, height=8))
     lo, hi = scene.vertices[:, :2].min(axis=0), scene.vertices[:, :2].max(axis=0)

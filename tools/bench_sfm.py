@@ -124,13 +124,13 @@ def main(argv: list[str] | None = None) -> int:
 
 def _bench_stage(args: argparse.Namespace) -> int:
     """``--cache`` mode: each size through the pipeline's ``explore`` and ``sfm`` stages."""
+    from pipeline.artefacts.sfm import read_sfm
     from pipeline.config import parse_assignments
     from pipeline.core.cache import Cache
     from pipeline.core.executors import make_executor
     from pipeline.core.graph import resolve, topo_order
     from pipeline.core.runner import Runner
     from pipeline.io.mcap_io import McapReader
-    from pipeline.stages.sfm import read_sfm
 
     extent = scene_extent(build_scene(args.env))
     extra = parse_assignments(args.param)
@@ -159,7 +159,7 @@ def _bench_stage(args: argparse.Namespace) -> int:
         t_ex = arts["explore"].manifest["timings"]
         t_sfm = arts["sfm"].manifest["timings"]
         with McapReader(arts["sfm"].mcap, dict(arts["sfm"].manifest.get("topics", {}))) as r:
-            st = read_sfm(r)["stats"]
+            st = read_sfm(r).stats
         stage = t_sfm["stage"]
         print(_row([
             str(n), st.pairing, st.mapper, f"{t_ex['seconds']:.1f}", f"{stage['extract_s']:.1f}",

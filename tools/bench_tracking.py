@@ -82,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.cache is None:
         ap.error("--cache is required (or --compare)")
 
+    from pipeline.artefacts.tracking import TOPICS as TRACKING_TOPICS
     from pipeline.config import parse_assignments
     from pipeline.core.cache import Cache
     from pipeline.core.executors import make_executor
@@ -90,7 +91,6 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.core.stage import load_stages
     from pipeline.io.mcap_io import McapReader
     from pipeline.io.schemas import pb
-    from pipeline.stages.tracking import TRACKING_TOPICS
     from pipeline.stages.vnm import DEFAULT_CHECKPOINT
 
     load_stages()

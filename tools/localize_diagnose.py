@@ -31,22 +31,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-p", dest="params", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args(argv)
 
-    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
+    from pipeline.artefacts import episodes as episodes_art
+    from pipeline.artefacts.sfm import world_from_splat
+    from pipeline.artefacts.splat import load_splat, splat_camera
     from pipeline.config import parse_assignments
     from pipeline.core.cache import Cache
     from pipeline.core.graph import resolve
     from pipeline.core.runner import Runner
     from pipeline.core.stage import load_stages
     from pipeline.errors import PipelineError
-    from pipeline.geometry import matrix_to_pose2d
-    from pipeline.io import messages as fx
+    from pipeline.geometry import matrix_to_pose2d, to_metric
+    from pipeline.io.images import resize_rgb
     from pipeline.io.mcap_io import McapReader
     from pipeline.io.schemas import pb
     from pipeline.nav.perceptual import EfficientNetPerceptual
-    from pipeline.stages.common import resize_rgb
-    from pipeline.stages.localize import LocalizeConfig, splat_camera, world_from_splat
-    from pipeline.stages.splat import load_splat, to_metric
+    from pipeline.stages.localize import LocalizeConfig
 
     try:
         load_stages()
@@ -69,12 +69,11 @@ def main(argv: list[str] | None = None) -> int:
     assert isinstance(cfg, LocalizeConfig)
     with McapReader(arts["splat"].mcap) as r:
         act = load_splat(r).activated()
-        cam = splat_camera(r, cfg, cfg.render_scale)
+        cam = splat_camera(r, cfg.backend, cfg.render_scale)
     with McapReader(arts["sfm"].mcap) as r:
         world_from = world_from_splat(r)
     with McapReader(arts["episodes"].mcap) as r:
-        images = {role: {int(m.frame_id.split("/")[1]): fx.decode_image(m)
-                         for m in r.read_all(f"/episodes/{role}_image", CompressedImage)} for role in ("start", "goal")}
+        images = {role: episodes_art.read_images(r, role) for role in episodes_art.ROLES}
     with McapReader(arts["localize"].mcap) as r:
         estimates = r.read_all("/localize/estimates", pb.PoseEstimate)
 

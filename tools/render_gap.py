@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args(argv)
 
+    from pipeline.artefacts.targets import read_targets
     from pipeline.config import parse_assignments
     from pipeline.core.cache import Cache
     from pipeline.core.executors import make_executor
@@ -50,7 +51,6 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.core.runner import Runner
     from pipeline.core.stage import load_stages
     from pipeline.io.mcap_io import McapReader
-    from pipeline.stages.targets import read_targets
     from pipeline.vnm.images import degrade_like_splat
 
     load_stages()

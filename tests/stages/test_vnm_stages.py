@@ -116,7 +116,7 @@ def test_success_radius_and_spl() -> None:
 
 
 def test_episode_without_targets_is_a_recorded_failure(tmp_path: Path) -> None:
-    from pipeline.stages.vnm import LoadedVnm
+    from pipeline.artefacts.vnm import LoadedVnm
     from pipeline.vnm.model import NomadConfig, build_model_seeded
 
     ep = pb.Episode(index=3, start=pb.Pose2D(x=0.0, y=0.0, yaw=0.0), goal=pb.Pose2D(x=3.0, y=4.0, yaw=0.0),
@@ -214,7 +214,7 @@ def test_rollout_truth_localization_puts_the_closest_node_at_the_true_nearest_ta
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The diagnostic `localization=truth`: every step's closest node is the target nearest the robot's true
     position (plan poses, then the goal) and the subgoal the next one."""
-    from pipeline.stages.targets import read_targets
+    from pipeline.artefacts.targets import read_targets
 
     cache = tmp_path / "c"
     args = [*TINY_ORACLE, "-p", "trials=2", "-p", "max_steps=25", "-p", "localization=truth"]

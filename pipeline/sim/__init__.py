@@ -2,7 +2,7 @@
 
 Public entry points (one per capability)::
 
-    build_scene(env, seed=None) -> Scene              # scenes.py; Scene.save(dir) / Scene.load(dir)
+    build_scene(env, seed=None) -> Scene              # scenes/; Scene.save(dir) / Scene.load(dir)
     Renderer(scene, CameraConfig(...)).render(T)      # render.py
     OccupancyGrid.from_scene(scene, robot_radius)     # occupancy.py
     RobotSim(grid, RobotConfig(...), start, rng)      # robot.py

@@ -15,6 +15,8 @@ PLY layout written by :func:`write_ply` (as graphdeco ``save_ply`` / nerfstudio 
     end_header
     <N records of float32, little endian>
 
+Both directions go through ``plyfile`` (graphdeco's own PLY library): the writer hands it the records as one
+structured array and gets exactly the bytes above; the reader lets it parse the header and memory-map the body.
 :func:`read_ply` imports any PLY of this family: any SH degree, any extra scalar properties (ignored), other
 elements after ``vertex`` (ignored), binary little or big endian, any scalar numeric property types (converted
 to float32), Splatfacto's ``ply_color_mode="rgb"`` variant (uchar ``red/green/blue`` instead of ``f_dc_*``).
@@ -41,6 +43,7 @@ rounding). Size at degree 3: 34 + 45 = 79 bytes per Gaussian before zlib, vs 248
 
 from __future__ import annotations
 
+import io
 import struct
 import zlib
 from dataclasses import dataclass
@@ -49,6 +52,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from plyfile import PlyData, PlyElement, PlyElementParseError, PlyHeaderParseError, PlyListProperty
 
 from pipeline.errors import InputError
 from pipeline.splat.model import SH_C0, GaussianModel, num_sh_bases, sh_degree_from_bases
@@ -58,25 +62,7 @@ class PlyFormatError(InputError):
     """A PLY or compact splat file is malformed, truncated or lacks a required property (message names it)."""
 
 
-_PLY_TYPES: dict[str, str] = {
-    "char": "i1",
-    "int8": "i1",
-    "uchar": "u1",
-    "uint8": "u1",
-    "short": "i2",
-    "int16": "i2",
-    "ushort": "u2",
-    "uint16": "u2",
-    "int": "i4",
-    "int32": "i4",
-    "uint": "u4",
-    "uint32": "u4",
-    "float": "f4",
-    "float32": "f4",
-    "double": "f8",
-    "float64": "f8",
-}
-
+# A header longer than this is not searched for its end (error messages only).
 _MAX_HEADER_BYTES = 1 << 20
 
 
@@ -125,11 +111,12 @@ def ply_bytes(model: GaussianModel) -> bytes:
         The complete file content.
     """
     names = ply_property_names(model.sh_degree)
-    header = ["ply", "format binary_little_endian 1.0", "comment Vertical Axis: z"]
-    header.append(f"element vertex {model.num_gaussians}")
-    header += [f"property float {name}" for name in names]
-    header.append("end_header")
-    return ("\n".join(header) + "\n").encode("ascii") + _model_to_records(model).tobytes()
+    # (N, P) float32 records viewed as N structured rows: plyfile writes them in one piece after its header.
+    vertex = _model_to_records(model).view(np.dtype([(name, "<f4") for name in names])).reshape(-1)
+    ply = PlyData([PlyElement.describe(vertex, "vertex")], byte_order="<", comments=["Vertical Axis: z"])
+    buf = io.BytesIO()
+    ply.write(buf)
+    return buf.getvalue()
 
 
 def _write_atomic(path: Path, data: bytes) -> int:
@@ -153,114 +140,79 @@ def write_ply(model: GaussianModel, path: str | Path) -> int:
     return _write_atomic(Path(path), ply_bytes(model))
 
 
-@dataclass(frozen=True)
-class _Element:
-    name: str
-    count: int
-    props: tuple[tuple[str, str], ...]  # (name, numpy dtype code) for scalars
-    list_props: tuple[str, ...]
+def _header_error(src: str, exc: PlyHeaderParseError) -> str:
+    """Our wording of plyfile's header errors (keeps the distinctions callers match on)."""
+    msg = str(exc)
+    if exc.line == 1 or "early end-of-file" in msg:
+        return f"{src}: not a PLY file (missing 'ply' magic or 'end_header'): {msg}"
+    if "type" in msg:  # plyfile appends the list of known types: keep the line and the offending type
+        return f"{src}: unknown property type in PLY header: {msg.split(' not in [')[0]}"
+    return f"{src}: malformed PLY header: {msg}"
 
 
-def _parse_header(data: bytes, src: str) -> tuple[str, list[_Element], int]:
-    end = data.find(b"end_header", 0, _MAX_HEADER_BYTES)
-    if not data.startswith(b"ply") or end < 0:
-        raise PlyFormatError(f"{src}: not a PLY file (missing 'ply' magic or 'end_header')")
-    nl = data.find(b"\n", end)
-    if nl < 0:
-        raise PlyFormatError(f"{src}: header ends without a newline after 'end_header'")
-    try:
-        lines = data[:end].decode("ascii").replace("\r", "").split("\n")
-    except UnicodeDecodeError as exc:
-        raise PlyFormatError(f"{src}: PLY header is not ASCII") from exc
-    fmt = ""
-    elements: list[_Element] = []
-    cur: dict[str, object] | None = None
+def _truncation_error(path: Path, exc: PlyElementParseError) -> str:
+    """Name the element, row and, where it can be found, the property at which the data stops.
 
-    def close() -> None:
-        if cur is not None:
-            elements.append(
-                _Element(
-                    str(cur["name"]),
-                    int(cur["count"]),  # type: ignore[call-overload]
-                    tuple(cur["props"]),  # type: ignore[arg-type]
-                    tuple(cur["lists"]),  # type: ignore[arg-type]
-                )
-            )
-
-    for lineno, raw in enumerate(lines[1:], start=2):
-        tok = raw.split()
-        if not tok or tok[0] in ("comment", "obj_info"):
-            continue
-        if tok[0] == "format":
-            if len(tok) < 2:
-                raise PlyFormatError(f"{src}: header line {lineno}: malformed 'format' line")
-            fmt = tok[1]
-        elif tok[0] == "element":
-            if len(tok) != 3 or not tok[2].isdigit():
-                raise PlyFormatError(f"{src}: header line {lineno}: malformed element line {raw!r}")
-            close()
-            cur = {"name": tok[1], "count": int(tok[2]), "props": [], "lists": []}
-        elif tok[0] == "property":
-            if cur is None:
-                raise PlyFormatError(f"{src}: header line {lineno}: property before any element")
-            if len(tok) >= 2 and tok[1] == "list":
-                if len(tok) != 5:
-                    raise PlyFormatError(f"{src}: header line {lineno}: malformed list property {raw!r}")
-                cur["lists"].append(tok[4])  # type: ignore[attr-defined]
-            elif len(tok) == 3 and tok[1] in _PLY_TYPES:
-                cur["props"].append((tok[2], _PLY_TYPES[tok[1]]))  # type: ignore[attr-defined]
-            else:
-                raise PlyFormatError(f"{src}: header line {lineno}: unknown property type in {raw!r}")
-        else:
-            raise PlyFormatError(f"{src}: header line {lineno}: unexpected keyword {tok[0]!r}")
-    close()
-    if fmt not in ("binary_little_endian", "binary_big_endian"):
-        raise PlyFormatError(
-            f"{src}: unsupported PLY format {fmt or '(none)'!r} (binary little/big endian only)"
-        )
-    return fmt, elements, nl + 1
-
-
-def parse_ply_vertices(data: bytes, src: str = "<bytes>") -> np.ndarray:
-    """Parse the ``vertex`` element of a binary PLY into a numpy structured array.
-
-    Args:
-        data: whole file content.
-        src: name used in error messages (the file path).
-
-    Returns:
-        Structured array of shape (N,) with one field per scalar vertex property (file's dtypes).
-
-    Raises:
-        PlyFormatError: malformed header, no vertex element, list properties in or before the vertex element,
-            or a body shorter than the header declares (names the property where the data stops).
+    plyfile's memory-mapped read reports the row only; for the first element (the vertex element of every 3DGS
+    exporter) the property follows from the bytes left after the header.
     """
-    fmt, elements, body = _parse_header(data, src)
-    endian = "<" if fmt == "binary_little_endian" else ">"
-    offset = body
-    for el in elements:
-        if el.list_props:
-            raise PlyFormatError(
-                f"{src}: element {el.name!r} has list property {el.list_props[0]!r}; only scalar properties "
-                "are supported before/in the vertex element"
-            )
-        dtype = np.dtype([(name, endian + code) for name, code in el.props])
-        if len(set(n for n, _ in el.props)) != len(el.props):
-            raise PlyFormatError(f"{src}: element {el.name!r} has duplicate property names")
-        nbytes = dtype.itemsize * el.count
-        if el.name == "vertex":
-            avail = len(data) - offset
-            if avail < nbytes:
-                row, within = divmod(avail, dtype.itemsize) if dtype.itemsize else (0, 0)
+    el, row = exc.element, exc.row
+    name = el.name if el is not None else "?"
+    prop = exc.prop.name if exc.prop is not None else None
+    declared = ""
+    if el is not None:
+        dtype = el.dtype()
+        declared = f", header declares {el.count} x {dtype.itemsize} = {el.count * dtype.itemsize} bytes"
+        if prop is None and dtype.itemsize:
+            with path.open("rb") as f:
+                head = f.read(_MAX_HEADER_BYTES)
+            end = head.find(b"\n", head.find(b"end_header"))
+            first = head[: end + 1].split(b"\nelement ", 1)[-1].split(maxsplit=1)[0].decode("ascii", "replace")
+            if end >= 0 and first == name:
+                within = (path.stat().st_size - end - 1) % dtype.itemsize
                 fields: dict[str, Any] = dict(dtype.fields or {})
                 prop = next((nm for nm in fields if fields[nm][1] + dtype[nm].itemsize > within), "?")
-                raise PlyFormatError(
-                    f"{src}: truncated PLY: vertex data is {avail} bytes, header declares {el.count} x "
-                    f"{dtype.itemsize} = {nbytes}; data ends in vertex {row} at property {prop!r}"
-                )
-            return np.frombuffer(data, dtype=dtype, count=el.count, offset=offset)
-        offset += nbytes
-    raise PlyFormatError(f"{src}: no 'vertex' element in PLY header")
+    at = f" at property {prop!r}" if prop is not None else ""
+    return f"{path}: truncated PLY: data ends in {name} {row}{at}{declared} ({exc})"
+
+
+def read_ply_vertices(path: str | Path) -> np.ndarray:
+    """Read the ``vertex`` element of a binary PLY (plyfile, memory-mapped) into a numpy structured array.
+
+    Args:
+        path: PLY file.
+
+    Returns:
+        Structured array of shape (N,) with one field per scalar vertex property (file's dtypes and byte order).
+
+    Raises:
+        PlyFormatError: unreadable file, malformed header, ASCII format, no vertex element, list properties in
+            or before the vertex element, or a body shorter than the header declares (names the element, the
+            row and the property where the data stops).
+    """
+    path = Path(path)
+    try:
+        ply = PlyData.read(str(path))
+    except OSError as exc:
+        raise PlyFormatError(f"{path}: cannot read PLY: {exc}") from exc
+    except PlyHeaderParseError as exc:
+        raise PlyFormatError(_header_error(str(path), exc)) from exc
+    except PlyElementParseError as exc:
+        raise PlyFormatError(_truncation_error(path, exc)) from exc
+    except ValueError as exc:  # e.g. two properties with the same name
+        raise PlyFormatError(f"{path}: malformed PLY: {exc}") from exc
+    if ply.text:
+        raise PlyFormatError(f"{path}: unsupported PLY format 'ascii' (binary little/big endian only)")
+    for el in ply.elements:
+        lists = [prop.name for prop in el.properties if isinstance(prop, PlyListProperty)]
+        if lists:
+            raise PlyFormatError(
+                f"{path}: element {el.name!r} has list property {lists[0]!r}; only scalar properties "
+                "are supported before/in the vertex element"
+            )
+        if el.name == "vertex":
+            return np.asarray(el.data)
+    raise PlyFormatError(f"{path}: no 'vertex' element in PLY header")
 
 
 def _column(v: np.ndarray, name: str, src: str) -> np.ndarray:
@@ -270,7 +222,7 @@ def _column(v: np.ndarray, name: str, src: str) -> np.ndarray:
 
 
 def model_from_vertices(v: np.ndarray, src: str = "<bytes>") -> GaussianModel:
-    """Convert parsed PLY vertices (see :func:`parse_ply_vertices`) to a model.
+    """Convert PLY vertices (see :func:`read_ply_vertices`) to a model.
 
     Args:
         v: (N,) structured array.
@@ -335,12 +287,7 @@ def read_ply(path: str | Path) -> GaussianModel:
         PlyFormatError: unreadable, malformed or truncated file, or a missing required property
             (the message names the file and the property).
     """
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise PlyFormatError(f"{path}: cannot read PLY: {exc}") from exc
-    return model_from_vertices(parse_ply_vertices(data, str(path)), str(path))
+    return model_from_vertices(read_ply_vertices(path), str(path))
 
 
 # ------------------------------------------------------------------------------------------ compact format

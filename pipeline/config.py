@@ -1,7 +1,10 @@
 """Typed stage configurations: frozen dataclasses, canonical serialisation and ``key=value`` overrides.
 
-Parameters reach a stage's config by name: a global parameter ``seed=3`` sets the field ``seed`` of every stage
-in the graph that has one; a qualified parameter ``explore.seed=3`` sets only that stage's field.
+A stage config holds the library configs it drives as nested frozen dataclasses (``RolloutConfig.navigator`` is
+a :class:`pipeline.vnm.navigate.NavigatorConfig`), so each default is written once. Parameters reach a config
+by key: a qualified key ``stage.field`` or ``stage.lib.field`` (any depth, e.g. ``rollout.navigator.mppi.horizon``)
+sets one field of one stage; a bare key is allowed only for the :data:`GLOBAL_KEYS` (``seed=3``) and sets that
+top-level field of every stage in the graph that has one. A qualified key wins over a global one.
 """
 
 from __future__ import annotations
@@ -11,11 +14,35 @@ import json
 import tomllib
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
 from pipeline.errors import ConfigError, UsageError
+
+
+GLOBAL_KEYS: dict[str, str] = {
+    "env": "the environment: tiny|small|medium|large|train-<k>|val-<k> or a mesh path (every stage of one graph "
+           "works in one scene)",
+    "db_size": "images in the exploration DB (explore; the sweep's cells set it per cell)",
+    "seed": "seed of every stage that has one (one stage's own: STAGE.seed)",
+    "trials": "episodes (episodes; sweep and tracking: per cell or scene)",
+    "method": "navigation method: the targets, rollout and evaluate stages must agree on it",
+    "width": "camera image width (px): the DB, the episodes' views, the targets and the robot share the camera",
+    "height": "camera image height (px), shared as width",
+    "hfov_deg": "camera horizontal field of view (deg), shared as width",
+    "cam_height": "camera height above the floor (m), shared as width",
+    "antialias": "supersampling factor of the simulator's renders, shared as width",
+    "log": "a recorded robot log the DB comes from instead of the simulator (explore reads it; localize then "
+           "has no scene to score against)",
+}
+"""The parameters a bare ``key=value`` may set: fields that several stages of one graph must agree on. Each
+sets the top-level field of that name in every stage that has one; everything else is ``stage.key``."""
+
+FIXED = "fixed"
+"""Field metadata key of a nested config field: the sub-fields (dotted, relative to it) that the stage sets
+itself at run time (a per-episode seed, a scale read from an input), so they are not parameters."""
 
 
 def canonical_json(obj: Any) -> str:
@@ -52,7 +79,8 @@ def parse_assignments(items: list[str]) -> dict[str, str]:
 
 
 def load_config_file(path: Path) -> dict[str, Any]:
-    """Read a TOML config file: top-level keys are global parameters, ``[stage]`` tables qualified ones.
+    """Read a TOML config file: top-level keys are global parameters, ``[stage]`` tables (and nested
+    ``[stage.lib]`` tables or dotted keys) qualified ones, flattened to ``stage.lib.key``.
 
     Raises:
         UsageError: the file is missing or not valid TOML.
@@ -64,12 +92,15 @@ def load_config_file(path: Path) -> dict[str, Any]:
     except tomllib.TOMLDecodeError as e:
         raise UsageError(f"{path}: invalid TOML: {e}") from None
     flat: dict[str, Any] = {}
-    for key, value in data.items():
-        if isinstance(value, dict):
-            for sub, v in value.items():
-                flat[f"{key}.{sub}"] = v
-        else:
-            flat[key] = value
+
+    def walk(prefix: str, table: Mapping[str, Any]) -> None:
+        for key, value in table.items():
+            if isinstance(value, dict):
+                walk(f"{prefix}{key}.", value)
+            else:
+                flat[f"{prefix}{key}"] = value
+
+    walk("", data)
     return flat
 
 
@@ -129,8 +160,135 @@ def coerce(value: Any, tp: Any, field: str) -> Any:
     return value
 
 
+def is_config(tp: Any) -> bool:
+    """True when a field's type is itself a config dataclass (a nested config)."""
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _field_default(f: dataclasses.Field[Any]) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return dataclasses.MISSING
+
+
+def _sub_fixed(fixed: frozenset[str], f: dataclasses.Field[Any]) -> frozenset[str]:
+    """The fixed sub-fields below nested field ``f``: those named in its metadata and those inherited."""
+    inherited = {p[len(f.name) + 1:] for p in fixed if p.startswith(f.name + ".")}
+    return frozenset(inherited | set(f.metadata.get(FIXED, ())))
+
+
+@dataclass(frozen=True)
+class Param:
+    """One settable field of a stage config (a leaf; nested configs are walked into).
+
+    Attributes:
+        key: the dotted path below the stage (``navigator.mppi.horizon``).
+        type: the field's type.
+        default: the field's default (as the stage's config sets it).
+        doc: the field's one-line doc from its class's docstring (``Attributes:`` or ``Args:`` section).
+        aliases: extra keys that set it (field metadata ``aliases``; top-level fields only).
+        fixed: set by the stage at run time, not a parameter.
+    """
+
+    key: str
+    type: Any
+    default: Any
+    doc: str
+    aliases: tuple[str, ...] = ()
+    fixed: bool = False
+
+
+def parameters(cls: type, _prefix: str = "", _default: Any = None,
+               _fixed: frozenset[str] = frozenset()) -> Iterator[Param]:
+    """Every leaf field of config class ``cls``, nested configs by their full dotted key, in field order."""
+    hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        default = getattr(_default, f.name) if _default is not None else _field_default(f)
+        tp = hints[f.name]
+        if is_config(tp):
+            yield from parameters(tp, f"{_prefix}{f.name}.", default, _sub_fixed(_fixed, f))
+            continue
+        aliases = tuple(f.metadata.get("aliases", ())) if not _prefix else ()
+        yield Param(f"{_prefix}{f.name}", tp, default, docs.get(f.name, ""), aliases, f.name in _fixed)
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """``{field: one-line doc}`` from the Google-style ``Attributes:`` (or ``Args:``) section of a class's
+    docstring, inherited ones included; an entry may name several fields (``odom_noise_v, odom_noise_w: ...``).
+    The doc is the entry's first sentence."""
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        doc = klass.__dict__.get("__doc__") or ""
+        out.update(_parse_attributes(doc))
+    return out
+
+
+def _parse_attributes(doc: str) -> dict[str, str]:
+    lines = doc.expandtabs().splitlines()
+    out: dict[str, str] = {}
+    in_section = False
+    entry_indent = -1
+    names: list[str] = []
+    text: list[str] = []
+
+    def flush() -> None:
+        if names:
+            joined = " ".join(t.strip() for t in text).strip()
+            first = joined.split(". ")[0].rstrip(".")
+            for n in names:
+                out[n] = first
+        names.clear()
+        text.clear()
+
+    for raw in lines:
+        line = raw.rstrip()
+        stripped = line.strip()
+        if stripped in ("Attributes:", "Args:") or line.lstrip('"').strip() in ("Attributes:", "Args:"):
+            flush()
+            in_section, entry_indent = True, -1
+            continue
+        if not in_section:
+            continue
+        if not stripped:
+            continue
+        indent = len(line) - len(line.lstrip())
+        head, colon, rest = stripped.partition(":")
+        candidates = [h.strip() for h in head.split(",")]
+        is_entry = bool(colon) and all(c.isidentifier() for c in candidates) and (
+            entry_indent < 0 or indent <= entry_indent)
+        if is_entry:
+            flush()
+            entry_indent = indent
+            names.extend(candidates)
+            text.append(rest)
+        elif entry_indent >= 0 and indent > entry_indent:
+            text.append(stripped)
+        else:
+            flush()
+            in_section = stripped.endswith(":") and stripped[:-1] in ("Attributes", "Args")
+    flush()
+    return out
+
+
+def _instantiate(cls: type, kwargs: Mapping[str, Any], where: str, base: Any = None) -> Any:
+    try:
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
 def build_config(cls: type, stage: str, params: Mapping[str, Any]) -> tuple[Any, set[str]]:
     """Instantiate a stage's frozen config dataclass from parameters.
+
+    A top-level field takes its global key (if it is one of :data:`GLOBAL_KEYS`), then ``stage.field``, then
+    its aliases (the last one given wins); a field of a nested config takes ``stage.lib.field`` only.
 
     Args:
         cls: the config dataclass.
@@ -141,25 +299,70 @@ def build_config(cls: type, stage: str, params: Mapping[str, Any]) -> tuple[Any,
         The config and the set of parameter keys it consumed.
 
     Raises:
-        ConfigError: a value is invalid (the dataclass's ``__post_init__`` may raise too).
+        ConfigError: a value is invalid (the dataclasses' ``__post_init__`` may raise too).
+    """
+    used: set[str] = set()
+
+    def build(klass: type, prefix: str, base: Any, fixed: frozenset[str]) -> Any:
+        hints = typing.get_type_hints(klass)
+        kwargs: dict[str, Any] = {}
+        for f in dataclasses.fields(klass):
+            if not f.init:
+                continue
+            tp = hints[f.name]
+            if is_config(tp):
+                sub_base = getattr(base, f.name) if base is not None else _field_default(f)
+                sub = build(tp, f"{prefix}{f.name}.", sub_base, _sub_fixed(fixed, f))
+                if sub is not sub_base:
+                    kwargs[f.name] = sub
+                continue
+            if f.name in fixed:
+                continue
+            keys: list[str] = []
+            if not prefix:
+                keys += [f.name] if f.name in GLOBAL_KEYS else []
+            keys.append(f"{stage}.{prefix}{f.name}")
+            if not prefix:
+                keys += list(f.metadata.get("aliases", ()))
+            for key in keys:
+                if key in params:
+                    kwargs[f.name] = coerce(params[key], tp, f"{stage}.{prefix}{f.name}")
+                    used.add(key)
+        if prefix and not kwargs:
+            return base
+        return _instantiate(klass, kwargs, f"{stage}{'.' + prefix.rstrip('.') if prefix else ''}",
+                            base if prefix else None)
+
+    cfg = build(cls, "", None, frozenset())
+    return cfg, used
+
+
+def config_from_dict(cls: type, data: Mapping[str, Any], where: str = "") -> Any:
+    """Rebuild a config dataclass, nested configs included, from :func:`config_to_dict`'s plain data (as stored
+    in a manifest). Missing fields take their defaults.
+
+    Raises:
+        ConfigError: a field the class does not have, or an invalid value.
     """
     hints = typing.get_type_hints(cls)
+    names = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    where = where or cls.__name__
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"{where}: no field {', '.join(map(repr, unknown))}")
     kwargs: dict[str, Any] = {}
-    used: set[str] = set()
-    for f in dataclasses.fields(cls):
-        if not f.init:
-            continue
-        for key in (f.name, f"{stage}.{f.name}", *f.metadata.get("aliases", ())):
-            if key in params:
-                kwargs[f.name] = coerce(params[key], hints[f.name], f"{stage}.{f.name}")
-                used.add(key)
-    try:
-        cfg = cls(**kwargs)
-    except ConfigError:
-        raise
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"{stage}: {e}") from None
-    return cfg, used
+    for name, value in data.items():
+        tp = hints[name]
+        if is_config(tp) and isinstance(value, Mapping):
+            kwargs[name] = config_from_dict(tp, value, f"{where}.{name}")
+        else:
+            kwargs[name] = coerce(value, tp, f"{where}.{name}")
+    return _instantiate(cls, kwargs, where)
+
+
+def qualified_keys(stage: str, cls: type) -> dict[str, Param]:
+    """``{stage.key: Param}`` of every leaf field of a stage's config (fixed ones included)."""
+    return {f"{stage}.{p.key}": p for p in parameters(cls)}
 
 
 def check_range(stage: str, name: str, value: float, lo: float | None = None, hi: float | None = None) -> None:

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from pipeline.config import build_config, canonical_json, config_to_dict
+from pipeline.config import GLOBAL_KEYS, build_config, canonical_json, config_to_dict, qualified_keys
 from pipeline.core.stage import REGISTRY, StageSpec, get_stage
 from pipeline.errors import UsageError
 
@@ -46,9 +45,8 @@ def resolve(target: str, params: Mapping[str, Any]) -> Node:
         The root node; shared sub-graphs are the same ``Node`` object.
 
     Raises:
-        UsageError: unknown target, a parameter that no registered stage has, or a qualified parameter
-            naming an unknown stage or field. (A known parameter that this target's stages do not use is
-            ignored, so one parameter set can drive several targets.)
+        UsageError: unknown target, a bare parameter that is not one of the global keys, or a qualified
+            parameter naming an unknown stage or field (:func:`check_key`).
         ConfigError: an invalid parameter value.
     """
     memo: dict[str, Node] = {}
@@ -73,18 +71,33 @@ def resolve(target: str, params: Mapping[str, Any]) -> Node:
         return memo[recipe]
 
     root = visit(target, params, ())
-    known_fields = {f.name for spec in REGISTRY.values() for f in dataclasses.fields(spec.config)}
     for key in sorted(set(params) - used):
-        stage_name, dot, field_name = key.partition(".")
-        if not dot:
-            if key in known_fields:
-                continue  # a setting of stages this target does not need (shared parameter sets)
-            raise UsageError(f"unknown parameter {key!r}: no stage has a field of that name")
-        if stage_name not in REGISTRY:
-            raise UsageError(f"parameter {key!r}: no stage named '{stage_name}'")
-        if field_name not in {f.name for f in dataclasses.fields(REGISTRY[stage_name].config)}:
-            raise UsageError(f"parameter {key!r}: stage '{stage_name}' has no field '{field_name}'")
+        check_key(key)
     return root
+
+
+def check_key(key: str) -> None:
+    """Raise a one-line :class:`UsageError` unless ``key`` is a parameter some registered stage takes.
+
+    A global key, a stage's qualified field (``stage.field``, ``stage.lib.field``) or an alias is fine (one that
+    this target's stages do not use is ignored, so one parameter set can drive several targets).
+    """
+    keys = {k: p for name, spec in REGISTRY.items() for k, p in qualified_keys(name, spec.config).items()}
+    aliases = {a for p in keys.values() for a in p.aliases}
+    if key in GLOBAL_KEYS or key in aliases or (key in keys and not keys[key].fixed):
+        return
+    stage_name, dot, field_name = key.partition(".")
+    if not dot:
+        spellings = sorted(k for k, p in keys.items() if k.rsplit(".", 1)[-1] == key and not p.fixed)
+        if spellings:
+            raise UsageError(f"{key} is not a global parameter; use {' or '.join(spellings)}")
+        raise UsageError(f"unknown parameter {key!r}: no stage has a field of that name")
+    if stage_name not in REGISTRY:
+        raise UsageError(f"parameter {key!r}: no stage named '{stage_name}'")
+    if key in keys:
+        raise UsageError(f"parameter {key!r}: set by the stage '{stage_name}' itself, not a parameter")
+    raise UsageError(f"parameter {key!r}: stage '{stage_name}' has no field '{field_name}'"
+                     f" (`pipeline params {stage_name}` lists them)")
 
 
 def topo_order(root: Node) -> list[Node]:

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import __version__
-from pipeline.config import build_config, canonical_json, config_to_dict
+from pipeline.config import canonical_json, config_from_dict, config_to_dict
 from pipeline.core.cache import Cache
 from pipeline.core.graph import Node, downstream, topo_order
 from pipeline.core.hashing import changed_since, code_closure, digest_of_files, library_version, tree_files
@@ -129,7 +129,7 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
         load_stages(tuple(job.get("plugins", ())))
         cache = Cache(job["cache"])
         spec = get_stage(job["stage"])
-        cfg, _ = build_config(spec.config, spec.name, job["config"])
+        cfg = config_from_dict(spec.config, job["config"], spec.name)
         full = bool(job.get("verify"))
         for name, key in job["inputs"].items():
             art, why = cache.lookup_verified(key, full=full)

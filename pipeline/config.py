@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import tomllib
 import types
 import typing
@@ -160,6 +161,33 @@ def coerce(value: Any, tp: Any, field: str) -> Any:
     return value
 
 
+def field_types(cls: type) -> dict[str, Any]:
+    """``{field: type}`` of a config dataclass, its annotations resolved.
+
+    A stage module imports its library configs only under ``TYPE_CHECKING`` (they pull in torch, open3d...),
+    so an annotation that does not resolve in the module takes the type of the field's default, which is how
+    a nested config field is recognised (its ``default_factory`` imports the library when called).
+    """
+    try:
+        return typing.get_type_hints(cls)
+    except NameError:
+        pass
+    out: dict[str, Any] = {}
+    for klass in reversed(cls.__mro__):
+        module = sys.modules.get(klass.__module__)
+        ns = dict(vars(module)) if module is not None else {}
+        for name, ann in klass.__dict__.get("__annotations__", {}).items():
+            try:
+                out[name] = eval(ann, ns, dict(vars(klass))) if isinstance(ann, str) else ann  # noqa: S307
+            except NameError:
+                out[name] = None
+    for f in dataclasses.fields(cls):
+        if out.get(f.name) is None:
+            d = _field_default(f)
+            out[f.name] = type(d) if dataclasses.is_dataclass(d) else Any
+    return out
+
+
 def is_config(tp: Any) -> bool:
     """True when a field's type is itself a config dataclass (a nested config)."""
     return isinstance(tp, type) and dataclasses.is_dataclass(tp)
@@ -203,7 +231,7 @@ class Param:
 def parameters(cls: type, _prefix: str = "", _default: Any = None,
                _fixed: frozenset[str] = frozenset()) -> Iterator[Param]:
     """Every leaf field of config class ``cls``, nested configs by their full dotted key, in field order."""
-    hints = typing.get_type_hints(cls)
+    hints = field_types(cls)
     docs = field_docs(cls)
     for f in dataclasses.fields(cls):
         if not f.init:
@@ -304,7 +332,7 @@ def build_config(cls: type, stage: str, params: Mapping[str, Any]) -> tuple[Any,
     used: set[str] = set()
 
     def build(klass: type, prefix: str, base: Any, fixed: frozenset[str]) -> Any:
-        hints = typing.get_type_hints(klass)
+        hints = field_types(klass)
         kwargs: dict[str, Any] = {}
         for f in dataclasses.fields(klass):
             if not f.init:
@@ -344,7 +372,7 @@ def config_from_dict(cls: type, data: Mapping[str, Any], where: str = "") -> Any
     Raises:
         ConfigError: a field the class does not have, or an invalid value.
     """
-    hints = typing.get_type_hints(cls)
+    hints = field_types(cls)
     names = {f.name: f for f in dataclasses.fields(cls) if f.init}
     where = where or cls.__name__
     unknown = sorted(set(data) - set(names))

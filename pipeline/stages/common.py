@@ -24,7 +24,14 @@ ENV_HELP = "tiny|small|medium|large|train-<k>|val-<k>|<path to a .glb/.gltf/.obj
 
 @dataclass(frozen=True)
 class CameraFields:
-    """The robot's forward camera (paper: 1280x720, 120 deg, 0.4 m; default 320x180, same FOV)."""
+    """The robot's forward camera (paper: 1280x720, 120 deg, 0.4 m; default 320x180, same FOV).
+
+    Attributes:
+        width, height: image size (px).
+        hfov_deg: horizontal field of view (deg).
+        cam_height: camera height above the floor (m).
+        antialias: supersampling factor of the simulator's renders (1: none).
+    """
 
     width: int = 320
     height: int = 180

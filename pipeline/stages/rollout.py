@@ -27,13 +27,13 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.config import check_range
+from pipeline.config import FIXED, check_range, config_from_dict
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.io import messages as fx
@@ -44,6 +44,8 @@ from pipeline.stages.targets import METHOD
 
 if TYPE_CHECKING:
     from pipeline.nav.replan import ReplanConfig, Replanner
+    from pipeline.sim.robot import RobotConfig
+    from pipeline.vnm.navigate import NavigatorConfig
     from pipeline.sim.occupancy import OccupancyGrid
     from pipeline.sim.render import Renderer
     from pipeline.stages.targets import TargetSequence
@@ -58,6 +60,30 @@ LARGE_ENV_RADIUS = 1.0  # paper: 1.0 m on skokloster-castle (our `large`), 0.5 m
 DEFAULT_RADIUS = 0.5
 
 
+def _navigator() -> NavigatorConfig:
+    # The rollout's loop differs from NoMaD's (the library's defaults) in two settings, for the reasons in
+    # RolloutConfig's doc: a localisation window of 1 node (NoMaD: 4) and the tracking-lost rule off (100).
+    from pipeline.vnm.navigate import NavigatorConfig
+
+    return NavigatorConfig(radius=1, lost_threshold=100.0)
+
+
+def _robot() -> RobotConfig:
+    from pipeline.sim.robot import RobotConfig
+
+    return RobotConfig()
+
+
+def _replan() -> ReplanConfig:
+    from pipeline.nav.replan import ReplanConfig
+
+    return ReplanConfig()
+
+
+STEP_S = 0.5
+"""The simulator's control period (s): the navigator's waypoint spacing in time and MPPI's step."""
+
+
 @dataclass(frozen=True)
 class RolloutConfig(CameraFields):
     """Args:
@@ -65,14 +91,21 @@ class RolloutConfig(CameraFields):
         follows the gsplatvnm targets and re-plans when stuck (:mod:`pipeline.nav.replan`): it also needs the
         splat, the DB, the localize and plan artefacts (their settings are reused), and the SfM alignment, only
         to score each re-localisation against the truth.
-    replan_patience: gsplatvnm-replan: ticks without the navigator's closest node passing its furthest so far
-        before a re-plan (0: only when the navigator reports lost).
-    replan_max: gsplatvnm-replan: re-plans per episode at most (each is one pose search in the splat).
-    advance_min_m: odometry gate of the closest node (:class:`pipeline.vnm.navigate.NavigatorConfig`): it
-        moves forward only after the robot has driven this far by its wheel odometry since it last did
-        (0: off, NoMaD's rule; 0.25 lowered val SR from 0.70 to 0.42, datasets/results/dagger-2026-12-17).
-    subgoal_offset: nodes beyond NoMaD's subgoal that the action head is conditioned on (0: NoMaD's rule;
-        :class:`pipeline.vnm.navigate.NavigatorConfig`); the localisation window stays ``nav_radius``.
+    navigator: the navigation loop (:class:`pipeline.vnm.navigate.NavigatorConfig`, MPPI in ``navigator.mppi``).
+        Two settings differ from NoMaD's: ``radius`` 1 (NoMaD: 4): the robot moves at most 0.125 m per step and
+        targets are 0.5 m apart, so the closest node cannot really move more than one node per step; a wider
+        window lets a noisy distance head jump ahead (and stop early) or back to the start (oracle targets,
+        success_rule=reach: 7/10 vs 5/10 on tiny and on small, datasets/checkpoints/README.md);
+        ``lost_threshold`` 100, above the distance head's label range (0-20 steps): off. With the
+        tracking-drive checkpoint a target out of view (a start facing away) is 12-20 steps away by its
+        labels, the old threshold of 15 fired, and the global re-localisation jumped to far nodes in every
+        failed episode of val-0 and val-2 (tracking benchmark, datasets/results/tracking-2026-12-17).
+        ``advance_min_m`` 0.25 lowered val SR from 0.70 to 0.42 (datasets/results/dagger-2026-12-17). Set per
+        episode by the stage: ``seed`` and ``mppi.seed`` (from ``seed``), ``metres_per_unit`` (the vnm
+        input's), ``waypoint_dt`` and ``mppi.dt`` (the 0.5 s control period).
+    robot: the simulated robot (:class:`pipeline.sim.robot.RobotConfig`); its radius also inflates the
+        traversability grid the robot moves on.
+    replan: gsplatvnm-replan: when to re-plan (:class:`pipeline.nav.replan.ReplanConfig`).
     localization: vnm (the distance head picks the closest node, as deployed) | truth (a diagnostic for the
         world-frame targets of oracle / splat-oracle: the closest node is the target nearest the robot's true
         position and the subgoal the one after it, so that the action head is measured alone).
@@ -80,83 +113,49 @@ class RolloutConfig(CameraFields):
     success_radius: success radius around the goal (m); None: 1.0 m on env `large`, else 0.5 m.
     success_rule: reach (success as soon as the robot is within the radius; the episode ends there) or stop
         (success if the position where the navigator stopped, or the last one, is within the radius).
-    robot_radius: robot radius (m) of the traversability grid the robot moves on.
-    odom_noise_v, odom_noise_w: multiplicative wheel-odometry noise.
-    diffusion_samples: waypoint sets sampled per step.
-    selection: which sample is tracked: first (VNT), medoid, or consistent (closest to the last tick's, carried
-        into the current frame: keeps to one mode of the diffusion).
-    controller: mppi or pd (VNT's PD rule).
-    nav_radius: localisation window half-width (nodes). 1 (NoMaD: 4): the robot moves at most 0.125 m per
-        step and targets are 0.5 m apart, so the closest node cannot really move more than one node per step;
-        a wider window lets a noisy distance head jump ahead (and stop early) or back to the start. Oracle
-        targets, success_rule=reach: 7/10 vs 5/10 on tiny and on small (datasets/checkpoints/README.md).
-    nav_back_radius: nodes behind the last closest node in that window (-1: nav_radius, as in NoMaD).
-    close_threshold: advance the subgoal when the closest node's predicted distance is below this.
-    reach_threshold, reach_patience: goal-reached rule (predicted distance to the last node, ticks).
-    lost_threshold, lost_patience: tracking-lost rule (then a global re-localisation). Default 100, above the
-        distance head's label range (0-20 steps): off. With the tracking-drive checkpoint a target out of view
-        (a start facing away) is 12-20 steps away by its labels, the old threshold of 15 fired, and the global
-        re-localisation jumped to far nodes in every failed episode of val-0 and val-2 (tracking benchmark,
-        datasets/results/tracking-2026-12-17).
-    crop_aspect: centre-crop aspect of the network input (must match the model's training; None: none).
-    mppi_samples, mppi_horizon, mppi_lambda: MPPI sampled sequences, horizon (steps) and temperature.
+    grid_resolution: cell size (m) of the traversability grid.
     seed: seed of the diffusion sampling, MPPI and odometry noise (per episode offsets).
-    image_format: observation images written as jpeg (quality 90).
     lanes: episodes run together, their waypoints sampled in one network batch of this many lanes (padded
         when fewer run). An episode's result depends on this number (the batch shape changes the float
         rounding) but not on the other episodes; 1 runs them one by one. ``tools/bench_vnm.py --lanes``.
     """
 
     method: METHOD = "gsplatvnm"
-    replan_patience: int = 60
-    replan_max: int = 3
-    advance_min_m: float = 0.0
-    subgoal_offset: int = 0
+    navigator: NavigatorConfig = field(
+        default_factory=_navigator,
+        metadata={FIXED: ("seed", "metres_per_unit", "waypoint_dt", "mppi.seed", "mppi.dt")})
+    robot: RobotConfig = field(default_factory=_robot)
+    replan: ReplanConfig = field(default_factory=_replan)
     localization: Literal["vnm", "truth"] = "vnm"
     max_steps: int = 500
     success_radius: float | None = None
     success_rule: Literal["reach", "stop"] = "reach"
-    robot_radius: float = 0.18
     grid_resolution: float = 0.05
-    odom_noise_v: float = 0.02
-    odom_noise_w: float = 0.02
-    diffusion_samples: int = 8
-    selection: Literal["first", "medoid", "consistent"] = "first"
-    controller: Literal["mppi", "pd"] = "mppi"
-    nav_radius: int = 1
-    nav_back_radius: int = -1
-    close_threshold: float = 3.0
-    reach_threshold: float = 3.0
-    reach_patience: int = 2
-    lost_threshold: float = 100.0
-    lost_patience: int = 5
-    crop_aspect: float | None = None
-    mppi_samples: int = 512
-    mppi_horizon: int = 8
-    mppi_lambda: float = 0.02
     seed: int = 0
     lanes: int = 8
 
     def __post_init__(self) -> None:
+        nav, mppi = self.navigator, self.navigator.mppi
         check_range("rollout", "lanes", self.lanes, 1, 1024)
-        check_range("rollout", "replan_patience", self.replan_patience, 0, 1_000_000)
-        check_range("rollout", "replan_max", self.replan_max, 0, 1000)
-        check_range("rollout", "advance_min_m", self.advance_min_m, 0.0, 100.0)
-        check_range("rollout", "subgoal_offset", self.subgoal_offset, 0, 100)
+        check_range("rollout", "replan.patience", self.replan.patience, 0, 1_000_000)
+        check_range("rollout", "replan.max_replans", self.replan.max_replans, 0, 1000)
+        check_range("rollout", "navigator.advance_min_m", nav.advance_min_m, 0.0, 100.0)
+        check_range("rollout", "navigator.subgoal_offset", nav.subgoal_offset, 0, 100)
         check_range("rollout", "max_steps", self.max_steps, 1, 1_000_000)
         if self.success_radius is not None:
             check_range("rollout", "success_radius", self.success_radius, 0.01, 100.0)
-        check_range("rollout", "robot_radius", self.robot_radius, 0.01, 1.0)
-        check_range("rollout", "diffusion_samples", self.diffusion_samples, 1, 256)
-        check_range("rollout", "nav_radius", self.nav_radius, 0, 10_000)
-        check_range("rollout", "nav_back_radius", self.nav_back_radius, -1, 10_000)
-        check_range("rollout", "reach_patience", self.reach_patience, 1, 10_000)
-        check_range("rollout", "lost_patience", self.lost_patience, 1, 10_000)
-        check_range("rollout", "mppi_samples", self.mppi_samples, 2, 1_000_000)
-        check_range("rollout", "mppi_horizon", self.mppi_horizon, 1, 1000)
-        check_range("rollout", "mppi_lambda", self.mppi_lambda, 1e-9, 1e9)
-        if self.crop_aspect is not None:
-            check_range("rollout", "crop_aspect", self.crop_aspect, 0.1, 10.0)
+        check_range("rollout", "robot.radius", self.robot.radius, 0.01, 1.0)
+        check_range("rollout", "navigator.num_samples", nav.num_samples, 1, 256)
+        check_range("rollout", "navigator.radius", nav.radius, 0, 10_000)
+        if nav.back_radius is not None:
+            check_range("rollout", "navigator.back_radius", nav.back_radius, 0, 10_000)
+        check_range("rollout", "navigator.reach_patience", nav.reach_patience, 1, 10_000)
+        check_range("rollout", "navigator.lost_patience", nav.lost_patience, 1, 10_000)
+        check_range("rollout", "navigator.mppi.num_samples", mppi.num_samples, 2, 1_000_000)
+        check_range("rollout", "navigator.mppi.horizon", mppi.horizon, 1, 1000)
+        check_range("rollout", "navigator.mppi.lambda_", mppi.lambda_, 1e-9, 1e9)
+        if nav.crop_aspect is not None:
+            check_range("rollout", "navigator.crop_aspect", nav.crop_aspect, 0.1, 10.0)
 
 
 def success_radius_for(env_name: str, configured: float | None) -> float:
@@ -190,22 +189,12 @@ class EpisodeResult:
     control_ms: float  # mean wall-clock ms of Navigator.step (VNM + MPPI), not written
 
 
-def navigator_config(cfg: RolloutConfig, vnm: LoadedVnm, episode: int) -> Any:
-    """The navigation-loop settings of ``cfg`` for one episode (its diffusion and MPPI seeds)."""
-    from pipeline.vnm.mppi import MPPIConfig
-    from pipeline.vnm.navigate import NavigatorConfig
-
+def navigator_config(cfg: RolloutConfig, vnm: LoadedVnm, episode: int) -> NavigatorConfig:
+    """The navigation-loop settings of ``cfg`` for one episode (its diffusion and MPPI seeds, the model's scale)."""
     ep_seed = cfg.seed * 1_000_003 + episode * 10_007
-    return NavigatorConfig(
-        radius=cfg.nav_radius, back_radius=None if cfg.nav_back_radius < 0 else cfg.nav_back_radius,
-        close_threshold=cfg.close_threshold, num_samples=cfg.diffusion_samples,
-        selection=cfg.selection, metres_per_unit=vnm.metres_per_unit, waypoint_dt=0.5,
-        controller=cfg.controller, reach_threshold=cfg.reach_threshold, reach_patience=cfg.reach_patience,
-        lost_threshold=cfg.lost_threshold, lost_patience=cfg.lost_patience, crop_aspect=cfg.crop_aspect,
-        advance_min_m=cfg.advance_min_m, subgoal_offset=cfg.subgoal_offset, seed=ep_seed,
-        mppi=MPPIConfig(horizon=cfg.mppi_horizon, num_samples=cfg.mppi_samples, dt=0.5,
-                        lambda_=cfg.mppi_lambda, seed=ep_seed),
-    )
+    nav = cfg.navigator
+    return replace(nav, metres_per_unit=vnm.metres_per_unit, waypoint_dt=STEP_S, seed=ep_seed,
+                   mppi=replace(nav.mppi, dt=STEP_S, seed=ep_seed))
 
 
 @dataclass
@@ -325,7 +314,7 @@ def run_episodes(
     """
     import torch
 
-    from pipeline.sim.robot import RobotConfig, RobotSim
+    from pipeline.sim.robot import RobotSim
     from pipeline.vnm.navigate import Navigator, sample_lanes
 
     block = max(1000.0, math.ceil((cfg.max_steps + 1) * 0.5 / 1000.0) * 1000.0)
@@ -392,9 +381,7 @@ def run_episodes(
                 record(ep, [], t0, False, 0, 0.0, start_dist, start_dist, f"targets: {why}", 0.0)
                 continue
             nav = Navigator(vnm.model, tg.images, navigator_config(cfg, vnm, i))
-            robot = RobotSim(grid, RobotConfig(radius=cfg.robot_radius, odom_noise_v=cfg.odom_noise_v,
-                                               odom_noise_w=cfg.odom_noise_w),
-                             start, np.random.default_rng([cfg.seed, i]))
+            robot = RobotSim(grid, cfg.robot, start, np.random.default_rng([cfg.seed, i]))
             monitor = None
             if recovery is not None:
                 from pipeline.nav.replan import StallMonitor
@@ -434,7 +421,7 @@ def run_episodes(
         pad = n_lanes - len(live)  # a fixed batch shape: a lane's numbers do not depend on how many are live
         conds = torch.stack([b[3].cond for b in begun] + [begun[-1][3].cond] * pad)
         seeds = [b[3].seed for b in begun] + [begun[-1][3].seed] * pad
-        samples = sample_lanes(vnm.model, live[0].nav.scheduler, conds, seeds, cfg.diffusion_samples,
+        samples = sample_lanes(vnm.model, live[0].nav.scheduler, conds, seeds, cfg.navigator.num_samples,
                                vnm.metres_per_unit)
         share = (time.perf_counter() - c0) / len(live)
         for j, (lane, (pose, odom, obs, tick)) in enumerate(zip(live, begun, strict=True)):
@@ -479,7 +466,7 @@ def _recovery(ctx: StageContext, cfg: RolloutConfig, targets: Mapping[int, Targe
     """The gsplatvnm-replan recovery over this rollout's splat, with the localize and plan stages' settings."""
     from pipeline.geometry import matrix_to_pose2d
     from pipeline.nav.astar import plan_path
-    from pipeline.nav.replan import ReplanConfig, Replanner
+    from pipeline.nav.replan import Replanner
     from pipeline.stages.explore import read_explore
     from pipeline.stages.localize import (
         LocalizeConfig,
@@ -492,8 +479,8 @@ def _recovery(ctx: StageContext, cfg: RolloutConfig, targets: Mapping[int, Targe
     from pipeline.stages.plan import PlanConfig, clearance_map, planner_config
     from pipeline.stages.splat import load_splat, to_metric
 
-    lcfg = LocalizeConfig(**ctx.input("localize").manifest["components"]["config"])
-    plcfg = PlanConfig(**ctx.input("plan").manifest["components"]["config"])
+    lcfg = config_from_dict(LocalizeConfig, ctx.input("localize").manifest["components"]["config"], "localize")
+    plcfg = config_from_dict(PlanConfig, ctx.input("plan").manifest["components"]["config"], "plan")
     with ctx.open_input("explore") as r:
         ex = read_explore(r)
     with ctx.open_input("localize") as r:
@@ -520,7 +507,7 @@ def _recovery(ctx: StageContext, cfg: RolloutConfig, targets: Mapping[int, Targe
     replanner = Replanner(localize=lambda rgb, seed: searcher.search(rgb, seed),
                           plan=plan, render=lambda poses: cam.render(model, poses), goals=goals,
                           goal_images={e: t.images[-1] for e, t in targets.items() if t.ok})
-    return Recovery(replanner, ReplanConfig(patience=cfg.replan_patience, max_replans=cfg.replan_max), to_world)
+    return Recovery(replanner, cfg.replan, to_world)
 
 
 @stage("rollout", config=RolloutConfig, deps=_deps, topics=ROLLOUT_TOPICS,
@@ -544,7 +531,7 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
         raise ConfigError(f"rollout.method: {cfg.method!r}, but the targets are {method!r}'s: set the global "
                           f"`method` (-p method={method}) so that both agree")
     vnm = load_vnm(ctx.input("vnm"))
-    grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
+    grid = scene_grid(scene, cfg.robot.radius, cfg.grid_resolution)
     renderer = Renderer(scene, cfg.camera())
     radius = success_radius_for(env_name, cfg.success_radius)
     if cfg.localization == "truth" and method not in ("oracle", "splat-oracle"):

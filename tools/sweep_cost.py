@@ -39,10 +39,14 @@ def _manifests(cache: Path) -> dict[str, dict[str, Any]]:
 
 
 def _field(ms: Mapping[str, dict[str, Any]], m: dict[str, Any], name: str) -> Any:
-    """A config field of the manifest's stage, else of its inputs (depth first)."""
-    cfg = m["components"]["config"]
-    if name in cfg:
-        return cfg[name]
+    """A config field of the manifest's stage, else of its inputs (depth first); ``lib.field`` for a field of a
+    nested config."""
+    cfg: Any = m["components"]["config"]
+    *outer, leaf = name.split(".")
+    for part in outer:
+        cfg = cfg.get(part, {}) if isinstance(cfg, dict) else {}
+    if isinstance(cfg, dict) and leaf in cfg:
+        return cfg[leaf]
     for ref in m.get("inputs", {}).values():
         key = ref.get("key") if isinstance(ref, dict) else ref
         if key in ms:
@@ -61,7 +65,8 @@ def unit_costs(ms: Mapping[str, dict[str, Any]]) -> dict[str, Any]:
         if stage == "sfm":
             sfm[_field(ms, m, "mapper")].append((int(_field(ms, m, "db_size")), s))
         elif stage == "splat":
-            per["splat step"].append(s / int(_field(ms, m, "iterations")))
+            iterations = _field(ms, m, "train.iterations") or _field(ms, m, "iterations")  # or a manifest before #19
+            per["splat step"].append(s / int(iterations))
         elif stage == "localize":
             per["localize query"].append(s / (2 * int(_field(ms, m, "trials"))))
         elif stage in ("targets", "rollout"):
@@ -119,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             if pts:
                 seconds = sfm_seconds(pts, int(_node_field(node, "db_size")))
         elif stage == "splat":
-            seconds = units["splat step"] * cfg.iterations if "splat step" in units else None
+            seconds = units["splat step"] * cfg.train.iterations if "splat step" in units else None
         elif stage == "localize":
             seconds = units["localize query"] * 2 * trials if "localize query" in units else None
         elif stage in ("targets", "rollout"):

@@ -3,20 +3,23 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
-from typing import Any, Literal
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from pipeline.config import check_range
+from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
-from pipeline.errors import InputError
+from pipeline.errors import ConfigError, InputError
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
 from pipeline.stages.common import resize_rgb
 from pipeline.stages.explore import read_explore
 from pipeline.stages.sfm import read_sfm
+
+if TYPE_CHECKING:
+    from pipeline.splat.train import TrainConfig
 
 SPLAT_TOPICS = {
     "/splat/info": "gsplatvnm.SplatInfo",
@@ -28,35 +31,51 @@ SPLAT_FRAME = "splat"  # metric (odometry-scaled, z up) frame the splat lives in
 _WALL_CLOCK = ("elapsed_s",)  # curve keys that are wall-clock timings (kept out of the deterministic MCAP)
 
 
+def _train() -> TrainConfig:
+    # The library's defaults are gsplat's GPU schedule (3000 steps, SH degree 3); the stage's are the CPU budget:
+    # 2000 steps, SH degree 1, a faster MCMC growth to reach the cap within them, held-out views every 500.
+    from pipeline.splat.train import TrainConfig
+
+    return TrainConfig(iterations=2000, sh_degree=1, mcmc_grow_factor=1.3, eval_every=500)
+
+
+BACKENDS = ("auto", "cpu", "torch", "gsplat")
+
+
 @dataclass(frozen=True)
 class SplatStageConfig:
     """Args:
-    iterations: optimisation steps.
-    cap_max: Gaussian budget.
-    sh_degree: final SH degree (0..3).
-    strategy: mcmc (fixed budget, predictable CPU cost) or default (3DGS densification).
     train_scale: images are resized by this factor for training (and the intrinsics with them).
-    backend: rasterizer: auto (gsplat on CUDA, else our CPU kernels) | cpu | torch | gsplat.
-    holdout_every: every k-th image is held out for evaluation.
+    train: the optimisation (:class:`pipeline.splat.train.TrainConfig`): ``iterations``, ``cap_max`` (the
+        Gaussian budget), ``sh_degree``, ``strategy`` (mcmc: fixed budget, predictable CPU cost; default: 3DGS
+        densification), ``backend`` (auto: gsplat on CUDA, else our CPU kernels | cpu | torch | gsplat),
+        ``holdout_every``... Set by the stage: ``seed`` (from ``seed``) and, from ``iterations``, the SH
+        schedule and the refinement window (``sh_degree_interval``, ``refine_start_iter``,
+        ``refine_stop_iter``).
     seed: RNG seed.
     """
 
-    iterations: int = 2000
-    cap_max: int = 20_000
-    sh_degree: int = 1
-    strategy: Literal["mcmc", "default"] = "mcmc"
     train_scale: float = 0.5
-    backend: Literal["auto", "cpu", "torch", "gsplat"] = "auto"
-    holdout_every: int = 8
-    mcmc_grow_factor: float = 1.3
-    eval_every: int = 500
+    train: TrainConfig = field(
+        default_factory=_train,
+        metadata={FIXED: ("seed", "sh_degree_interval", "refine_start_iter", "refine_stop_iter")})
     seed: int = 0
 
     def __post_init__(self) -> None:
-        check_range("splat", "iterations", self.iterations, 1, 1_000_000)
-        check_range("splat", "cap_max", self.cap_max, 100, 10_000_000)
-        check_range("splat", "sh_degree", self.sh_degree, 0, 3)
+        t = self.train
+        check_range("splat", "train.iterations", t.iterations, 1, 1_000_000)
+        check_range("splat", "train.cap_max", t.cap_max, 100, 10_000_000)
+        check_range("splat", "train.sh_degree", t.sh_degree, 0, 3)
         check_range("splat", "train_scale", self.train_scale, 0.05, 1.0)
+        if t.backend not in BACKENDS:
+            raise ConfigError(f"splat.train.backend: {t.backend!r} is not one of {', '.join(BACKENDS)}")
+
+    def train_config(self) -> TrainConfig:
+        """The training config the stage runs: ``train`` with the seed and the schedule set from ``iterations``."""
+        t = self.train
+        return dataclasses.replace(t, seed=self.seed, sh_degree_interval=max(1, t.iterations // (t.sh_degree + 2)),
+                                   refine_start_iter=min(500, t.iterations // 4),
+                                   refine_stop_iter=int(t.iterations * 0.8))
 
 
 def to_metric(sim3: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -85,13 +104,13 @@ def _perceptual_fn() -> Any:
 
 @stage("splat", config=SplatStageConfig, deps=lambda cfg: {"sfm": Dep("sfm"), "explore": Dep("explore")},
        topics=SPLAT_TOPICS, code=("pipeline.splat",), libs=("numpy", "torch", "numba"),
-       resources=lambda cfg: {"num_cpus": 1, "num_gpus": 1} if cfg.backend == "gsplat" else {"num_cpus": 1},
+       resources=lambda cfg: {"num_cpus": 1, "num_gpus": 1} if cfg.train.backend == "gsplat" else {"num_cpus": 1},
        description="3D Gaussian Splatting from SfM (metric frame), standard 3DGS PLY sidecar, held-out metrics")
 def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
     import torch
 
     from pipeline.splat.ply import storage_report, write_compact, write_ply
-    from pipeline.splat.train import TrainConfig, train
+    from pipeline.splat.train import train
 
     torch.manual_seed(cfg.seed)
     with ctx.open_input("explore") as r:
@@ -111,13 +130,8 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
     K[1] *= H / sf["height"]
     viewmats = np.linalg.inv(T_metric).astype(np.float32)
     Ks = np.repeat(K[None].astype(np.float32), len(sel), axis=0)
-    tcfg = TrainConfig(iterations=cfg.iterations, sh_degree=cfg.sh_degree, strategy=cfg.strategy,
-                       cap_max=cfg.cap_max, seed=cfg.seed, backend=cfg.backend, holdout_every=cfg.holdout_every,
-                       mcmc_grow_factor=cfg.mcmc_grow_factor, eval_every=cfg.eval_every,
-                       sh_degree_interval=max(1, cfg.iterations // (cfg.sh_degree + 2)),
-                       refine_start_iter=min(500, cfg.iterations // 4),
-                       refine_stop_iter=int(cfg.iterations * 0.8))
-    with ctx.progress(cfg.iterations, "splat training") as advance:
+    tcfg = cfg.train_config()
+    with ctx.progress(tcfg.iterations, "splat training") as advance:
         res = train(images, viewmats, Ks, xyz.astype(np.float32), sf["rgb"], tcfg,
                     on_step=lambda *a, **k: advance(), perceptual=_perceptual_fn())
     ply = ctx.path("splat.ply")
@@ -128,8 +142,8 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
     info = pb.SplatInfo(
         timestamp=timestamp(0), num_gaussians=res.model.num_gaussians, sh_degree=res.model.sh_degree,
         ply_bytes=rep.ply_bytes, compact_bytes=rep.compact_bytes,
-        iterations=cfg.iterations, heldout_psnr=float(res.eval.get("psnr", float("nan"))),
-        heldout_ssim=float(res.eval.get("ssim", float("nan"))), backend=cfg.backend,
+        iterations=tcfg.iterations, heldout_psnr=float(res.eval.get("psnr", float("nan"))),
+        heldout_ssim=float(res.eval.get("ssim", float("nan"))), backend=tcfg.backend,
     )
     ctx.record_timing("train_s", res.elapsed_s)
     with ctx.writer() as w:

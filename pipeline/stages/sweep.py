@@ -82,7 +82,7 @@ def cells(cfg: SweepConfig, extra: dict[str, str] | None = None) -> dict[str, De
         for db in sizes[env]:
             for m in cfg.methods:
                 params = {"env": env, "db_size": str(db), "method": m, "trials": str(cfg.trials),
-                          "max_steps": str(cfg.max_steps), **(extra or {})}
+                          "rollout.max_steps": str(cfg.max_steps), **(extra or {})}
                 if 0 < cfg.global_mapper_above < db:
                     params["sfm.mapper"] = "global"
                 deps[f"{env}-{db}-{m}"] = Dep("evaluate", params)
@@ -204,7 +204,7 @@ class DemoConfig(SweepConfig):
 
 
 @stage("demo", config=DemoConfig,
-       deps=lambda cfg: cells(cfg, {"iterations": str(cfg.iterations), "pairing": cfg.pairing}),
+       deps=lambda cfg: cells(cfg, {"splat.train.iterations": str(cfg.iterations), "sfm.pairing": cfg.pairing}),
        topics=SWEEP_TOPICS, code=("pipeline.report",), libs=("polars", "matplotlib"),
        description="end-to-end demo on the small env: every method, a few trials, the report")
 def demo_stage(ctx: StageContext, cfg: DemoConfig) -> None:

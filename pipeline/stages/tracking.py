@@ -68,7 +68,7 @@ class TrackingConfig:
 def _deps(cfg: TrackingConfig) -> dict[str, Dep]:
     deps = {}
     for env in cfg.env_names():
-        p = {"env": env, "method": cfg.method, "trials": str(cfg.trials), "max_steps": str(cfg.max_steps)}
+        p = {"env": env, "method": cfg.method, "trials": str(cfg.trials), "rollout.max_steps": str(cfg.max_steps)}
         deps[f"rollout:{env}"] = Dep("rollout", p)
         deps[f"targets:{env}"] = Dep("targets", p)
         deps[f"episodes:{env}"] = Dep("episodes", p)

@@ -22,7 +22,6 @@ from typing import Any, Literal, get_args, get_origin
 
 from pipeline.errors import ConfigError, UsageError
 
-
 GLOBAL_KEYS: dict[str, str] = {
     "env": "the environment: tiny|small|medium|large|train-<k>|val-<k> or a mesh path (every stage of one graph "
            "works in one scene)",
@@ -239,7 +238,10 @@ def parameters(cls: type, _prefix: str = "", _default: Any = None,
         default = getattr(_default, f.name) if _default is not None else _field_default(f)
         tp = hints[f.name]
         if is_config(tp):
-            yield from parameters(tp, f"{_prefix}{f.name}.", default, _sub_fixed(_fixed, f))
+            sub = _sub_fixed(_fixed, f)
+            if f.name in _fixed:  # the whole nested config is set by the stage
+                sub = frozenset(p.key for p in parameters(tp))
+            yield from parameters(tp, f"{_prefix}{f.name}.", default, sub)
             continue
         aliases = tuple(f.metadata.get("aliases", ())) if not _prefix else ()
         yield Param(f"{_prefix}{f.name}", tp, default, docs.get(f.name, ""), aliases, f.name in _fixed)
@@ -338,13 +340,13 @@ def build_config(cls: type, stage: str, params: Mapping[str, Any]) -> tuple[Any,
             if not f.init:
                 continue
             tp = hints[f.name]
+            if f.name in fixed:
+                continue
             if is_config(tp):
                 sub_base = getattr(base, f.name) if base is not None else _field_default(f)
                 sub = build(tp, f"{prefix}{f.name}.", sub_base, _sub_fixed(fixed, f))
                 if sub is not sub_base:
                     kwargs[f.name] = sub
-                continue
-            if f.name in fixed:
                 continue
             keys: list[str] = []
             if not prefix:

@@ -44,12 +44,12 @@ from pipeline.stages.targets import METHOD
 
 if TYPE_CHECKING:
     from pipeline.nav.replan import ReplanConfig, Replanner
-    from pipeline.sim.robot import RobotConfig
-    from pipeline.vnm.navigate import NavigatorConfig
     from pipeline.sim.occupancy import OccupancyGrid
     from pipeline.sim.render import Renderer
+    from pipeline.sim.robot import RobotConfig
     from pipeline.stages.targets import TargetSequence
     from pipeline.stages.vnm import LoadedVnm
+    from pipeline.vnm.navigate import NavigatorConfig
 
 ROLLOUT_TOPICS = {
     "/rollout/outcome": "gsplatvnm.RolloutOutcome",

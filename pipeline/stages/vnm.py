@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from pipeline.config import check_range
+from pipeline.config import FIXED, check_range
 from pipeline.core.hashing import sha256_file
 from pipeline.core.stage import Artefact, Dep, StageContext, stage
 from pipeline.errors import ConfigError, InputError, PipelineError
@@ -27,6 +27,7 @@ from pipeline.io.schemas import pb
 
 if TYPE_CHECKING:
     from pipeline.vnm.model import NoMaD
+    from pipeline.vnm.train import TrainConfig
 
 VNM_TOPICS = {"/vnm/info": "gsplatvnm.Scalars"}
 VNM_METADATA = "gsplatvnm.vnm"
@@ -42,6 +43,15 @@ SIM_METRIC_WAYPOINT_SPACING = 0.125
 OFFICIAL_METRES_PER_UNIT = 0.05
 
 
+def _train() -> TrainConfig:
+    # The stage's schedule for CPU runs (the library's defaults are published NoMaD's where they exist): 2000
+    # steps at a peak learning rate of 3e-4 (published 1e-4), the lite model (the default preset).
+    from pipeline.vnm.model import NomadConfig
+    from pipeline.vnm.train import TrainConfig
+
+    return TrainConfig(model=NomadConfig.lite(), steps=2000, lr=3e-4)
+
+
 @dataclass(frozen=True)
 class VnmStageConfig:
     """Args:
@@ -55,17 +65,15 @@ class VnmStageConfig:
     num_scenes: training scenes train-0 .. train-(num_scenes-1), one recording each.
     traj_len: images per recording (0.5 s apart).
     data_width, data_height: resolution of the training images (same 120 deg FOV as the robot's camera).
-    steps: optimiser steps.
-    batch_size: samples per step.
-    lr: peak learning rate (AdamW, warm-up then cosine).
-    warmup_steps: linear warm-up steps.
-    alpha: distance-loss weight (published 1e-4; larger helps short CPU runs train the distance head).
-    mask_distance_loss: train the distance head only on goal-conditioned samples (published: all samples,
-        so half of them carry labels the masked goal cannot explain).
-    goal_mask_prob: probability of masking the goal in a training sample (published 0.5).
-    negative_prob: share of negative goals (another drive's target) with data=track.
-    degraded_prob: share of goals shown as a splat-like degraded copy with data=track (robustness to
-        GSplatVNM's rendered targets: blur, lost detail, colour shift, noise).
+    train: the training hyper-parameters (:class:`pipeline.vnm.train.TrainConfig`): ``steps`` (optimiser steps),
+        ``batch_size`` (samples per step), ``lr`` (peak learning rate, AdamW, warm-up then cosine; 3e-4 here,
+        published 1e-4), ``warmup_steps`` (at most steps - 1), ``alpha`` (distance-loss weight: published
+        1e-4; larger helps short CPU runs train the distance head), ``mask_distance_loss`` (train the distance
+        head only on goal-conditioned samples; published: all samples, so half of them carry labels the masked
+        goal cannot explain), ``goal_mask_prob``, ``negative_prob`` (negative goals with data=track),
+        ``degraded_prob`` (goals shown as a splat-like degraded copy with data=track: robustness to
+        GSplatVNM's rendered targets)... Set by the stage: ``model`` (from ``model``), ``seed`` (``seed`` +
+        the DAgger round) and the model's sizes in ``data``.
     track_start_offset_m, track_noise_w, track_burst_prob: the expert drives' disturbances with data=track
         (``trackdata.start_offset_m``, ``noise_w``, ``burst_prob``): larger values put more training states
         off the path, where the expert's labels teach the way back (DART's recovery states).
@@ -75,8 +83,8 @@ class VnmStageConfig:
     rounds: DAgger rounds after the first model (data=track): round r rolls the round r-1 model out in
         dagger_scenes training scenes (``trackdata driver=policy``, dagger_frames frames each), the expert
         labels every visited state, and training goes on from the round r-1 weights on all data so far for
-        dagger_steps steps. With ``init`` set, round 0 is that checkpoint itself (DAgger on top of a shipped
-        model), not a model trained from it.
+        dagger_steps steps (instead of ``train.steps``). With ``init`` set, round 0 is that checkpoint itself
+        (DAgger on top of a shipped model), not a model trained from it.
     resume_dir: keep the training state in this folder (``vnm-<key>.pt``, every checkpoint_every steps) and
         resume from it: a run longer than a session goes on where the last one stopped, to the same weights.
     time_budget_s: with resume_dir, stop after this many seconds of training (state saved, the stage fails
@@ -97,15 +105,9 @@ class VnmStageConfig:
     traj_len: int = 300
     data_width: int = 128
     data_height: int = 72
-    steps: int = 2000
-    batch_size: int = 32
-    lr: float = 3e-4
-    warmup_steps: int = 50
-    alpha: float = 1e-4
-    mask_distance_loss: bool = False
-    goal_mask_prob: float = 0.5
-    negative_prob: float = 0.1
-    degraded_prob: float = 0.0
+    train: TrainConfig = field(
+        default_factory=_train,
+        metadata={FIXED: ("model", "seed", "data.context_size", "data.len_traj_pred", "data.image_size")})
     track_start_offset_m: float = 0.15
     track_noise_w: float = 0.35
     track_burst_prob: float = 0.05
@@ -127,13 +129,14 @@ class VnmStageConfig:
         check_range("vnm", "traj_len", self.traj_len, 16, 100_000)
         check_range("vnm", "data_width", self.data_width, 16, 4096)
         check_range("vnm", "data_height", self.data_height, 9, 4096)
-        check_range("vnm", "steps", self.steps, 1, 10_000_000)
-        check_range("vnm", "batch_size", self.batch_size, 1, 4096)
-        check_range("vnm", "warmup_steps", self.warmup_steps, 0, 10_000_000)
-        check_range("vnm", "alpha", self.alpha, 0.0, 1.0)
-        check_range("vnm", "goal_mask_prob", self.goal_mask_prob, 0.0, 1.0)
-        check_range("vnm", "negative_prob", self.negative_prob, 0.0, 1.0)
-        check_range("vnm", "degraded_prob", self.degraded_prob, 0.0, 1.0)
+        t = self.train
+        check_range("vnm", "train.steps", t.steps, 1, 10_000_000)
+        check_range("vnm", "train.batch_size", t.batch_size, 1, 4096)
+        check_range("vnm", "train.warmup_steps", t.warmup_steps, 0, 10_000_000)
+        check_range("vnm", "train.alpha", t.alpha, 0.0, 1.0)
+        check_range("vnm", "train.goal_mask_prob", t.goal_mask_prob, 0.0, 1.0)
+        check_range("vnm", "train.negative_prob", t.negative_prob, 0.0, 1.0)
+        check_range("vnm", "train.degraded_prob", t.degraded_prob, 0.0, 1.0)
         check_range("vnm", "track_start_offset_m", self.track_start_offset_m, 0.0, 10.0)
         check_range("vnm", "track_noise_w", self.track_noise_w, 0.0, 10.0)
         check_range("vnm", "track_burst_prob", self.track_burst_prob, 0.0, 1.0)
@@ -147,8 +150,11 @@ class VnmStageConfig:
         check_range("vnm", "dagger_steps", self.dagger_steps, 1, 10_000_000)
         if self.rounds and self.data != "track":
             raise ConfigError("vnm.rounds: DAgger rounds need vnm.data=track")
-        if not self.lr > 0:
-            raise ConfigError(f"vnm.lr: {self.lr!r} must be > 0")
+        if not t.lr > 0:
+            raise ConfigError(f"vnm.train.lr: {t.lr!r} must be > 0")
+        model = _model_config(self.model)
+        if t.model != model:  # the model preset decides the network (train.model is not a parameter)
+            object.__setattr__(self, "train", replace(t, model=model))
         if self.metres_per_unit is not None and not self.metres_per_unit > 0:
             raise ConfigError(f"vnm.metres_per_unit: {self.metres_per_unit!r} must be > 0")
 
@@ -214,7 +220,7 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
     return {
         f"traj{k}": Dep("explore", {"env": f"train-{k}", "seed": str(k), "db_size": str(cfg.traj_len),
                                     "width": str(cfg.data_width), "height": str(cfg.data_height),
-                                    "mode": "goals" if cfg.data == "goals" else "frontier"})
+                                    "explore.mode": "goals" if cfg.data == "goals" else "frontier"})
         for k in range(cfg.num_scenes)
     }
 
@@ -299,7 +305,7 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
 
     from pipeline.vnm.model import count_parameters
     from pipeline.vnm.threads import single_thread
-    from pipeline.vnm.train import ResumeConfig, TrainConfig, TrainingPaused, TrainStep, evaluate_loss, train
+    from pipeline.vnm.train import ResumeConfig, TrainingPaused, TrainStep, evaluate_loss, train
 
     t0 = time.time()
     ckpt = ctx.path(CHECKPOINT_SIDECAR)
@@ -307,12 +313,9 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
     final: dict[str, float] = {}
     if cfg.trains:
         trajs = _trajectories(ctx, cfg)
-        steps = cfg.dagger_steps if cfg.rounds else cfg.steps
-        tcfg = TrainConfig(model=_model_config(cfg.model), steps=steps, batch_size=cfg.batch_size,
-                           lr=cfg.lr, alpha=cfg.alpha, mask_distance_loss=cfg.mask_distance_loss,
-                           goal_mask_prob=cfg.goal_mask_prob, negative_prob=cfg.negative_prob,
-                           degraded_prob=cfg.degraded_prob,
-                           warmup_steps=min(cfg.warmup_steps, steps - 1), seed=cfg.seed + cfg.rounds)
+        steps = cfg.dagger_steps if cfg.rounds else cfg.train.steps
+        tcfg = replace(cfg.train, steps=steps, warmup_steps=min(cfg.train.warmup_steps, steps - 1),
+                       seed=cfg.seed + cfg.rounds)
         every = max(1, steps // 20)
         recent: list[TrainStep] = []
 

@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", type=Path, default=None,
                     help="run the pipeline's explore + sfm stages in this cache instead of the library")
     ap.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE",
-                    help="with --cache: extra pipeline parameters (e.g. sfm.mapper=global)")
+                    help="with --cache: extra pipeline parameters (e.g. sfm.colmap.mapper=global)")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     if args.cache is not None:

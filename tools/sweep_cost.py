@@ -63,7 +63,8 @@ def unit_costs(ms: Mapping[str, dict[str, Any]]) -> dict[str, Any]:
     for m in ms.values():
         s, stage = float(m["timings"]["seconds"]), m["stage"]
         if stage == "sfm":
-            sfm[_field(ms, m, "mapper")].append((int(_field(ms, m, "db_size")), s))
+            mapper = _field(ms, m, "colmap.mapper") or _field(ms, m, "mapper")  # or a manifest before #19
+            sfm[mapper].append((int(_field(ms, m, "db_size")), s))
         elif stage == "splat":
             iterations = _field(ms, m, "train.iterations") or _field(ms, m, "iterations")  # or a manifest before #19
             per["splat step"].append(s / int(iterations))
@@ -119,8 +120,8 @@ def main(argv: list[str] | None = None) -> int:
         trials = int(_node_field(node, "trials") or 0)
         label, seconds = stage, None
         if stage == "sfm":
-            label = f"sfm ({cfg.mapper})"
-            pts = units["sfm"].get(cfg.mapper)
+            label = f"sfm ({cfg.colmap.mapper})"
+            pts = units["sfm"].get(cfg.colmap.mapper)
             if pts:
                 seconds = sfm_seconds(pts, int(_node_field(node, "db_size")))
         elif stage == "splat":

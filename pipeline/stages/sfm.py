@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.config import check_range
+from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
-from pipeline.errors import ConfigError
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import timestamp, timestamp_ns
 from pipeline.io.schemas import pb
 from pipeline.stages.explore import read_explore
+
+if TYPE_CHECKING:
+    from pipeline.sfm.config import SfmConfig
 
 SFM_TOPICS = {
     "/sfm/poses": "foxglove.PoseInFrame",
@@ -26,44 +29,42 @@ SFM_TOPICS = {
 COLMAP_FILES = ("cameras.bin", "images.bin", "points3D.bin")
 
 
+def _colmap() -> SfmConfig:
+    from pipeline.sfm.config import SfmConfig
+
+    return SfmConfig()
+
+
 @dataclass(frozen=True)
 class SfmStageConfig:
     """Args:
-    camera_model: PINHOLE (known intrinsics) or SIMPLE_RADIAL/OPENCV (self-calibrated).
-    pairing: auto (exhaustive up to 300 images, else sequential + odometry proximity) | exhaustive |
-        sequential | sequential+odometry.
-    mapper: incremental (COLMAP) or global (GLOMAP).
-    max_features: SIFT features per image.
-    gate_mode: fail (raise) or warn when a quality gate fails.
-    min_registered_fraction: gate on the registered fraction.
+    colmap: the reconstruction (:class:`pipeline.sfm.config.SfmConfig`): ``camera_model`` (PINHOLE: known
+        intrinsics; SIMPLE_RADIAL/OPENCV: self-calibrated), ``pairing`` (auto: exhaustive up to 300 images,
+        else sequential + odometry proximity | exhaustive | sequential | sequential+odometry), ``mapper``
+        (incremental: COLMAP; global: GLOMAP), ``max_features``, ``gate_mode`` (fail: raise, or warn when a
+        quality gate fails), ``min_registered_fraction``, ``num_threads`` (extraction and matching, -1 = all
+        cores)... Set by the stage: ``seed`` (from ``seed``) and ``worker_timeout_s`` (from ``worker_timeout_s``).
     seed: COLMAP / RANSAC seed.
-    num_threads: threads of extraction and matching (-1 = all cores).
     worker_timeout_s: wall-clock limit of the pycolmap worker; 0 = automatic (1 h, or 8 s per image when
         that is longer: a 3000-image global mapping on 2 cores runs well past an hour).
     """
 
-    camera_model: Literal["PINHOLE", "SIMPLE_RADIAL", "OPENCV"] = "PINHOLE"
-    pairing: Literal["auto", "exhaustive", "sequential", "sequential+odometry"] = "auto"
-    mapper: Literal["incremental", "global"] = "incremental"
-    max_features: int = 4096
-    gate_mode: Literal["fail", "warn"] = "fail"
-    min_registered_fraction: float = 0.9
+    colmap: SfmConfig = field(default_factory=_colmap, metadata={FIXED: ("seed", "worker_timeout_s")})
     seed: int = 0
-    num_threads: int = -1
     worker_timeout_s: float = 0.0
 
     def __post_init__(self) -> None:
-        check_range("sfm", "max_features", self.max_features, 64, 65536)
+        check_range("sfm", "colmap.max_features", self.colmap.max_features, 64, 65536)
         check_range("sfm", "worker_timeout_s", self.worker_timeout_s, 0.0, 1e6)
-        check_range("sfm", "min_registered_fraction", self.min_registered_fraction, 0.0, 1.0)
+        check_range("sfm", "colmap.min_registered_fraction", self.colmap.min_registered_fraction, 0.0, 1.0)
 
 
 @stage("sfm", config=SfmStageConfig, deps=lambda cfg: {"explore": Dep("explore")}, topics=SFM_TOPICS,
        code=("pipeline.sfm",), libs=("numpy", "pycolmap"),
-       resources=lambda cfg: {"num_cpus": cfg.num_threads if cfg.num_threads > 0 else 2, "memory": 2 * 2**30},
+       resources=lambda cfg: {"num_cpus": cfg.colmap.num_threads if cfg.colmap.num_threads > 0 else 2,
+                              "memory": 2 * 2**30},
        description="pycolmap SfM: poses, sparse points, Sim(3) to metres from odometry, quality gates")
 def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
-    from pipeline.sfm.config import SfmConfig
     from pipeline.sfm.evaluate import evaluate_poses, scale_error
     from pipeline.sfm.run import run_sfm
 
@@ -73,14 +74,8 @@ def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
         reference = "odometry" if "gsplatvnm.log" in r.metadata() else "truth"
     rgb, T_gt, odom, t_ns = ex["rgb"], ex["T_world_cam"], ex["odom"], ex["t_ns"]
     names = [f"{i:05d}" for i in range(len(rgb))]
-    try:
-        scfg = SfmConfig(camera_model=cfg.camera_model, pairing=cfg.pairing, mapper=cfg.mapper,
-                         max_features=cfg.max_features, gate_mode=cfg.gate_mode,
-                         min_registered_fraction=cfg.min_registered_fraction, seed=cfg.seed,
-                         num_threads=cfg.num_threads,
-                         worker_timeout_s=cfg.worker_timeout_s or max(3600.0, 8.0 * len(rgb)))
-    except ValueError as e:
-        raise ConfigError(f"sfm: {e}") from None
+    scfg = dataclasses.replace(cfg.colmap, seed=cfg.seed,
+                               worker_timeout_s=cfg.worker_timeout_s or max(3600.0, 8.0 * len(rgb)))
     with ctx.progress(3, "sfm (extract, match, map)") as advance, tempfile.TemporaryDirectory() as tmp:
         seen: set[str] = set()
 
@@ -102,7 +97,7 @@ def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
         timestamp=timestamp(0), num_images=st.num_images, num_registered=st.num_registered,
         num_points=st.num_points, mean_reprojection_error_px=st.mean_reprojection_error_px,
         scale=al.sim.scale if al is not None else 0.0, sim3_rowmajor_3x4=[float(v) for v in sim.reshape(-1)],
-        odometry_rmse_m=al.rmse_m if al is not None else 0.0, pairing=st.pairing, mapper=cfg.mapper,
+        odometry_rmse_m=al.rmse_m if al is not None else 0.0, pairing=st.pairing, mapper=cfg.colmap.mapper,
         ate_m=ev.ate_rmse_m, rotation_error_deg=ev.rot_err_mean_deg, scale_error_rel=scale_err,
         gt_sim3_rowmajor_3x4=[float(v) for v in ev.sim.matrix()[:3, :4].reshape(-1)],
         registered_fraction=st.registered_fraction,

@@ -84,7 +84,7 @@ def cells(cfg: SweepConfig, extra: dict[str, str] | None = None) -> dict[str, De
                 params = {"env": env, "db_size": str(db), "method": m, "trials": str(cfg.trials),
                           "rollout.max_steps": str(cfg.max_steps), **(extra or {})}
                 if 0 < cfg.global_mapper_above < db:
-                    params["sfm.mapper"] = "global"
+                    params["sfm.colmap.mapper"] = "global"
                 deps[f"{env}-{db}-{m}"] = Dep("evaluate", params)
                 deps[f"map:{env}"] = Dep("scene", params)
     return deps
@@ -204,7 +204,7 @@ class DemoConfig(SweepConfig):
 
 
 @stage("demo", config=DemoConfig,
-       deps=lambda cfg: cells(cfg, {"splat.train.iterations": str(cfg.iterations), "sfm.pairing": cfg.pairing}),
+       deps=lambda cfg: cells(cfg, {"splat.train.iterations": str(cfg.iterations), "sfm.colmap.pairing": cfg.pairing}),
        topics=SWEEP_TOPICS, code=("pipeline.report",), libs=("polars", "matplotlib"),
        description="end-to-end demo on the small env: every method, a few trials, the report")
 def demo_stage(ctx: StageContext, cfg: DemoConfig) -> None:

@@ -110,7 +110,7 @@ def test_sweep_maps_large_dbs_with_the_global_mapper() -> None:
     from pipeline.stages.sweep import SweepConfig, cells
 
     deps = cells(SweepConfig(methods=("oracle",)))
-    assert deps["large-3000-oracle"].params["sfm.mapper"] == "global"
-    assert deps["large-2000-oracle"].params["sfm.mapper"] == "global"
-    assert "sfm.mapper" not in deps["large-1000-oracle"].params
-    assert all("sfm.mapper" not in d.params for d in cells(SweepConfig(global_mapper_above=0)).values())
+    assert deps["large-3000-oracle"].params["sfm.colmap.mapper"] == "global"
+    assert deps["large-2000-oracle"].params["sfm.colmap.mapper"] == "global"
+    assert "sfm.colmap.mapper" not in deps["large-1000-oracle"].params
+    assert all("sfm.colmap.mapper" not in d.params for d in cells(SweepConfig(global_mapper_above=0)).values())

@@ -7,13 +7,13 @@ alignment to the true camera centres, which the pipeline itself never uses.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
-from typing import Any, Literal
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.config import check_range
+from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.geometry import matrix_to_pose2d
@@ -22,6 +22,9 @@ from pipeline.io.mcap_io import McapReader, timestamp, timestamp_ns
 from pipeline.io.schemas import pb
 from pipeline.stages.common import resize_rgb
 from pipeline.stages.splat import load_splat, to_metric
+
+if TYPE_CHECKING:
+    from pipeline.nav.posesearch import PoseSearchConfig
 
 LOCALIZE_TOPICS = {"/localize/estimates": "gsplatvnm.PoseEstimate"}
 
@@ -100,16 +103,23 @@ def ellipsoids(model: Any, confidence_scale: float, opacity_min: float) -> Any:
         EllipsoidConfig(confidence_scale=confidence_scale, opacity_min=opacity_min))
 
 
+def _search() -> PoseSearchConfig:
+    # The stage runs the coarse-to-fine lattice sweep before TPE (grid_spacing 0.5 m); the library's default
+    # (0: off) is the paper's pure TPE search, which its tests and benchmarks measure.
+    from pipeline.nav.posesearch import PoseSearchConfig
+
+    return PoseSearchConfig(grid_spacing=0.5)
+
+
 @dataclass(frozen=True)
 class LocalizeConfig:
     """Args:
-    n_trials: renders per query (TPE trials incl. retrieval seeds and local refinement).
-    batch_size: trials rendered together.
-    n_seeds: DB images enqueued by retrieval (0 = the paper's pure TPE).
-    refine_fraction: share of the trials spent on local refinement (0 = pure TPE).
-    grid_spacing: lattice step (m) of the coarse-to-fine sweep run before TPE (0 = off, the paper's search).
-    grid_yaws: headings per lattice cell.
-    grid_keep: coarse basins refined and handed to the fine search.
+    search: the pose search (:class:`pipeline.nav.posesearch.PoseSearchConfig`): ``n_trials`` (renders per
+        query: TPE trials incl. retrieval seeds and local refinement), ``batch_size`` (trials rendered
+        together), ``n_seeds`` (DB images enqueued by retrieval; 0 = the paper's pure TPE), ``refine_fraction``
+        (share of the trials spent on local refinement; 0 = pure TPE), ``grid_spacing`` (lattice step, m, of the
+        coarse-to-fine sweep run before TPE: 0.5 here; 0 = off, the paper's search and the library's default),
+        ``grid_yaws``, ``grid_keep``... Set by the stage: ``seed`` (from ``seed``).
     coarse_scale: render scale of the coarse sweep (fraction of the splat's training resolution).
     coarse_height, coarse_width: working resolution of the coarse sweep's EfficientNet distance (a low one
         widens the loss basin).
@@ -124,13 +134,7 @@ class LocalizeConfig:
     log: the recorded robot log the DB came from (the explore stage's ``log``): there is no simulated scene.
     """
 
-    n_trials: int = 200
-    batch_size: int = 8
-    n_seeds: int = 5
-    refine_fraction: float = 0.5
-    grid_spacing: float = 0.5
-    grid_yaws: int = 12
-    grid_keep: int = 8
+    search: PoseSearchConfig = field(default_factory=_search, metadata={FIXED: ("seed",)})
     coarse_scale: float = 0.5
     coarse_height: int = 32
     coarse_width: int = 64
@@ -148,12 +152,12 @@ class LocalizeConfig:
     log: str = ""
 
     def __post_init__(self) -> None:
-        check_range("localize", "n_trials", self.n_trials, 1, 100_000)
+        check_range("localize", "search.n_trials", self.search.n_trials, 1, 100_000)
         check_range("localize", "render_scale", self.render_scale, 0.1, 2.0)
         check_range("localize", "coarse_scale", self.coarse_scale, 0.05, 2.0)
-        check_range("localize", "grid_spacing", self.grid_spacing, 0.0, 100.0)
-        check_range("localize", "grid_yaws", self.grid_yaws, 1, 360)
-        check_range("localize", "grid_keep", self.grid_keep, 1, 1000)
+        check_range("localize", "search.grid_spacing", self.search.grid_spacing, 0.0, 100.0)
+        check_range("localize", "search.grid_yaws", self.search.grid_yaws, 1, 360)
+        check_range("localize", "search.grid_keep", self.search.grid_keep, 1, 1000)
         check_range("localize", "coarse_height", self.coarse_height, 32, 4096)
         check_range("localize", "coarse_width", self.coarse_width, 32, 4096)
         if self.metric == "lpips" and not (self.lpips_trunk and self.lpips_lin):
@@ -261,8 +265,6 @@ class PoseSearcher:
     def search(self, rgb: NDArray[np.uint8], seed: int | None = None) -> Any:
         """The :class:`pipeline.nav.posesearch.PoseEstimate` (splat frame) of one (H, W, 3) image, searched
         with the localize settings (``seed`` replaces their sampler seed)."""
-        from dataclasses import replace
-
         from pipeline.nav.posesearch import search_pose
 
         target = resize_rgb(rgb, self.cam.width, self.cam.height)
@@ -283,10 +285,10 @@ def pose_searcher(splat: McapReader, explore: dict[str, Any], cfg: LocalizeConfi
         splat: the open splat artefact.
         explore: :func:`pipeline.stages.explore.read_explore` of the DB the splat was trained on.
         cfg: the localize settings.
-        coarse: build the coarse lattice now (when ``cfg.grid_spacing`` > 0).
+        coarse: build the coarse lattice now (when ``cfg.search.grid_spacing`` > 0).
     """
     from pipeline.nav.perceptual import EfficientNetPerceptual, PerceptualConfig
-    from pipeline.nav.posesearch import PoseSearchConfig, build_coarse_bank, make_collision_fn
+    from pipeline.nav.posesearch import build_coarse_bank, make_collision_fn
 
     model = load_splat(splat)
     cam = splat_camera(splat, cfg, cfg.render_scale)
@@ -300,14 +302,12 @@ def pose_searcher(splat: McapReader, explore: dict[str, Any], cfg: LocalizeConfi
     db_desc = np.concatenate([desc_model.descriptor(db_rgb[i:i + 16]) for i in range(0, len(db_rgb), 16)])
     ells = ellipsoids(model, cfg.confidence_scale, cfg.opacity_min)
     collide = make_collision_fn(ells.in_band(0.1, 1.2), cam.rig.height, cfg.robot_radius)
-    scfg = PoseSearchConfig(n_trials=cfg.n_trials, batch_size=cfg.batch_size, seed=cfg.seed, n_seeds=cfg.n_seeds,
-                            refine_fraction=cfg.refine_fraction, grid_spacing=cfg.grid_spacing,
-                            grid_yaws=cfg.grid_yaws, grid_keep=cfg.grid_keep)
+    scfg = replace(cfg.search, seed=cfg.seed)
     coarse_metric = EfficientNetPerceptual(PerceptualConfig(size=(cfg.coarse_height, cfg.coarse_width)))
     out = PoseSearcher(cam=cam, coarse_cam=coarse_cam, act=model.activated(), metric=metric, desc_model=desc_model,
                        coarse_metric=coarse_metric, collide=collide, db_poses=db_poses, db_desc=db_desc, scfg=scfg,
-                       batch_size=cfg.batch_size)
-    if coarse and cfg.grid_spacing > 0:  # the coarse lattice is the same for every query: render it once
+                       batch_size=scfg.batch_size)
+    if coarse and scfg.grid_spacing > 0:  # the coarse lattice is the same for every query: render it once
         t0 = time.perf_counter()
         out.bank = build_coarse_bank(out._coarse_render, coarse_metric, collide, db_poses, scfg)
         out.bank_seconds = time.perf_counter() - t0

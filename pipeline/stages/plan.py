@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,40 +17,56 @@ from pipeline.io.schemas import pb
 from pipeline.stages.localize import ellipsoids, read_estimates, splat_cameras
 from pipeline.stages.splat import SPLAT_FRAME, load_splat
 
+if TYPE_CHECKING:
+    from pipeline.nav.astar import PlannerConfig
+    from pipeline.nav.clearance import ClearanceConfig
+
 PLAN_TOPICS = {"/plan/paths": "gsplatvnm.Plan", "/plan/occupancy": "foxglove.Grid"}
+
+
+def _clearance() -> ClearanceConfig:
+    # The library has no defaults (units are the caller's): the robot body's band in metres and its radius.
+    from pipeline.nav.clearance import ClearanceConfig
+
+    return ClearanceConfig(z_min=0.1, z_max=1.2, robot_radius=0.18)
+
+
+def _planner() -> PlannerConfig:
+    # Target views 0.5 m apart (the library's 0.25 m is the VNM's waypoint spacing), and an estimate inside an
+    # obstacle snaps to free space within 0.5 m (the library's 0 raises: its callers decide).
+    from pipeline.nav.astar import PlannerConfig
+
+    return PlannerConfig(spacing=0.5, snap_radius=0.5)
 
 
 @dataclass(frozen=True)
 class PlanConfig:
     """Args:
     resolution: clearance grid cell (m).
-    robot_radius: inflation radius (m).
     confidence_scale: ellipsoid semi-axes = confidence_scale x Gaussian scales (SAFER-Splat).
     opacity_min: Gaussians below this opacity are not obstacles (0.5: on small/DB 300 the translucent floaters
         of a CPU-trained splat closed every doorway at 0.1; at 0.5 all planned poses lay in true free space).
-    band_low, band_high: height band (m) of the robot body; Gaussians outside it are ignored (floor, ceiling).
-    proximity_weight, proximity_margin: extra A* cost near obstacles.
-    spacing: distance between consecutive planned poses = target views (m).
-    snap_radius: a start/goal estimate inside an obstacle moves to free space within this distance (m).
+    clearance: the clearance map (:class:`pipeline.nav.clearance.ClearanceConfig`): ``z_min``, ``z_max`` (the
+        robot body's height band, m; Gaussians outside it are ignored: floor, ceiling), ``robot_radius``
+        (inflation radius, m).
+    planner: the A* search (:class:`pipeline.nav.astar.PlannerConfig`): ``proximity_weight``,
+        ``proximity_margin`` (extra cost near obstacles), ``spacing`` (distance between consecutive planned
+        poses = target views, m), ``snap_radius`` (a start/goal estimate inside an obstacle moves to free space
+        within this distance, m).
     margin: the grid covers the DB cameras' bounding box grown by this (m).
     """
 
     resolution: float = 0.05
-    robot_radius: float = 0.18
     confidence_scale: float = 1.0
     opacity_min: float = 0.5
-    band_low: float = 0.1
-    band_high: float = 1.2
-    proximity_weight: float = 2.0
-    proximity_margin: float = 0.5
-    spacing: float = 0.5
-    snap_radius: float = 0.5
+    clearance: ClearanceConfig = field(default_factory=_clearance)
+    planner: PlannerConfig = field(default_factory=_planner)
     margin: float = 1.0
 
     def __post_init__(self) -> None:
         check_range("plan", "resolution", self.resolution, 0.01, 0.5)
-        check_range("plan", "spacing", self.spacing, 0.05, 5.0)
-        check_range("plan", "band_high", self.band_high, self.band_low, 10.0)
+        check_range("plan", "planner.spacing", self.planner.spacing, 0.05, 5.0)
+        check_range("plan", "clearance.z_max", self.clearance.z_max, self.clearance.z_min, 10.0)
 
 
 @dataclass(frozen=True)
@@ -73,7 +89,7 @@ def plan_stage(ctx: StageContext, cfg: PlanConfig) -> None:
         est = read_estimates(r)
     cmap = clearance_map(model, T_db, [(m.estimate.x, m.estimate.y) for m in est.values()], cfg)
     grid = cmap.grid
-    pcfg = planner_config(cfg)
+    pcfg = cfg.planner
     episodes = sorted({e for e, _ in est})
     n_ok = 0
     with ctx.writer() as w:
@@ -108,23 +124,13 @@ def clearance_map(model: Any, T_db: NDArray[np.float64], extra_xy: list[tuple[fl
     Returns:
         A :class:`pipeline.nav.clearance.ClearanceMap`.
     """
-    from pipeline.nav.clearance import ClearanceConfig, GridSpec, build_clearance_map
+    from pipeline.nav.clearance import GridSpec, build_clearance_map
 
     xy = np.array([matrix_to_pose2d(T)[:2] for T in T_db])
     pts = np.concatenate([xy, np.asarray(extra_xy, dtype=np.float64).reshape(-1, 2)])
     lo, hi = pts.min(axis=0) - cfg.margin, pts.max(axis=0) + cfg.margin
     grid = GridSpec.from_bounds(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), cfg.resolution)
-    return build_clearance_map(ellipsoids(model, cfg.confidence_scale, cfg.opacity_min), grid,
-                               ClearanceConfig(z_min=cfg.band_low, z_max=cfg.band_high,
-                                               robot_radius=cfg.robot_radius))
-
-
-def planner_config(cfg: PlanConfig) -> Any:
-    """The A* settings (:class:`pipeline.nav.astar.PlannerConfig`) of ``cfg``."""
-    from pipeline.nav.astar import PlannerConfig
-
-    return PlannerConfig(proximity_weight=cfg.proximity_weight, proximity_margin=cfg.proximity_margin,
-                         spacing=cfg.spacing, snap_radius=cfg.snap_radius)
+    return build_clearance_map(ellipsoids(model, cfg.confidence_scale, cfg.opacity_min), grid, cfg.clearance)
 
 
 def read_plans(reader: McapReader) -> dict[int, PlannedPath]:

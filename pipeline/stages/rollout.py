@@ -476,7 +476,7 @@ def _recovery(ctx: StageContext, cfg: RolloutConfig, targets: Mapping[int, Targe
         splat_cameras,
         world_from_splat,
     )
-    from pipeline.stages.plan import PlanConfig, clearance_map, planner_config
+    from pipeline.stages.plan import PlanConfig, clearance_map
     from pipeline.stages.splat import load_splat, to_metric
 
     lcfg = config_from_dict(LocalizeConfig, ctx.input("localize").manifest["components"]["config"], "localize")
@@ -493,7 +493,7 @@ def _recovery(ctx: StageContext, cfg: RolloutConfig, targets: Mapping[int, Targe
     with ctx.open_input("sfm") as r:
         W_from_S = world_from_splat(r)
     cmap = clearance_map(model, T_db, [(m.estimate.x, m.estimate.y) for m in est.values()], plcfg)
-    pcfg = planner_config(plcfg)
+    pcfg = plcfg.planner
     goals = {e: np.array([m.estimate.x, m.estimate.y, m.estimate.yaw]) for (e, role), m in est.items()
              if role == "goal"}
 

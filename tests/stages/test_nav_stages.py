@@ -170,9 +170,9 @@ def test_gsplatvnm_replan_relocalises_replans_and_follows_the_new_targets(
         assert (loc.truth.x, loc.truth.y) == (step.pose_gt.x, step.pose_gt.y), "scored at the robot's true pose"
         if plan.ok:  # A* from the new estimate to the goal estimate, in the splat's frame
             # each end at its estimate, or at the free cell nearest to it when the estimate lies in an (inflated)
-            # obstacle: the planner snaps such endpoints within plan.snap_radius
+            # obstacle: the planner snaps such endpoints within plan.planner.snap_radius
             g = goals[plan.episode]
-            snap = PlanConfig().snap_radius + 0.05
+            snap = PlanConfig().planner.snap_radius + 0.05
             assert math.hypot(plan.poses[0].x - loc.estimate.x, plan.poses[0].y - loc.estimate.y) <= snap
             assert math.hypot(plan.poses[-1].x - g.x, plan.poses[-1].y - g.y) <= snap
         else:

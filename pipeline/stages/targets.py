@@ -23,18 +23,21 @@ VF-SR measures.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, Literal, get_args
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.config import check_range
+from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapReader, timestamp
 from pipeline.io.schemas import pb
 from pipeline.stages.common import CameraFields, load_scene, scene_grid
+
+if TYPE_CHECKING:
+    from pipeline.baselines.itg import ItgConfig
 
 TARGET_TOPICS = {"/targets/plan": "gsplatvnm.Plan", "/targets/plan_world": "gsplatvnm.Plan",
                  "/targets/images": "foxglove.CompressedImage", "/targets/localization": "gsplatvnm.PoseEstimate",
@@ -42,6 +45,12 @@ TARGET_TOPICS = {"/targets/plan": "gsplatvnm.Plan", "/targets/plan_world": "gspl
 METHOD = Literal["gsplatvnm", "itg", "no-itg", "oracle", "splat-oracle", "gsplatvnm-replan"]
 METHODS: tuple[str, ...] = get_args(METHOD)
 PAPER_METHODS = METHODS[:4]  # the sweep's and demo's default: the paper's method, its baselines and the oracle
+
+
+def _itg() -> ItgConfig:
+    from pipeline.baselines.itg import ItgConfig
+
+    return ItgConfig()
 
 
 @dataclass(frozen=True)
@@ -52,9 +61,10 @@ class TargetsConfig(CameraFields):
         gsplatvnm-replan (the gsplatvnm targets; the rollout re-plans from them when stuck).
     spacing: distance between consecutive target views (m) for gsplatvnm/oracle.
     robot_radius: robot radius (m) of the oracle's traversability grid.
-    itg_threshold: ITG edge threshold in the distance head's units (steps of 0.5 s; the paper's 5 m is 40 steps
-        of 0.125 m, beyond our head's 20-step label range, so the default is 10 = 1.25 m).
-    itg_knn: candidate neighbours per node above 150 DB images (all pairs below).
+    itg: the ITG baseline's graph (:class:`pipeline.baselines.itg.ItgConfig`): ``threshold_units`` (edge
+        threshold in the distance head's units, steps of 0.5 s; the paper's 5 m is 40 steps of 0.125 m, beyond
+        our head's 20-step label range, so the default is 10 = 1.25 m), ``knn`` (candidate neighbours per node
+        above 150 DB images; all pairs below)... Set by the stage: ``metres_per_unit`` (the vnm input's).
     success_radius, yaw_threshold_deg: PE success of the baselines' start/goal nodes (None: 1.0 m on large,
         else 0.5 m).
     """
@@ -63,8 +73,7 @@ class TargetsConfig(CameraFields):
     spacing: float = 0.5
     robot_radius: float = 0.18
     grid_resolution: float = 0.05
-    itg_threshold: float = 10.0
-    itg_knn: int = 16
+    itg: ItgConfig = field(default_factory=_itg, metadata={FIXED: ("metres_per_unit",)})
     success_radius: float | None = None
     yaw_threshold_deg: float = 30.0
 
@@ -193,7 +202,7 @@ def _itg_targets(ctx: StageContext, cfg: TargetsConfig, w, episodes, goal_images
     """The NoMaD w/ ITG and w/o ITG baselines: DB images between the VNM-located start and goal nodes."""
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
-    from pipeline.baselines import Itg, ItgConfig, build_itg, encode_graph, itg_targets, locate, no_itg_targets
+    from pipeline.baselines import Itg, build_itg, encode_graph, itg_targets, locate, no_itg_targets
     from pipeline.nav.posesearch import pose_error
     from pipeline.stages.explore import read_explore
     from pipeline.stages.localize import success_radius
@@ -206,7 +215,7 @@ def _itg_targets(ctx: StageContext, cfg: TargetsConfig, w, episodes, goal_images
     with ctx.open_input("episodes") as r:
         starts = {int(m.frame_id.split("/")[1]): fx.decode_image(m, f"{r.path}: topic '/episodes/start_image'")
                   for m in r.read_all("/episodes/start_image", CompressedImage)}
-    icfg = ItgConfig(threshold_units=cfg.itg_threshold, knn=cfg.itg_knn, metres_per_unit=vnm.metres_per_unit)
+    icfg = replace(cfg.itg, metres_per_unit=vnm.metres_per_unit)
     if cfg.method == "itg":
         itg = build_itg(vnm.model, ex["rgb"], icfg)
         graph = ctx.path("itg.bin")

@@ -14,15 +14,15 @@ numbered in ``RobotState.segment``), the VNM's training data in which the goal d
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from foxglove_schemas_protobuf.Odometry_pb2 import Odometry
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 
-from pipeline.config import check_range
+from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.geometry import pose2d_to_matrix
@@ -30,6 +30,11 @@ from pipeline.io import messages as fx
 from pipeline.io.mcap_io import seconds_to_ns, timestamp, timestamp_ns
 from pipeline.io.schemas import pb
 from pipeline.stages.common import CameraFields, load_scene, scene_grid
+
+if TYPE_CHECKING:
+    from pipeline.sim.drives import DriveConfig
+    from pipeline.sim.explore import ExploreConfig
+    from pipeline.sim.robot import RobotConfig
 
 EXPLORE_TOPICS = {
     "/camera/image": "foxglove.CompressedImage",
@@ -40,18 +45,41 @@ EXPLORE_TOPICS = {
 }
 
 
+def _robot() -> RobotConfig:
+    from pipeline.sim.robot import RobotConfig
+
+    return RobotConfig()
+
+
+def _frontier() -> ExploreConfig:
+    from pipeline.sim.explore import ExploreConfig
+
+    return ExploreConfig()
+
+
+def _drives() -> DriveConfig:
+    from pipeline.sim.drives import DriveConfig
+
+    return DriveConfig()
+
+
 @dataclass(frozen=True)
 class ExploreStageConfig(CameraFields):
     """Args:
     db_size: images to record (one per 0.5 s robot step).
     seed: start pose, odometry noise and exploration choices.
-    robot_radius: robot radius (m).
-    odom_noise_v, odom_noise_w: multiplicative wheel-odometry noise (std per step).
+    robot: the simulated robot (:class:`pipeline.sim.robot.RobotConfig`: ``radius``, also the traversability
+        grid's inflation; ``odom_noise_v``, ``odom_noise_w``, the multiplicative wheel-odometry noise...).
+    grid_resolution: cell size (m) of the traversability grid.
     image_format: jpeg (quality 95) or png.
     depth: also record metric depth (RawImage 32FC1, for evaluation and the golden dataset).
-    initial_spin: start with a small circle to look around (tiny DBs for SfM are better without it).
     mode: frontier (exploration) or goals (goal drives for VNM training).
-    goal_min_m, goal_max_m: geodesic length range of a goal drive (mode=goals).
+    frontier: mode=frontier: the exploration (:class:`pipeline.sim.explore.ExploreConfig`), e.g.
+        ``initial_spin`` (start with a small circle to look around; tiny DBs for SfM are better without it).
+        Set by the stage: ``db_size`` and ``seed`` (from the stage's).
+    drives: mode=goals: the goal drives (:class:`pipeline.sim.drives.DriveConfig`), e.g. ``min_goal_m``,
+        ``max_goal_m`` (geodesic length range of a drive). Set by the stage: ``num_frames`` (``db_size``) and
+        ``seed``.
     log: a recorded robot log to take the DB from instead of the simulator (no scene is built).
     log_image_topic, log_camera_info_topic, log_odom_topic: its topics ('' detects; also ``log.image_topic``,
         ...). log_odom_frame, log_base_frame: TF frames when the odometry comes from TF ('' detects).
@@ -60,16 +88,13 @@ class ExploreStageConfig(CameraFields):
 
     db_size: int = 300
     seed: int = 0
-    robot_radius: float = 0.18
+    robot: RobotConfig = field(default_factory=_robot)
     grid_resolution: float = 0.05
-    odom_noise_v: float = 0.02
-    odom_noise_w: float = 0.02
     image_format: Literal["jpeg", "png"] = "jpeg"
     depth: bool = False
-    initial_spin: bool = True
     mode: Literal["frontier", "goals"] = "frontier"
-    goal_min_m: float = 1.5
-    goal_max_m: float = 6.0
+    frontier: ExploreConfig = field(default_factory=_frontier, metadata={FIXED: ("db_size", "seed")})
+    drives: DriveConfig = field(default_factory=_drives, metadata={FIXED: ("num_frames", "seed")})
     log: str = ""
     log_image_topic: str = field(default="", metadata={"aliases": ("log.image_topic",)})
     log_camera_info_topic: str = field(default="", metadata={"aliases": ("log.camera_info_topic",)})
@@ -81,10 +106,11 @@ class ExploreStageConfig(CameraFields):
 
     def __post_init__(self) -> None:
         check_range("explore", "db_size", self.db_size, 1, 100_000)
-        check_range("explore", "goal_min_m", self.goal_min_m, 0.1, 1000.0)
-        check_range("explore", "goal_max_m", self.goal_max_m, self.goal_min_m + 0.1, 1000.0)
-        check_range("explore", "odom_noise_v", self.odom_noise_v, 0.0, 1.0)
-        check_range("explore", "odom_noise_w", self.odom_noise_w, 0.0, 1.0)
+        d = self.drives
+        check_range("explore", "drives.min_goal_m", d.min_goal_m, 0.1, 1000.0)
+        check_range("explore", "drives.max_goal_m", d.max_goal_m, d.min_goal_m + 0.1, 1000.0)
+        check_range("explore", "robot.odom_noise_v", self.robot.odom_noise_v, 0.0, 1.0)
+        check_range("explore", "robot.odom_noise_w", self.robot.odom_noise_w, 0.0, 1.0)
         check_range("explore", "log_period_s", self.log_period_s, 0.01, 3600.0)
         check_range("explore", "log_start_s", self.log_start_s, 0.0, 1e9)
 
@@ -121,27 +147,25 @@ def explore_stage(ctx: StageContext, cfg: ExploreStageConfig) -> None:
     if cfg.log:
         _ingest(ctx, cfg)
         return
-    from pipeline.sim.drives import DriveConfig, goal_drives
-    from pipeline.sim.explore import ExploreConfig, explore
+    from pipeline.sim.drives import goal_drives
+    from pipeline.sim.explore import explore
     from pipeline.sim.render import Renderer
-    from pipeline.sim.robot import RobotConfig
 
     scene = load_scene(ctx.input("scene"))
     cam = cfg.camera()
     renderer = Renderer(scene, cam)
-    robot = RobotConfig(radius=cfg.robot_radius, odom_noise_v=cfg.odom_noise_v, odom_noise_w=cfg.odom_noise_w)
-    grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
+    robot = cfg.robot
+    grid = scene_grid(scene, robot.radius, cfg.grid_resolution)
     K = renderer.K
     encode = fx.encode_png if cfg.image_format == "png" else fx.encode_jpeg
     with ctx.writer() as w, ctx.progress(cfg.db_size, "explore") as advance:
         w.write("/camera/calibration", fx.camera_calibration(K, cam.width, cam.height, 0, "camera"), 0)
         if cfg.mode == "goals":
-            dcfg = DriveConfig(num_frames=cfg.db_size, seed=cfg.seed, min_goal_m=cfg.goal_min_m,
-                               max_goal_m=cfg.goal_max_m)
+            dcfg = replace(cfg.drives, num_frames=cfg.db_size, seed=cfg.seed)
             frames = goal_drives(scene, renderer, robot, grid, dcfg)
         else:
             frames = explore(scene, renderer, robot, grid,
-                             ExploreConfig(db_size=cfg.db_size, seed=cfg.seed, initial_spin=cfg.initial_spin))
+                             replace(cfg.frontier, db_size=cfg.db_size, seed=cfg.seed))
         for fr in frames:
             t = seconds_to_ns(fr.t)
             if fr.index == 0 and not np.isfinite(fr.depth[: fr.depth.shape[0] // 2]).any():

@@ -16,13 +16,13 @@ images, poses and episode), read back by :func:`read_tracks`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.config import check_range
+from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError, InputError
 from pipeline.io.mcap_io import McapReader, timestamp
@@ -30,11 +30,24 @@ from pipeline.io.schemas import pb
 from pipeline.stages.common import CameraFields, load_scene, scene_grid
 
 if TYPE_CHECKING:
-    from pipeline.sim.tracks import TrackEpisode
+    from pipeline.sim.robot import RobotConfig
+    from pipeline.sim.tracks import TrackConfig, TrackEpisode
 
 TRACKDATA_TOPICS = {"/trackdata/summary": "gsplatvnm.Scalars"}
 ARRAYS = ("frames", "poses", "episode", "actions", "target_steps", "target_passed", "target_images",
           "target_poses", "target_episode")
+
+
+def _tracks() -> TrackConfig:
+    from pipeline.sim.tracks import TrackConfig
+
+    return TrackConfig()
+
+
+def _robot() -> RobotConfig:
+    from pipeline.sim.robot import RobotConfig
+
+    return RobotConfig()
 
 
 @dataclass(frozen=True)
@@ -42,34 +55,29 @@ class TrackDataConfig(CameraFields):
     """Args:
     env: a training scene (train-<k>).
     seed: episodes, start offsets and noise.
-    num_frames: frames to record.
     driver: expert (with DART noise) or policy (the vnm input's NoMaD in closed loop: DAgger).
-    min_geodesic, max_geodesic: episode length range (m).
-    start_offset_m: start position offset from the path start (std, m).
-    noise_w: turn-rate noise on the executed command (std, rad/s).
-    burst_prob: per-step probability of a burst of random commands.
-    off_path: how a state far off the path is labelled: ``goal`` (a fresh shortest path to the goal) or
-        ``rejoin`` (back to the path just ahead, then along it, towards the targets).
+    tracks: the drives (:class:`pipeline.sim.tracks.TrackConfig`): ``num_frames`` (frames to record),
+        ``min_geodesic``, ``max_geodesic`` (episode length range, m), ``start_offset_m`` (start position offset
+        from the path start, std, m), ``noise_w`` (turn-rate noise on the executed command, std, rad/s),
+        ``burst_prob`` (per-step probability of a burst of random commands), ``off_path`` (how a state far off
+        the path is labelled: ``goal``, a fresh shortest path to the goal, or ``rejoin``, back to the path just
+        ahead, then along it, towards the targets)... Set by the stage: ``seed`` (from ``seed``);
+        ``max_episode_frames`` is policy_max_frames + 1 with driver=policy.
     policy_max_frames: frames after which a policy-driven episode is abandoned.
-    robot_radius: robot radius (m).
+    robot: the simulated robot (:class:`pipeline.sim.robot.RobotConfig`); its radius also inflates the grid.
+    grid_resolution: cell size (m) of the traversability grid.
     """
 
     env: str = "train-0"
     seed: int = 0
-    num_frames: int = 400
     driver: Literal["expert", "policy"] = "expert"
-    min_geodesic: float = 2.0
-    max_geodesic: float = 10.0
-    start_offset_m: float = 0.15
-    noise_w: float = 0.35
-    burst_prob: float = 0.05
-    off_path: Literal["goal", "rejoin"] = "goal"
+    tracks: TrackConfig = field(default_factory=_tracks, metadata={FIXED: ("seed",)})
     policy_max_frames: int = 150
-    robot_radius: float = 0.18
+    robot: RobotConfig = field(default_factory=_robot)
     grid_resolution: float = 0.05
 
     def __post_init__(self) -> None:
-        check_range("trackdata", "num_frames", self.num_frames, 1, 1_000_000)
+        check_range("trackdata", "tracks.num_frames", self.tracks.num_frames, 1, 1_000_000)
         check_range("trackdata", "policy_max_frames", self.policy_max_frames, 2, 100_000)
         if not self.env.startswith("train-"):
             raise ConfigError(f"trackdata.env: {self.env!r} is not a training scene (train-<k>): VNM training "
@@ -148,15 +156,12 @@ def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
     from dataclasses import replace
 
     from pipeline.sim.render import Renderer
-    from pipeline.sim.robot import RobotConfig
-    from pipeline.sim.tracks import TrackConfig, tracking_drives
+    from pipeline.sim.tracks import tracking_drives
 
     scene = load_scene(ctx.input("scene"))
-    grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
+    grid = scene_grid(scene, cfg.robot.radius, cfg.grid_resolution)
     renderer = Renderer(scene, cfg.camera())
-    tcfg = TrackConfig(num_frames=cfg.num_frames, seed=cfg.seed, min_geodesic=cfg.min_geodesic,
-                       max_geodesic=cfg.max_geodesic, start_offset_m=cfg.start_offset_m, noise_w=cfg.noise_w,
-                       burst_prob=cfg.burst_prob, off_path=cfg.off_path)
+    tcfg = replace(cfg.tracks, seed=cfg.seed)
     from pipeline.vnm.threads import single_thread
 
     driver = None
@@ -165,15 +170,14 @@ def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
 
         driver = PolicyDriver(load_vnm(ctx.input("vnm")), cfg.seed, cfg.policy_max_frames)
         tcfg = replace(tcfg, max_episode_frames=cfg.policy_max_frames + 1)
-    with ctx.progress(cfg.num_frames, f"tracking drives ({cfg.driver}) in {cfg.env}") as advance:
+    with ctx.progress(tcfg.num_frames, f"tracking drives ({cfg.driver}) in {cfg.env}") as advance:
         def on_progress(done: int, total: int) -> None:
             del done, total
             advance()
 
         # The learner's navigation loop runs torch single-threaded, as in rollout.
         with single_thread() if driver is not None else nullcontext():
-            episodes = tracking_drives(renderer, grid, RobotConfig(radius=cfg.robot_radius), tcfg, driver,
-                                       on_progress)
+            episodes = tracking_drives(renderer, grid, cfg.robot, tcfg, driver, on_progress)
     with ctx.writer() as w:
         summary = _save(ctx, w, episodes)
         w.write("/trackdata/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=summary), 0)

@@ -75,9 +75,9 @@ class VnmStageConfig:
         GSplatVNM's rendered targets)... Set by the stage: ``model`` (from ``model``), ``seed`` (``seed`` +
         the DAgger round) and the model's sizes in ``data``.
     track_start_offset_m, track_noise_w, track_burst_prob: the expert drives' disturbances with data=track
-        (``trackdata.start_offset_m``, ``noise_w``, ``burst_prob``): larger values put more training states
+        (``trackdata.tracks.start_offset_m``, ``noise_w``, ``burst_prob``): larger values put more training states
         off the path, where the expert's labels teach the way back (DART's recovery states).
-    track_off_path: how the expert labels a state far off the path (``trackdata.off_path``, also for DAgger
+    track_off_path: how the expert labels a state far off the path (``trackdata.tracks.off_path``, also for DAgger
         states): ``goal`` (a fresh path to the goal, the shipped checkpoint's data) or ``rejoin`` (back to the
         path just ahead, towards the target views the goal images show).
     rounds: DAgger rounds after the first model (data=track): round r rolls the round r-1 model out in
@@ -189,9 +189,9 @@ def _external(cfg: VnmStageConfig) -> dict[str, str]:
 
 
 def _track_dep(cfg: VnmStageConfig, k: int, seed: int, frames: int, driver: str, **extra: str) -> Dep:
-    return Dep("trackdata", {"env": f"train-{k}", "trackdata.seed": str(seed), "trackdata.num_frames": str(frames),
-                             "trackdata.width": str(cfg.data_width), "trackdata.height": str(cfg.data_height),
-                             "trackdata.driver": driver, **extra})
+    return Dep("trackdata", {"env": f"train-{k}", "trackdata.seed": str(seed),
+                             "trackdata.tracks.num_frames": str(frames), "trackdata.width": str(cfg.data_width),
+                             "trackdata.height": str(cfg.data_height), "trackdata.driver": driver, **extra})
 
 
 def _previous(cfg: VnmStageConfig, r: int) -> dict[str, str]:
@@ -206,12 +206,13 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
     if not cfg.trains:
         return {}
     if cfg.data == "track":
-        noise = {"trackdata.start_offset_m": str(cfg.track_start_offset_m),
-                 "trackdata.noise_w": str(cfg.track_noise_w), "trackdata.burst_prob": str(cfg.track_burst_prob),
-                 "trackdata.off_path": cfg.track_off_path}
+        noise = {"trackdata.tracks.start_offset_m": str(cfg.track_start_offset_m),
+                 "trackdata.tracks.noise_w": str(cfg.track_noise_w),
+                 "trackdata.tracks.burst_prob": str(cfg.track_burst_prob),
+                 "trackdata.tracks.off_path": cfg.track_off_path}
         deps = {f"track{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", **noise) for k in range(cfg.num_scenes)}
         for r in range(1, cfg.rounds + 1):  # DAgger: the states of the round r-1 policy
-            prev = {**_previous(cfg, r), "trackdata.off_path": cfg.track_off_path}
+            prev = {**_previous(cfg, r), "trackdata.tracks.off_path": cfg.track_off_path}
             deps.update({f"dagger{r}-{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", **prev)
                          for k in range(cfg.dagger_scenes)})
         if cfg.rounds:

@@ -6,6 +6,7 @@ Errors are one line on stderr; exit code 2 for bad usage or bad input, 1 when a 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -15,13 +16,13 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import __version__
-from pipeline.config import load_config_file, parse_assignments
+from pipeline.config import GLOBAL_KEYS, load_config_file, parameters, parse_assignments
 from pipeline.core.cache import CACHE_ENV, Cache, dir_size
 from pipeline.core.executors import make_executor
 from pipeline.core.graph import resolve, topo_order
 from pipeline.core.progress import log
 from pipeline.core.runner import Runner
-from pipeline.core.stage import iter_specs, load_stages
+from pipeline.core.stage import get_stage, iter_specs, load_stages
 from pipeline.errors import PipelineError, UsageError
 
 
@@ -33,8 +34,10 @@ def _common(p: argparse.ArgumentParser) -> None:
 def _params(p: argparse.ArgumentParser, target_help: str = "stage to build (see `pipeline stages`)") -> None:
     p.add_argument("target", help=target_help)
     p.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE",
-                   help="parameter for every stage that has KEY, or STAGE.KEY for one stage")
-    p.add_argument("--config", type=Path, default=None, help="TOML file of parameters ([stage] tables allowed)")
+                   help="a global KEY (`pipeline params`) for every stage that has it, else STAGE.KEY or "
+                        "STAGE.LIB.KEY (`pipeline params STAGE`)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML file of parameters (global keys at the top, [stage] and [stage.lib] tables)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -133,6 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("stages", help="list the registered stages and their inputs")
     _common(p)
+
+    p = sub.add_parser("params", help="every parameter of STAGE (nested ones by their full key) with its type, "
+                                      "default and doc; without STAGE the global keys")
+    p.add_argument("stage", nargs="?", default=None, help="a stage name (see `pipeline stages`)")
+    p.add_argument("--plugin", action="append", default=[], help="import a module that registers extra stages")
     return ap
 
 
@@ -481,8 +489,6 @@ def cmd_pull(args: argparse.Namespace) -> int:
 
 def cmd_stages(args: argparse.Namespace) -> int:
     for spec in iter_specs():
-        import dataclasses
-
         fields = ", ".join(f.name for f in dataclasses.fields(spec.config))
         try:
             deps = ", ".join(f"{k}<-{d.stage}" for k, d in spec.deps(spec.config()).items())
@@ -493,9 +499,48 @@ def cmd_stages(args: argparse.Namespace) -> int:
     return 0
 
 
+def _type_name(tp: Any) -> str:
+    """A field type as written in the source: ``int``, ``float | None``, ``Literal['reach', 'stop']``."""
+    if isinstance(tp, type):
+        return tp.__name__
+    return str(tp).replace("typing.", "")
+
+
+def cmd_params(args: argparse.Namespace) -> int:
+    """Print a stage's parameters (``stage.key  type = default  doc``) or, without a stage, the global keys."""
+    if args.stage is None:
+        width = max(map(len, GLOBAL_KEYS))
+        print("global parameters (a bare key=value sets that field in every stage that has it):")
+        for key, doc in GLOBAL_KEYS.items():
+            users = [spec.name for spec in iter_specs()
+                     if key in {f.name for f in dataclasses.fields(spec.config)}]
+            print(f"  {key:{width}s}  {doc} [{', '.join(users)}]")
+        print("every other parameter is STAGE.key or STAGE.lib.key: `pipeline params STAGE` lists them")
+        return 0
+    spec = get_stage(args.stage)
+    rows = []
+    for prm in parameters(spec.config):
+        key = f"{spec.name}.{prm.key}"
+        notes = []
+        if "." not in prm.key and prm.key in GLOBAL_KEYS:
+            notes.append(f"global: {prm.key}")
+        if prm.aliases:
+            notes.append(f"also {', '.join(prm.aliases)}")
+        if prm.fixed:
+            notes.append("set by the stage, not a parameter")
+        note = f" [{'; '.join(notes)}]" if notes else ""
+        rows.append((key, f"{_type_name(prm.type)} = {prm.default!r}", f"{prm.doc}{note}"))
+    kw = max(len(r[0]) for r in rows) if rows else 0
+    tw = max(len(r[1]) for r in rows) if rows else 0
+    print(f"{spec.name}: {spec.description}")
+    for key, td, doc in rows:
+        print(f"  {key:{kw}s}  {td:{tw}s}  {doc}".rstrip())
+    return 0
+
+
 COMMANDS = {"run": cmd_run, "show": cmd_show, "status": cmd_status, "verify": cmd_verify, "ls": cmd_ls, "gc": cmd_gc,
             "diff": cmd_diff, "replay": cmd_replay, "export": cmd_export, "push": cmd_push, "pull": cmd_pull,
-            "stages": cmd_stages}
+            "stages": cmd_stages, "params": cmd_params}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

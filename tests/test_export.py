@@ -22,12 +22,13 @@ from pipeline.io.messages import decode_image
 from pipeline.io.schemas import pb
 from tests.conftest import show_manifest
 
-SFM = ["-p", "env=tiny", "-p", "db_size=40", "-p", "initial_spin=false"]
-SPLAT = [*SFM, "-p", "iterations=30", "-p", "cap_max=500", "-p", "splat.eval_every=1000"]
-COMMON = ["-p", "trials=2", "-p", "max_steps=6", "-p", "initial_spin=false", "-p", "min_geodesic=1.5",
-          "-p", "vnm.checkpoint=none", "-p", "vnm.steps=3", "-p", "vnm.num_scenes=1", "-p", "vnm.traj_len=24",
-          "-p", "vnm.batch_size=4"]
-SWEEP = ["-p", "envs=tiny", "-p", "db_sizes=tiny:40", "-p", "methods=oracle", *COMMON]
+SFM = ["-p", "env=tiny", "-p", "db_size=40", "-p", "explore.frontier.initial_spin=false"]
+SPLAT = [*SFM, "-p", "splat.train.iterations=30", "-p", "splat.train.cap_max=500", "-p", "splat.train.eval_every=1000"]
+COMMON = ["-p", "trials=2", "-p", "rollout.max_steps=6", "-p", "sweep.max_steps=6",
+          "-p", "explore.frontier.initial_spin=false", "-p", "episodes.min_geodesic=1.5",
+          "-p", "vnm.checkpoint=none", "-p", "vnm.train.steps=3", "-p", "vnm.num_scenes=1", "-p", "vnm.traj_len=24",
+          "-p", "vnm.train.batch_size=4"]
+SWEEP = ["-p", "sweep.envs=tiny", "-p", "sweep.db_sizes=tiny:40", "-p", "sweep.methods=oracle", *COMMON]
 CELL = ["-p", "env=tiny", "-p", "db_size=40", "-p", "method=oracle", *COMMON]
 
 

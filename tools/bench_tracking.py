@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
 
     load_stages()
     base = {"tracking.scenes": str(args.scenes), "tracking.first_scene": str(args.first_scene),
-            "trials": str(args.trials), "max_steps": str(args.max_steps), **parse_assignments(args.param)}
+            "trials": str(args.trials), "tracking.max_steps": str(args.max_steps), **parse_assignments(args.param)}
     if args.envs:
         base["tracking.envs"] = args.envs
     ckpts = args.checkpoint or [DEFAULT_CHECKPOINT]

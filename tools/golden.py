@@ -31,13 +31,13 @@ GOLDEN = ROOT / "datasets" / "golden"
 
 # target -> parameters; every artefact of each target's graph is part of the golden set.
 TARGETS: dict[str, dict[str, str]] = {
-    "explore": {"env": "tiny", "db_size": "16", "width": "64", "height": "36", "depth": "true", "seed": "0"},
+    "explore": {"env": "tiny", "db_size": "16", "width": "64", "height": "36", "explore.depth": "true", "seed": "0"},
     "episodes": {"env": "tiny", "trials": "3", "width": "64", "height": "36", "seed": "0",
-                 "min_geodesic": "1.5"},
+                 "episodes.min_geodesic": "1.5"},
     # A short splat: SfM on 40 frames, then 150 training steps. SfM single-threaded: with 2 extraction/matching
     # threads, one CI run of 2026-12-15 triangulated one point more than the golden copy (and the splat followed).
-    "splat": {"env": "tiny", "db_size": "40", "initial_spin": "false", "seed": "0", "iterations": "150",
-              "cap_max": "2000", "num_threads": "1"},
+    "splat": {"env": "tiny", "db_size": "40", "explore.frontier.initial_spin": "false", "seed": "0",
+              "splat.train.iterations": "150", "splat.train.cap_max": "2000", "sfm.colmap.num_threads": "1"},
 }
 TOLERANCE = Tolerance(atol=1e-5, rtol=1e-5, pose_m=1e-4, pose_deg=0.01, psnr_db=45.0)
 

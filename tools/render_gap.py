@@ -2,12 +2,12 @@
 
 Usage::
 
-    python tools/render_gap.py --cache DIR -p env=small -p db_size=300 [-p iterations=1500 ...]
+    python tools/render_gap.py --cache DIR -p env=small -p db_size=300 [-p splat.train.iterations=1500 ...]
 
 Reads (or builds) the ``targets`` of ``method=oracle`` (simulator renders along the true shortest path) and
 ``method=splat-oracle`` (the splat's renders at the same poses) and prints the PSNR and a blur measure (mean
 gradient magnitude, relative to the simulator's) of the splat renders, and the same for the simulator views
-passed through :func:`pipeline.vnm.images.degrade_like_splat` (``vnm.degraded_prob``'s goal images), so that the
+passed through :func:`pipeline.vnm.images.degrade_like_splat` (``vnm.train.degraded_prob``'s goal images), so that the
 degradation can be compared with what a splat really renders. On a test env this is a measurement to report,
 not a setting to tune.
 """

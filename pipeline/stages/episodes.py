@@ -1,6 +1,6 @@
 """``episodes``: navigation trials (start/goal poses with a minimum geodesic distance, and their images).
 
-With ``start_image`` and ``goal_image`` set (``-p start_image=a.png -p goal_image=b.png``, e.g. two frames of a
+With ``start_image`` and ``goal_image`` set (``-p episodes.start_image=a.png -p episodes.goal_image=b.png``, e.g. two frames of a
 real robot's camera), the one episode is those two images instead: no scene is built, and their poses are
 unknown (NaN), so the localize stage estimates them in the splat and nothing is scored against a truth.
 """

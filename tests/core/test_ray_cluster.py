@@ -81,6 +81,7 @@ def test_a_sweep_on_a_ray_cluster_makes_the_local_artefacts(cluster, tmp_path: P
 
 
 def test_stage_tasks_ask_for_their_declared_resources() -> None:
+    from pipeline.config import build_config
     from pipeline.core.executors import RayExecutor
     from pipeline.core.stage import REGISTRY
     from pipeline.stages.splat import SplatStageConfig
@@ -90,9 +91,13 @@ def test_stage_tasks_ask_for_their_declared_resources() -> None:
     ex._cpus = 1
     splat, vnm, sfm = REGISTRY["splat"], REGISTRY["vnm"], REGISTRY["sfm"]
     assert splat.resources is not None and vnm.resources is not None and sfm.resources is not None
-    gpu = ex.options({"resources": dict(splat.resources(SplatStageConfig(backend="gsplat")))})
+    def splat_cfg(backend: str) -> SplatStageConfig:
+        cfg, _ = build_config(SplatStageConfig, "splat", {"splat.train.backend": backend})
+        return cfg  # type: ignore[no-any-return]
+
+    gpu = ex.options({"resources": dict(splat.resources(splat_cfg("gsplat")))})
     assert gpu == {"num_cpus": 1.0, "num_gpus": 1.0}
-    assert ex.options({"resources": dict(splat.resources(SplatStageConfig(backend="cpu")))}) == {"num_cpus": 1.0}
+    assert ex.options({"resources": dict(splat.resources(splat_cfg("cpu")))}) == {"num_cpus": 1.0}
     train = ex.options({"resources": dict(vnm.resources(VnmStageConfig(checkpoint="none")))})
     assert train["memory"] == 4 * 2**30
     assert ex.options({}) == {"num_cpus": 1.0}, "a stage that declares nothing: cpus_per_stage"

@@ -19,7 +19,7 @@ from pipeline.stages.explore import EXPLORE_TOPICS, read_explore
 from tests.conftest import show_manifest
 from tests.ingest.robot_logs import write_log
 
-SIM = ["-p", "env=tiny", "-p", "db_size=40", "-p", "initial_spin=false"]
+SIM = ["-p", "env=tiny", "-p", "db_size=40", "-p", "explore.frontier.initial_spin=false"]
 
 
 @pytest.fixture(scope="module")
@@ -85,9 +85,9 @@ def test_from_a_ros2_bag_and_two_of_its_images_to_a_topomap(sim: tuple[Path, dic
     for role, k in (("start", 3), ("goal", 30)):
         Image.fromarray(ex["rgb"][k]).save(tmp_path / f"{role}.png")
     cache = tmp_path / "c"
-    args = ["-p", f"log={log}", "-p", "db_size=40", "-p", f"start_image={tmp_path / 'start.png'}",
-            "-p", f"goal_image={tmp_path / 'goal.png'}", "-p", "method=gsplatvnm", "-p", "iterations=200",
-            "-p", "cap_max=3000", "-p", "n_trials=40"]
+    args = ["-p", f"log={log}", "-p", "db_size=40", "-p", f"episodes.start_image={tmp_path / 'start.png'}",
+            "-p", f"episodes.goal_image={tmp_path / 'goal.png'}", "-p", "method=gsplatvnm",
+            "-p", "splat.train.iterations=200", "-p", "splat.train.cap_max=3000", "-p", "localize.search.n_trials=40"]
     capsys.readouterr()
     assert main(["run", "targets", *args, "--cache", str(cache)]) == 0
     assert "vs odometry: ATE" in capsys.readouterr().err, "a log's sfm is compared with its odometry, not a truth"
@@ -170,7 +170,7 @@ def test_bad_start_or_goal_images_fail_in_one_line(tmp_path: Path, capsys: pytes
     Image.fromarray(np.zeros((180, 320, 3), np.uint8)).save(tmp_path / "a.png")
     Image.fromarray(np.zeros((100, 100, 3), np.uint8)).save(tmp_path / "square.png")
     (tmp_path / "notes.txt").write_text("not an image")
-    params = [a for k, v in files.items() for a in ("-p", f"{k}={tmp_path / v}")]
+    params = [a for k, v in files.items() for a in ("-p", f"episodes.{k}={tmp_path / v}")]
     rc = main(["run", "episodes", *params, "--cache", str(tmp_path / "c")])
     err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.startswith("error")]
     assert rc == 2 and len(err) == 1 and message in err[0], err
@@ -181,7 +181,8 @@ def test_a_ros1_bag_goes_to_a_splat(sim: tuple[Path, dict[str, Any]], tmp_path: 
                                     capsys: pytest.CaptureFixture[str]) -> None:
     _, ex = sim
     log = write_log(tmp_path / "robot.bag", ex, "ros1", mount=False)
-    args = ["-p", f"log={log}", "-p", "db_size=40", "-p", "iterations=150", "-p", "cap_max=2000"]
+    args = ["-p", f"log={log}", "-p", "db_size=40", "-p", "splat.train.iterations=150",
+            "-p", "splat.train.cap_max=2000"]
     assert main(["run", "splat", *args, "--cache", str(tmp_path / "c")]) == 0
     with McapReader(Path(show_manifest("splat", tmp_path / "c", args, capsys)["artefact"])) as r:
         info = r.first("/splat/info", pb.SplatInfo)

@@ -13,7 +13,7 @@ from pipeline.io.schemas import pb
 from pipeline.stages.sfm import read_sfm
 from tests.conftest import show_manifest
 
-P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "initial_spin=false"]
+P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "explore.frontier.initial_spin=false"]
 
 
 def _artefact(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixture[str]) -> Path:
@@ -23,7 +23,8 @@ def _artefact(target: str, cache: Path, args: list[str], capsys: pytest.CaptureF
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
     c = tmp_path_factory.mktemp("cache")
-    assert main(["run", "splat", *P, "-p", "iterations=200", "-p", "cap_max=3000", "--cache", str(c)]) == 0
+    assert main(["run", "splat", *P, "-p", "splat.train.iterations=200", "-p", "splat.train.cap_max=3000",
+                 "--cache", str(c)]) == 0
     return c
 
 
@@ -47,7 +48,7 @@ def test_sfm_registers_tiny_in_metres(cache: Path, capsys: pytest.CaptureFixture
 def test_splat_trains_and_writes_a_standard_ply(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from pipeline.splat.ply import read_ply
 
-    path = _artefact("splat", cache, [*P, "-p", "iterations=200", "-p", "cap_max=3000"], capsys)
+    path = _artefact("splat", cache, [*P, "-p", "splat.train.iterations=200", "-p", "splat.train.cap_max=3000"], capsys)
     with McapReader(path) as r:
         info = r.first("/splat/info", pb.SplatInfo)
         model = read_ply(r.sidecar("splat.ply"))

@@ -17,8 +17,9 @@ from pipeline.stages.plan import PlanConfig
 from pipeline.stages.targets import read_targets
 from tests.conftest import show_manifest
 
-P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "initial_spin=false", "-p", "depth=true", "-p", "iterations=600",
-     "-p", "cap_max=6000", "-p", "trials=2", "-p", "min_geodesic=1.5", "-p", "n_trials=48"]
+P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "explore.frontier.initial_spin=false", "-p", "explore.depth=true",
+     "-p", "splat.train.iterations=600", "-p", "splat.train.cap_max=6000", "-p", "trials=2",
+     "-p", "episodes.min_geodesic=1.5", "-p", "localize.search.n_trials=48"]
 
 
 def _artefact(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixture[str]) -> Path:
@@ -139,7 +140,8 @@ def test_pose_search_recovers_a_heldout_view(cache: Path, capsys: pytest.Capture
         assert pos <= 0.3 and yaw <= 15.0, f"held-out view {k}: {pos:.2f} m, {yaw:.1f} deg"
 
 
-REPLAN = [*P, "-p", "method=gsplatvnm-replan", "-p", "max_steps=12", "-p", "replan_patience=2", "-p", "replan_max=2"]
+REPLAN = [*P, "-p", "method=gsplatvnm-replan", "-p", "rollout.max_steps=12", "-p", "rollout.replan.patience=2",
+          "-p", "rollout.replan.max_replans=2"]
 
 
 def test_gsplatvnm_replan_relocalises_replans_and_follows_the_new_targets(
@@ -223,10 +225,12 @@ def test_plans_paths_and_episodes_are_foxglove_native(cache: Path, capsys: pytes
 
 def test_rollout_method_must_match_the_targets(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
     capsys.readouterr()
-    code = main(["run", "rollout", *P, "-p", "targets.method=oracle", "-p", "max_steps=2", "--cache", str(cache)])
+    code = main(["run", "rollout", *P, "-p", "targets.method=oracle", "-p", "rollout.max_steps=2",
+                 "--cache", str(cache)])
     err = capsys.readouterr().err
     assert code == 2 and "rollout.method" in err and "-p method=oracle" in err
     # the truth-localisation diagnostic needs targets at world poses, not the splat frame's
-    code = main(["run", "rollout", *P, "-p", "localization=truth", "-p", "max_steps=2", "--cache", str(cache)])
+    code = main(["run", "rollout", *P, "-p", "rollout.localization=truth", "-p", "rollout.max_steps=2",
+                 "--cache", str(cache)])
     err = capsys.readouterr().err
     assert code == 2 and "rollout.localization=truth" in err and "gsplatvnm" in err

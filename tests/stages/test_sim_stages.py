@@ -25,8 +25,8 @@ def _show(target: str, cache: Path, *args: str, capsys: pytest.CaptureFixture[st
 def test_explore_tiny_records_requested_frames_every_half_second(tmp_path: Path,
                                                                  capsys: pytest.CaptureFixture[str]) -> None:
     cache = tmp_path / "c"
-    assert main(["run", "explore", *TINY, "-p", "depth=true", "--cache", str(cache)]) == 0
-    man = _show("explore", cache, *TINY, "-p", "depth=true", capsys=capsys)
+    assert main(["run", "explore", *TINY, "-p", "explore.depth=true", "--cache", str(cache)]) == 0
+    man = _show("explore", cache, *TINY, "-p", "explore.depth=true", capsys=capsys)
     with McapReader(Path(man["artefact"]), EXPLORE_TOPICS) as r:
         assert r.counts["/camera/image"] == 12 and r.counts["/camera/depth"] == 12
         ex = read_explore(r)
@@ -68,7 +68,7 @@ def test_same_config_and_seed_give_identical_artefacts(tmp_path: Path) -> None:
 
 def test_episodes_respect_min_geodesic(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cache = tmp_path / "c"
-    p = ["-p", "env=tiny", "-p", "trials=3", "-p", "min_geodesic=1.5", "-p", "width=48", "-p", "height=27"]
+    p = ["-p", "env=tiny", "-p", "trials=3", "-p", "episodes.min_geodesic=1.5", "-p", "width=48", "-p", "height=27"]
     assert main(["run", "episodes", *p, "--cache", str(cache)]) == 0
     man = _show("episodes", cache, *p, capsys=capsys)
     with McapReader(Path(man["artefact"])) as r:
@@ -131,6 +131,6 @@ def test_a_mesh_standing_on_its_ceiling_warns_in_one_line_each(tmp_path: Path,
     assert main(["run", "explore", *common, "--cache", str(tmp_path / "a")]) == 0
     assert "warning" not in capsys.readouterr().err, "the right way up, nothing to warn about"
     # Forced onto the ceiling slab's top (as the old floor rule put it): both checks speak up.
-    assert main(["run", "explore", *common, "-p", "floor_z=2.7", "--cache", str(tmp_path / "b")]) == 0
+    assert main(["run", "explore", *common, "-p", "scene.floor_z=2.7", "--cache", str(tmp_path / "b")]) == 0
     warnings = [ln for ln in capsys.readouterr().err.splitlines() if "warning:" in ln]
     assert any("rises" in w for w in warnings) and any("no wall in the first frame" in w for w in warnings)

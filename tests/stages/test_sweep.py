@@ -12,10 +12,11 @@ from pipeline.cli import main
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
 
-P = ["-p", "envs=tiny", "-p", "db_sizes=tiny:40", "-p", "methods=oracle", "-p", "trials=2", "-p", "max_steps=6",
-     "-p", "initial_spin=false", "-p", "min_geodesic=1.5", "-p", "width=96", "-p", "height=54",
-     "-p", "vnm.checkpoint=none", "-p", "vnm.steps=3", "-p", "vnm.num_scenes=1", "-p", "vnm.traj_len=24",
-     "-p", "vnm.batch_size=4"]
+P = ["-p", "sweep.envs=tiny", "-p", "sweep.db_sizes=tiny:40", "-p", "sweep.methods=oracle", "-p", "trials=2",
+     "-p", "sweep.max_steps=6", "-p", "explore.frontier.initial_spin=false", "-p", "episodes.min_geodesic=1.5",
+     "-p", "width=96", "-p", "height=54",
+     "-p", "vnm.checkpoint=none", "-p", "vnm.train.steps=3", "-p", "vnm.num_scenes=1", "-p", "vnm.traj_len=24",
+     "-p", "vnm.train.batch_size=4"]
 
 
 def test_sweep_writes_rows_summary_and_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

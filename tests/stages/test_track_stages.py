@@ -20,9 +20,10 @@ from pipeline.stages.tracking import TRACKING_TOPICS, distance_to_polyline, end_
 from pipeline.stages.vnm import VNM_TOPICS
 from tests.conftest import show_manifest
 
-TRACK = ["-p", "vnm.checkpoint=none", "-p", "vnm.data=track", "-p", "num_scenes=1", "-p", "traj_len=24",
-         "-p", "data_width=48", "-p", "data_height=27", "-p", "vnm.steps=3", "-p", "batch_size=4"]
-DAGGER = ["-p", "vnm.rounds=1", "-p", "dagger_scenes=1", "-p", "dagger_frames=16", "-p", "dagger_steps=2"]
+TRACK = ["-p", "vnm.checkpoint=none", "-p", "vnm.data=track", "-p", "vnm.num_scenes=1", "-p", "vnm.traj_len=24",
+         "-p", "vnm.data_width=48", "-p", "vnm.data_height=27", "-p", "vnm.train.steps=3",
+         "-p", "vnm.train.batch_size=4"]
+DAGGER = ["-p", "vnm.rounds=1", "-p", "vnm.dagger_scenes=1", "-p", "vnm.dagger_frames=16", "-p", "vnm.dagger_steps=2"]
 
 
 def test_dagger_rounds_resolve_to_the_previous_rounds_models() -> None:
@@ -53,7 +54,7 @@ def test_dagger_on_top_of_a_checkpoint_takes_it_as_round_zero() -> None:
     assert prev.config.checkpoint == "datasets/checkpoints/nomad.pt"
     drivers = [n.inputs["vnm"] for n in topo_order(root) if n.name == "trackdata" and n.config.driver == "policy"]
     assert drivers == [prev], "the DAgger drives are driven by the same round-0 model"
-    assert all(n.config.off_path == "rejoin" for n in topo_order(root) if n.name == "trackdata")
+    assert all(n.config.tracks.off_path == "rejoin" for n in topo_order(root) if n.name == "trackdata")
 
 
 def test_trackdata_refuses_non_training_scenes(cache_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -76,7 +77,7 @@ def test_vnm_trains_on_tracking_drives_with_a_dagger_round(tmp_path: Path,
     assert len(curve) == 2 and all(np.isfinite(c.values["loss"]) for c in curve)
     for driver, frames in (("expert", 24), ("policy", 16)):
         extra = [*TRACK, *DAGGER, "-p", "env=train-0", "-p", f"trackdata.driver={driver}",
-                 "-p", f"trackdata.num_frames={frames}", "-p", "trackdata.width=48", "-p", "trackdata.height=27",
+                 "-p", f"trackdata.tracks.num_frames={frames}", "-p", "trackdata.width=48", "-p", "trackdata.height=27",
                  "-p", f"trackdata.seed={0 if driver == 'expert' else 1000}", "-p", "vnm.rounds=0"]
         man = show_manifest("trackdata", cache, extra, capsys)
         with McapReader(Path(man["artefact"]), TRACKDATA_TOPICS) as r:
@@ -93,7 +94,8 @@ def test_vnm_trains_on_tracking_drives_with_a_dagger_round(tmp_path: Path,
 def test_tracking_benchmark_reports_sr_ends_and_node_accuracy(tmp_path: Path,
                                                               capsys: pytest.CaptureFixture[str]) -> None:
     cache = tmp_path / "c"
-    args = ["-p", "tracking.scenes=1", "-p", "trials=2", "-p", "max_steps=6", "-p", "width=64", "-p", "height=36"]
+    args = ["-p", "tracking.scenes=1", "-p", "trials=2", "-p", "tracking.max_steps=6", "-p", "width=64",
+            "-p", "height=36"]
     assert main(["run", "tracking", *args, "--cache", str(cache)]) == 0
     man = show_manifest("tracking", cache, args, capsys)
     with McapReader(Path(man["artefact"]), TRACKING_TOPICS) as r:
@@ -125,7 +127,7 @@ def test_vnm_training_pauses_and_resumes_across_runs(tmp_path: Path, capsys: pyt
     ends with the weights of an uninterrupted run."""
     from pipeline.vnm.model import load_checkpoint
 
-    steps = ["-p", "vnm.steps=4"]
+    steps = ["-p", "vnm.train.steps=4"]
     whole = tmp_path / "whole"
     assert main(["run", "vnm", *TRACK, *steps, "--cache", str(whole)]) == 0
     ref = show_manifest("vnm", whole, [*TRACK, *steps], capsys)

@@ -27,8 +27,8 @@ from pipeline.stages.vnm import CHECKPOINT_SIDECAR, DEFAULT_CHECKPOINT, REPO_ROO
 from pipeline.vnm.model import load_checkpoint
 from tests.conftest import show_manifest
 
-TRAIN = ["-p", "vnm.checkpoint=none", "-p", "num_scenes=2", "-p", "traj_len=24", "-p", "data_width=48",
-         "-p", "data_height=27", "-p", "vnm.steps=3", "-p", "batch_size=4"]
+TRAIN = ["-p", "vnm.checkpoint=none", "-p", "vnm.num_scenes=2", "-p", "vnm.traj_len=24", "-p", "vnm.data_width=48",
+         "-p", "vnm.data_height=27", "-p", "vnm.train.steps=3", "-p", "vnm.train.batch_size=4"]
 SHIPPED = REPO_ROOT / DEFAULT_CHECKPOINT
 
 
@@ -141,7 +141,7 @@ def test_episode_without_targets_is_a_recorded_failure(tmp_path: Path) -> None:
 
 
 TINY_ORACLE = ["-p", "env=tiny", "-p", "method=oracle", "-p", "trials=5", "-p", "width=160",
-               "-p", "height=90", "-p", "max_steps=300"]
+               "-p", "height=90", "-p", "rollout.max_steps=300"]
 
 
 # The shipped checkpoint reaches the goal region in most of these 5 held-out episodes (datasets/checkpoints/
@@ -171,7 +171,7 @@ def test_rollout_on_tiny_follows_ground_truth_targets_to_the_goal(tmp_path: Path
     assert summary["success_rate"] == pytest.approx(len(wins) / 5) and summary["success_radius_m"] == 0.5
 
     # success_rule=stop: the robot must also stop inside the radius; passing through it is not enough.
-    stop = [*TINY_ORACLE, "-p", "trials=2", "-p", "success_rule=stop"]
+    stop = [*TINY_ORACLE, "-p", "trials=2", "-p", "rollout.success_rule=stop"]
     assert main(["run", "rollout", *stop, "--cache", str(cache)]) == 0
     with McapReader(Path(_show("rollout", cache, stop, capsys)["artefact"]), ROLLOUT_TOPICS) as r:
         outs = r.read_all("/rollout/outcome", pb.RolloutOutcome)
@@ -189,7 +189,7 @@ def test_rollout_lanes_batch_episodes_without_coupling_them(tmp_path: Path,
     """Three episodes sampled in one network batch (lanes=3) and episode 0 alone in the same 3-lane batch shape
     (padded): episode 0's trajectory must be the same, so the other lanes do not leak into it."""
     cache = tmp_path / "c"
-    base = [*TINY_ORACLE, "-p", "max_steps=30", "-p", "lanes=3"]
+    base = [*TINY_ORACLE, "-p", "rollout.max_steps=30", "-p", "rollout.lanes=3"]
 
     def run(trials: int) -> tuple[list[pb.RolloutStep], list[pb.RolloutOutcome]]:
         args = [*base, "-p", f"trials={trials}"]
@@ -219,7 +219,7 @@ def test_rollout_truth_localization_puts_the_closest_node_at_the_true_nearest_ta
     from pipeline.stages.targets import read_targets
 
     cache = tmp_path / "c"
-    args = [*TINY_ORACLE, "-p", "trials=2", "-p", "max_steps=25", "-p", "localization=truth"]
+    args = [*TINY_ORACLE, "-p", "trials=2", "-p", "rollout.max_steps=25", "-p", "rollout.localization=truth"]
     assert main(["run", "rollout", *args, "--cache", str(cache)]) == 0
     with McapReader(Path(_show("rollout", cache, args, capsys)["artefact"]), ROLLOUT_TOPICS) as r:
         steps = r.read_all("/rollout/steps", pb.RolloutStep)

@@ -296,8 +296,8 @@ def _parse_attributes(doc: str) -> dict[str, str]:
             entry_indent = indent
             names.extend(candidates)
             text.append(rest)
-        elif entry_indent >= 0 and indent > entry_indent:
-            text.append(stripped)
+        elif entry_indent >= 0 and indent >= entry_indent:
+            text.append(stripped)  # a continuation line (some wrap at the entries' own indent)
         else:
             flush()
             in_section = stripped.endswith(":") and stripped[:-1] in ("Attributes", "Args")

@@ -1,8 +1,8 @@
 """``episodes``: navigation trials (start/goal poses with a minimum geodesic distance, and their images).
 
-With ``start_image`` and ``goal_image`` set (``-p episodes.start_image=a.png -p episodes.goal_image=b.png``, e.g. two frames of a
-real robot's camera), the one episode is those two images instead: no scene is built, and their poses are
-unknown (NaN), so the localize stage estimates them in the splat and nothing is scored against a truth.
+With ``start_image`` and ``goal_image`` set (``-p episodes.start_image=a.png -p episodes.goal_image=b.png``, e.g.
+two frames of a real robot's camera), the one episode is those two images instead: no scene is built, and their poses
+are unknown (NaN), so the localize stage estimates them in the splat and nothing is scored against a truth.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ class EpisodesConfig(CameraFields):
     min_geodesic: minimum geodesic start-goal distance (m).
     max_geodesic: maximum geodesic distance (m).
     robot_radius: robot radius (m).
+    grid_resolution: cell size (m) of the traversability grid the episodes are sampled on.
     start_image, goal_image: image files of the start and goal views (one episode, no scene; see the module).
     """
 

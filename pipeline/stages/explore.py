@@ -82,8 +82,10 @@ class ExploreStageConfig(CameraFields):
         ``seed``.
     log: a recorded robot log to take the DB from instead of the simulator (no scene is built).
     log_image_topic, log_camera_info_topic, log_odom_topic: its topics ('' detects; also ``log.image_topic``,
-        ...). log_odom_frame, log_base_frame: TF frames when the odometry comes from TF ('' detects).
-    log_period_s: sampling period of the log's frames (s). log_start_s: skip the log's first seconds.
+        ...).
+    log_odom_frame, log_base_frame: TF frames when the odometry comes from TF ('' detects).
+    log_period_s: sampling period of the log's frames (s).
+    log_start_s: skip the log's first seconds.
     """
 
     db_size: int = 300

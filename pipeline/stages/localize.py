@@ -130,6 +130,8 @@ class LocalizeConfig:
     confidence_scale: ellipsoid semi-axes = confidence_scale x Gaussian scales.
     opacity_min: Gaussians below this opacity are ignored by the collision term (as in ``plan``).
     success_radius: PE-SR position radius (m); None = 1.0 on large, else 0.5.
+    yaw_threshold_deg: PE-SR heading tolerance (deg).
+    backend: rasterizer of the renders: auto (gsplat on CUDA, else our CPU kernels) | cpu | torch | gsplat.
     seed: sampler seed.
     log: the recorded robot log the DB came from (the explore stage's ``log``): there is no simulated scene.
     """

@@ -61,6 +61,7 @@ class TargetsConfig(CameraFields):
         gsplatvnm-replan (the gsplatvnm targets; the rollout re-plans from them when stuck).
     spacing: distance between consecutive target views (m) for gsplatvnm/oracle.
     robot_radius: robot radius (m) of the oracle's traversability grid.
+    grid_resolution: cell size (m) of that grid.
     itg: the ITG baseline's graph (:class:`pipeline.baselines.itg.ItgConfig`): ``threshold_units`` (edge
         threshold in the distance head's units, steps of 0.5 s; the paper's 5 m is 40 steps of 0.125 m, beyond
         our head's 20-step label range, so the default is 10 = 1.25 m), ``knn`` (candidate neighbours per node

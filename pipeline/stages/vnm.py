@@ -85,6 +85,9 @@ class VnmStageConfig:
         labels every visited state, and training goes on from the round r-1 weights on all data so far for
         dagger_steps steps (instead of ``train.steps``). With ``init`` set, round 0 is that checkpoint itself
         (DAgger on top of a shipped model), not a model trained from it.
+    dagger_scenes: DAgger: training scenes the previous round's model drives in.
+    dagger_frames: DAgger: frames recorded per scene.
+    dagger_steps: DAgger: training steps of a round.
     resume_dir: keep the training state in this folder (``vnm-<key>.pt``, every checkpoint_every steps) and
         resume from it: a run longer than a session goes on where the last one stopped, to the same weights.
     time_budget_s: with resume_dir, stop after this many seconds of training (state saved, the stage fails

@@ -14,7 +14,7 @@ from pipeline.core.runner import Runner
 from pipeline.core.stage import load_stages
 from tests.conftest import PLUGIN, ROOT
 
-PARAMS = {"n": "4", "fx_sum.scale": "3"}
+PARAMS = {"fx_source.n": "4", "fx_sum.scale": "3"}
 
 
 @pytest.fixture(autouse=True)

@@ -43,7 +43,7 @@ def test_second_run_is_a_hit_and_one_change_reruns_only_downstream(cache_dir: Pa
     assert _lines(log) == ["start fx_sum", "finish fx_sum"], "changing fx_sum's config reran its input"
 
     log.unlink()
-    run_cli("run", "fx_sum", *base, "-p", "n=5", cache=cache_dir, check=True)
+    run_cli("run", "fx_sum", *base, "-p", "fx_source.n=5", cache=cache_dir, check=True)
     assert _lines(log) == ["start fx_source", "finish fx_source", "start fx_sum", "finish fx_sum"]
 
 
@@ -53,7 +53,7 @@ def test_dry_run_says_what_changed(cache_dir: Path) -> None:
     rows = {ln.split()[1]: ln for ln in out.splitlines()}
     assert rows["fx_source"].startswith("cached")
     assert rows["fx_sum"].startswith("run") and "config scale: 1.0 -> 3.0" in rows["fx_sum"]
-    out = run_cli("run", "fx_sum", "-n", "-p", "n=4", cache=cache_dir, check=True).stdout
+    out = run_cli("run", "fx_sum", "-n", "-p", "fx_source.n=4", cache=cache_dir, check=True).stdout
     rows = {ln.split()[1]: ln for ln in out.splitlines()}
     assert "config n: 3 -> 4" in rows["fx_source"]
     assert "input 'src' will be recomputed" in rows["fx_sum"]
@@ -87,7 +87,7 @@ def _spawn(cache: Path, *args: str) -> subprocess.Popen[str]:
 def test_sigkill_mid_write_leaves_no_visible_artefact(cache_dir: Path, tmp_path: Path) -> None:
     log, hold = tmp_path / "log.txt", tmp_path / "hold"
     hold.touch()
-    args = ("fx_source", "-p", "n=6", "-p", f"log={log}", "-p", f"hold={hold}")
+    args = ("fx_source", "-p", "fx_source.n=6", "-p", f"log={log}", "-p", f"fx_source.hold={hold}")
     proc = _spawn(cache_dir, *args)
     _wait_for(lambda: "holding" in log.read_text() if log.exists() else False)
     staging = list((cache_dir / "staging").iterdir())
@@ -110,7 +110,7 @@ def test_sigkill_mid_write_leaves_no_visible_artefact(cache_dir: Path, tmp_path:
 def test_two_processes_same_target_execute_once(cache_dir: Path, tmp_path: Path) -> None:
     log, hold = tmp_path / "log.txt", tmp_path / "hold"
     hold.touch()
-    args = ("fx_source", "-p", f"log={log}", "-p", f"hold={hold}")
+    args = ("fx_source", "-p", f"log={log}", "-p", f"fx_source.hold={hold}")
     a = _spawn(cache_dir, *args)
     _wait_for(lambda: "holding" in log.read_text() if log.exists() else False)
     b = _spawn(cache_dir, *args)
@@ -136,7 +136,7 @@ def test_failed_stage_caches_nothing_and_keep_going(cache_dir: Path) -> None:
     assert proc.returncode == 1
     assert len(_published(cache_dir, "fx_source")) == 1, "--keep-going did not finish the independent branch"
     assert "skipped" in proc.stderr and "fx_pair" in proc.stderr
-    run_cli("run", "fx_pair", "-p", "fail=false", cache=cache_dir, check=True)
+    run_cli("run", "fx_pair", "-p", "fx_fail.fail=false", cache=cache_dir, check=True)
     assert len(_published(cache_dir, "fx_pair")) == 1
 
 
@@ -167,7 +167,7 @@ def test_bad_input_mcap_is_one_line_exit_2_nothing_cached(cache_dir: Path, tmp_p
         _write_values(bad, topic="/other")
     elif case == "schema":
         _write_values(bad, msg_cls=pb.Episode)
-    proc = run_cli("run", "fx_ingest", "-p", f"path={bad}", cache=cache_dir)
+    proc = run_cli("run", "fx_ingest", "-p", f"fx_ingest.path={bad}", cache=cache_dir)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
@@ -179,8 +179,8 @@ def test_bad_input_mcap_is_one_line_exit_2_nothing_cached(cache_dir: Path, tmp_p
 def test_good_input_mcap_ingests(cache_dir: Path, tmp_path: Path) -> None:
     good = tmp_path / "good.mcap"
     _write_values(good)
-    run_cli("run", "fx_ingest", "-p", f"path={good}", cache=cache_dir, check=True)
-    show = json.loads(run_cli("show", "fx_ingest", "-p", f"path={good}", "--json", cache=cache_dir,
+    run_cli("run", "fx_ingest", "-p", f"fx_ingest.path={good}", cache=cache_dir, check=True)
+    show = json.loads(run_cli("show", "fx_ingest", "-p", f"fx_ingest.path={good}", "--json", cache=cache_dir,
                               check=True).stdout)
     assert Path(show["artefact"]).is_file() and show["artefact"].endswith("fx_ingest.mcap")
     assert show["stage"] == "fx_ingest" and show["components"]["config"] == {"path": str(good)}
@@ -193,8 +193,9 @@ def test_good_input_mcap_ingests(cache_dir: Path, tmp_path: Path) -> None:
         (("run", "fx_sum", "-p", "bogus=1"), "unknown parameter 'bogus'"),
         (("run", "fx_sum", "-p", "nostage.n=1"), "no stage named 'nostage'"),
         (("run", "fx_sum", "-p", "fx_sum.n=1"), "stage 'fx_sum' has no field 'n'"),
-        (("run", "fx_sum", "-p", "n=zero"), "fx_source.n: 'zero' is not a valid int"),
-        (("run", "fx_sum", "-p", "n=0"), "fx_source.n: must be >= 1"),
+        (("run", "fx_sum", "-p", "n=1"), "n is not a global parameter; use fx_source.n"),
+        (("run", "fx_sum", "-p", "fx_source.n=zero"), "fx_source.n: 'zero' is not a valid int"),
+        (("run", "fx_sum", "-p", "fx_source.n=0"), "fx_source.n: must be >= 1"),
         (("run", "fx_sum", "-p", "n"), "is not of the form key=value"),
         (("show", "fx_sum"), "is not cached"),
     ],
@@ -208,9 +209,9 @@ def test_usage_errors_are_one_line_exit_2(cache_dir: Path, args: tuple[str, ...]
 
 def test_config_file_and_qualified_overrides(cache_dir: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "c.toml"
-    cfg.write_text("n = 4\n[fx_sum]\nscale = 0.5\n")
-    run_cli("run", "fx_sum", "--config", str(cfg), "-p", "value=2", cache=cache_dir, check=True)
-    show = json.loads(run_cli("show", "fx_sum", "--config", str(cfg), "-p", "value=2", "--json",
+    cfg.write_text("[fx_source]\nn = 4\n[fx_sum]\nscale = 0.5\n")
+    run_cli("run", "fx_sum", "--config", str(cfg), "-p", "fx_source.value=2", cache=cache_dir, check=True)
+    show = json.loads(run_cli("show", "fx_sum", "--config", str(cfg), "-p", "fx_source.value=2", "--json",
                               cache=cache_dir, check=True).stdout)
     from pipeline.io.mcap_io import McapReader
 
@@ -255,7 +256,8 @@ def test_a_source_edit_during_the_run_caches_nothing(cache_dir: Path, tmp_path: 
     marker = tmp_path / "edit-now"
     marker.write_text("")
     env = cli_env(GSPLATVNM_PLUGINS="edit_pkg.stage", PYTHONPATH=f"{tmp_path / 'plug'}{os.pathsep}{ROOT}")
-    cmd = [sys.executable, "-m", "pipeline", "run", "fx_edit", "-p", f"marker={marker}", "--cache", str(cache_dir)]
+    cmd = [sys.executable, "-m", "pipeline", "run", "fx_edit", "-p", f"fx_edit.marker={marker}",
+           "--cache", str(cache_dir)]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     err = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
     assert proc.returncode == 1 and len(err) == 1, proc.stderr
@@ -327,7 +329,8 @@ def test_a_module_loaded_before_an_edit_is_not_cached_under_the_edited_key(cache
     marker.write_text("")
     env = cli_env(GSPLATVNM_PLUGINS="loaded_pkg.stage,loaded_pkg.user",
                   PYTHONPATH=f"{tmp_path / 'plug'}{os.pathsep}{ROOT}")
-    cmd = [sys.executable, "-m", "pipeline", "run", "fx_user", "-p", f"marker={marker}", "--cache", str(cache_dir)]
+    cmd = [sys.executable, "-m", "pipeline", "run", "fx_user", "-p", f"fx_loader.marker={marker}",
+           "-p", f"fx_user.marker={marker}", "--cache", str(cache_dir)]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     err = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
     assert proc.returncode == 1 and len(err) == 1, proc.stderr

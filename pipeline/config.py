@@ -10,6 +10,7 @@ top-level field of every stage in the graph that has one. A qualified key wins o
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import sys
 import tomllib
@@ -160,8 +161,9 @@ def coerce(value: Any, tp: Any, field: str) -> Any:
     return value
 
 
+@functools.cache
 def field_types(cls: type) -> dict[str, Any]:
-    """``{field: type}`` of a config dataclass, its annotations resolved.
+    """``{field: type}`` of a config dataclass, its annotations resolved (cached per class: do not mutate).
 
     A stage module imports its library configs only under ``TYPE_CHECKING`` (they pull in torch, open3d...),
     so an annotation that does not resolve in the module takes the type of the field's default, which is how
@@ -192,11 +194,18 @@ def is_config(tp: Any) -> bool:
     return isinstance(tp, type) and dataclasses.is_dataclass(tp)
 
 
+_FACTORY_DEFAULTS: dict[int, Any] = {}
+
+
 def _field_default(f: dataclasses.Field[Any]) -> Any:
+    """A field's default; a ``default_factory``'s value is made once and shared (config values are frozen)."""
     if f.default is not dataclasses.MISSING:
         return f.default
     if f.default_factory is not dataclasses.MISSING:
-        return f.default_factory()
+        key = id(f)
+        if key not in _FACTORY_DEFAULTS:
+            _FACTORY_DEFAULTS[key] = (f, f.default_factory())  # f kept alive so that its id stays its own
+        return _FACTORY_DEFAULTS[key][1]
     return dataclasses.MISSING
 
 
@@ -247,6 +256,7 @@ def parameters(cls: type, _prefix: str = "", _default: Any = None,
         yield Param(f"{_prefix}{f.name}", tp, default, docs.get(f.name, ""), aliases, f.name in _fixed)
 
 
+@functools.cache
 def field_docs(cls: type) -> dict[str, str]:
     """``{field: one-line doc}`` from the Google-style ``Attributes:`` (or ``Args:``) section of a class's
     docstring, inherited ones included; an entry may name several fields (``odom_noise_v, odom_noise_w: ...``).

@@ -28,8 +28,8 @@ DAGGER = ["-p", "vnm.rounds=1", "-p", "vnm.dagger_scenes=1", "-p", "vnm.dagger_f
 
 def test_dagger_rounds_resolve_to_the_previous_rounds_models() -> None:
     load_stages()
-    params = {"vnm.checkpoint": "none", "vnm.data": "track", "num_scenes": "2", "vnm.rounds": "2",
-              "dagger_scenes": "1", "env": "small", "seed": "9"}
+    params = {"vnm.checkpoint": "none", "vnm.data": "track", "vnm.num_scenes": "2", "vnm.rounds": "2",
+              "vnm.dagger_scenes": "1", "env": "small", "seed": "9"}
     root = resolve("vnm", params)
     nodes = topo_order(root)
     assert sorted(n.config.rounds for n in nodes if n.name == "vnm") == [0, 1, 2]
@@ -47,7 +47,7 @@ def test_dagger_on_top_of_a_checkpoint_takes_it_as_round_zero() -> None:
     as the driver of the DAgger drives."""
     load_stages()
     params = {"vnm.checkpoint": "none", "vnm.init": "datasets/checkpoints/nomad.pt", "vnm.data": "track",
-              "num_scenes": "2", "vnm.rounds": "1", "dagger_scenes": "1", "vnm.track_off_path": "rejoin"}
+              "vnm.num_scenes": "2", "vnm.rounds": "1", "vnm.dagger_scenes": "1", "vnm.track_off_path": "rejoin"}
     root = resolve("vnm", params)
     prev = root.inputs["previous"]
     assert prev.config.rounds == 0 and not prev.config.trains and prev.inputs == {}

@@ -38,14 +38,14 @@ def _show(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixtu
 
 def test_vnm_trains_only_on_training_scenes() -> None:
     load_stages()
-    params = {"vnm.checkpoint": "none", "num_scenes": "3", "env": "small", "seed": "7", "db_size": "999"}
+    params = {"vnm.checkpoint": "none", "vnm.num_scenes": "3", "env": "small", "seed": "7", "db_size": "999"}
     root = resolve("vnm", params)
     envs = sorted(n.config.env for n in topo_order(root) if n.name == "scene")
     assert envs == ["train-0", "train-1", "train-2"], "a user's env leaked into the training data"
     explores = sorted((n.config.seed, n.config.db_size, n.config.mode) for n in topo_order(root)
                       if n.name == "explore")
     assert explores == [(0, 300, "goals"), (1, 300, "goals"), (2, 300, "goals")]
-    loaded = resolve("vnm", {"vnm.checkpoint": str(SHIPPED), "num_scenes": "3"})
+    loaded = resolve("vnm", {"vnm.checkpoint": str(SHIPPED), "vnm.num_scenes": "3"})
     assert loaded.inputs == {}, "loading a checkpoint must not depend on training data"
 
 

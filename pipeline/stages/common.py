@@ -19,6 +19,11 @@ if TYPE_CHECKING:
     from pipeline.sim.scenes import Scene
 
 EVAL_ENVS = ("tiny", "small", "medium", "large")
+ROBOT_RADIUS = 0.18
+"""The robot's body radius (m): the default of every stage's traversability grid, collision test and clearance
+map (:class:`pipeline.sim.robot.RobotConfig`'s default too, which the stages that hold one use)."""
+GRID_RESOLUTION = 0.05
+"""Cell size (m) of the stages' traversability grids."""
 ENV_HELP = "tiny|small|medium|large|train-<k>|val-<k>|<path to a .glb/.gltf/.obj/.ply mesh>"
 
 

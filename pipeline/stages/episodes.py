@@ -20,7 +20,7 @@ from pipeline.errors import ConfigError, InputError
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.common import CameraFields, load_scene, scene_grid
+from pipeline.stages.common import GRID_RESOLUTION, ROBOT_RADIUS, CameraFields, load_scene, scene_grid
 
 EPISODE_TOPICS = {
     "/episodes": "gsplatvnm.Episode",
@@ -46,8 +46,8 @@ class EpisodesConfig(CameraFields):
     seed: int = 0
     min_geodesic: float = 2.0
     max_geodesic: float = 1e9
-    robot_radius: float = 0.18
-    grid_resolution: float = 0.05
+    robot_radius: float = ROBOT_RADIUS
+    grid_resolution: float = GRID_RESOLUTION
     start_image: str = ""
     goal_image: str = ""
 

@@ -29,7 +29,7 @@ from pipeline.geometry import pose2d_to_matrix
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import seconds_to_ns, timestamp, timestamp_ns
 from pipeline.io.schemas import pb
-from pipeline.stages.common import CameraFields, load_scene, scene_grid
+from pipeline.stages.common import GRID_RESOLUTION, CameraFields, load_scene, scene_grid
 
 if TYPE_CHECKING:
     from pipeline.sim.drives import DriveConfig
@@ -91,7 +91,7 @@ class ExploreStageConfig(CameraFields):
     db_size: int = 300
     seed: int = 0
     robot: RobotConfig = field(default_factory=_robot)
-    grid_resolution: float = 0.05
+    grid_resolution: float = GRID_RESOLUTION
     image_format: Literal["jpeg", "png"] = "jpeg"
     depth: bool = False
     mode: Literal["frontier", "goals"] = "frontier"

@@ -20,7 +20,7 @@ from pipeline.geometry import matrix_to_pose2d
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapReader, timestamp, timestamp_ns
 from pipeline.io.schemas import pb
-from pipeline.stages.common import resize_rgb
+from pipeline.stages.common import ROBOT_RADIUS, resize_rgb
 from pipeline.stages.splat import load_splat, to_metric
 
 if TYPE_CHECKING:
@@ -144,7 +144,7 @@ class LocalizeConfig:
     lpips_trunk: str = ""
     lpips_lin: str = ""
     render_scale: float = 1.0
-    robot_radius: float = 0.18
+    robot_radius: float = ROBOT_RADIUS
     confidence_scale: float = 1.0
     opacity_min: float = 0.5
     success_radius: float | None = None

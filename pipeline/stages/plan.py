@@ -14,6 +14,7 @@ from pipeline.geometry import matrix_to_pose2d
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapReader, timestamp
 from pipeline.io.schemas import pb
+from pipeline.stages.common import ROBOT_RADIUS
 from pipeline.stages.localize import ellipsoids, read_estimates, splat_cameras
 from pipeline.stages.splat import SPLAT_FRAME, load_splat
 
@@ -28,7 +29,7 @@ def _clearance() -> ClearanceConfig:
     # The library has no defaults (units are the caller's): the robot body's band in metres and its radius.
     from pipeline.nav.clearance import ClearanceConfig
 
-    return ClearanceConfig(z_min=0.1, z_max=1.2, robot_radius=0.18)
+    return ClearanceConfig(z_min=0.1, z_max=1.2, robot_radius=ROBOT_RADIUS)
 
 
 def _planner() -> PlannerConfig:

@@ -39,7 +39,7 @@ from pipeline.errors import ConfigError
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapWriter, seconds_to_ns, timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.common import CameraFields, load_scene, scene_grid
+from pipeline.stages.common import GRID_RESOLUTION, CameraFields, load_scene, scene_grid
 from pipeline.stages.targets import METHOD
 
 if TYPE_CHECKING:
@@ -130,7 +130,7 @@ class RolloutConfig(CameraFields):
     max_steps: int = 500
     success_radius: float | None = None
     success_rule: Literal["reach", "stop"] = "reach"
-    grid_resolution: float = 0.05
+    grid_resolution: float = GRID_RESOLUTION
     seed: int = 0
     lanes: int = 8
 

@@ -11,7 +11,15 @@ from pipeline.errors import ConfigError
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.common import SCENE_FILES, SCENE_TOPICS, env_file_digest, is_mesh_path, scene_grid
+from pipeline.stages.common import (
+    GRID_RESOLUTION,
+    ROBOT_RADIUS,
+    SCENE_FILES,
+    SCENE_TOPICS,
+    env_file_digest,
+    is_mesh_path,
+    scene_grid,
+)
 
 
 @dataclass(frozen=True)
@@ -28,8 +36,8 @@ class SceneConfig:
 
     env: str = "small"
     scene_seed: int | None = None
-    robot_radius: float = 0.18
-    grid_resolution: float = 0.05
+    robot_radius: float = ROBOT_RADIUS
+    grid_resolution: float = GRID_RESOLUTION
     floor_z: float | None = None
     up_axis: str = "auto"
 

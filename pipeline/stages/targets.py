@@ -34,7 +34,7 @@ from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapReader, timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.common import CameraFields, load_scene, scene_grid
+from pipeline.stages.common import GRID_RESOLUTION, ROBOT_RADIUS, CameraFields, load_scene, scene_grid
 
 if TYPE_CHECKING:
     from pipeline.baselines.itg import ItgConfig
@@ -72,8 +72,8 @@ class TargetsConfig(CameraFields):
 
     method: METHOD = "gsplatvnm"
     spacing: float = 0.5
-    robot_radius: float = 0.18
-    grid_resolution: float = 0.05
+    robot_radius: float = ROBOT_RADIUS
+    grid_resolution: float = GRID_RESOLUTION
     itg: ItgConfig = field(default_factory=_itg, metadata={FIXED: ("metres_per_unit",)})
     success_radius: float | None = None
     yaw_threshold_deg: float = 30.0

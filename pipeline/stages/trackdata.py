@@ -27,7 +27,7 @@ from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError, InputError
 from pipeline.io.mcap_io import McapReader, timestamp
 from pipeline.io.schemas import pb
-from pipeline.stages.common import CameraFields, load_scene, scene_grid
+from pipeline.stages.common import GRID_RESOLUTION, CameraFields, load_scene, scene_grid
 
 if TYPE_CHECKING:
     from pipeline.sim.robot import RobotConfig
@@ -74,7 +74,7 @@ class TrackDataConfig(CameraFields):
     tracks: TrackConfig = field(default_factory=_tracks, metadata={FIXED: ("seed",)})
     policy_max_frames: int = 150
     robot: RobotConfig = field(default_factory=_robot)
-    grid_resolution: float = 0.05
+    grid_resolution: float = GRID_RESOLUTION
 
     def __post_init__(self) -> None:
         check_range("trackdata", "tracks.num_frames", self.tracks.num_frames, 1, 1_000_000)

@@ -35,11 +35,22 @@ if TYPE_CHECKING:
     from pipeline.core.stage import Artefact
 
 
-def recorded_config(art: Artefact) -> Any:
-    """The config an artefact was made with, as recorded in its manifest, as a read-only attribute view
-    (nested tables nested): how a stage uses another stage's settings without importing that stage."""
+def recorded_config(art: Artefact, **library: type) -> Any:
+    """The config an artefact was made with, as recorded in its manifest, as a read-only attribute view (nested
+    tables nested): how a stage uses another stage's settings without importing that stage. ``library`` names
+    nested tables to rebuild as the given library config dataclasses (``search=PoseSearchConfig``), so that the
+    library code gets the typed configs it expects.
+
+    Raises:
+        ConfigError: a rebuilt table has a field its class does not have, or an invalid value.
+    """
+    from pipeline.config import config_from_dict
 
     def view(d: Mapping[str, Any]) -> SimpleNamespace:
         return SimpleNamespace(**{k: view(v) if isinstance(v, Mapping) else v for k, v in d.items()})
 
-    return view(art.manifest.get("components", {}).get("config", {}))
+    data = art.manifest.get("components", {}).get("config", {})
+    out = view(data)
+    for name, cls in library.items():
+        setattr(out, name, config_from_dict(cls, data.get(name, {}), f"{art.stage}.{name}"))
+    return out

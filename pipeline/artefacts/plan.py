@@ -39,18 +39,10 @@ def read_plans(reader: McapReader) -> dict[int, PlannedPath]:
 
 
 def clearance_map(model: Any, T_db: NDArray[np.float64], extra_xy: list[tuple[float, float]], cfg: Any) -> Any:
-    """The splat's clearance map with the plan settings ``cfg`` (:func:`pipeline.nav.clearance.splat_clearance_map`;
-    ``cfg`` is a :class:`PlanConfig` or the plan artefact's recorded config)."""
-    from pipeline.nav.clearance import ClearanceConfig, splat_clearance_map
+    """The splat's clearance map with the plan settings ``cfg`` (the plan stage's config, or its recorded copy:
+    ``resolution``, ``margin``, ``confidence_scale``, ``opacity_min`` and the ``clearance``
+    :class:`~pipeline.nav.clearance.ClearanceConfig`; :func:`pipeline.nav.clearance.splat_clearance_map`)."""
+    from pipeline.nav.clearance import splat_clearance_map
 
     return splat_clearance_map(model, T_db, extra_xy, cfg.resolution, cfg.margin, cfg.confidence_scale,
-                               cfg.opacity_min, ClearanceConfig(z_min=cfg.band_low, z_max=cfg.band_high,
-                                                                robot_radius=cfg.robot_radius))
-
-
-def planner_config(cfg: Any) -> Any:
-    """The A* settings (:class:`pipeline.nav.astar.PlannerConfig`) of the plan settings ``cfg``."""
-    from pipeline.nav.astar import PlannerConfig
-
-    return PlannerConfig(proximity_weight=cfg.proximity_weight, proximity_margin=cfg.proximity_margin,
-                         spacing=cfg.spacing, snap_radius=cfg.snap_radius)
+                               cfg.opacity_min, cfg.clearance)

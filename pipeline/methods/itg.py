@@ -4,6 +4,7 @@ goal nodes, along a path in the image topological graph (``itg``) or the explora
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -27,7 +28,7 @@ def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_
     from pipeline.artefacts.explore import read_explore
     from pipeline.artefacts.scene import scene_name, success_radius
     from pipeline.artefacts.vnm import load_vnm
-    from pipeline.baselines import Itg, ItgConfig, build_itg, encode_graph, itg_targets, locate, no_itg_targets
+    from pipeline.baselines import Itg, build_itg, encode_graph, itg_targets, locate, no_itg_targets
     from pipeline.io import messages as fx
     from pipeline.nav.posesearch import pose_error
 
@@ -38,7 +39,7 @@ def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_
     storage = sum(len(m.data) for m in db_msgs)  # the DB images themselves
     with ctx.open_input("episodes") as r:
         starts = episodes_art.read_images(r, "start")
-    icfg = ItgConfig(threshold_units=cfg.itg_threshold, knn=cfg.itg_knn, metres_per_unit=vnm.metres_per_unit)
+    icfg = replace(cfg.itg, metres_per_unit=vnm.metres_per_unit)
     if cfg.method == "itg":
         itg = build_itg(vnm.model, ex.images, icfg)
         graph = ctx.path(out.ITG_GRAPH)

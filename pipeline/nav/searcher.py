@@ -7,7 +7,7 @@ to re-localise the robot's current view.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -80,10 +80,10 @@ def pose_searcher(model: Any, cam: SplatCamera, coarse_cam: SplatCamera, T_db: N
         db_rgb: (N, H, W, 3) their images, in the same order.
         cfg: the localize settings (``pipeline.stages.localize.LocalizeConfig``: search budget, lattice,
             metric, collision ellipsoids).
-        coarse: build the coarse lattice now (when ``cfg.grid_spacing`` > 0).
+        coarse: build the coarse lattice now (when ``cfg.search.grid_spacing`` > 0).
     """
     from pipeline.nav.perceptual import EfficientNetPerceptual, PerceptualConfig
-    from pipeline.nav.posesearch import PoseSearchConfig, build_coarse_bank, make_collision_fn
+    from pipeline.nav.posesearch import build_coarse_bank, make_collision_fn
 
     metric = perceptual_metric(cfg)
     db_rgb = np.stack([resize_rgb(im, cam.width, cam.height) for im in db_rgb])
@@ -92,14 +92,12 @@ def pose_searcher(model: Any, cam: SplatCamera, coarse_cam: SplatCamera, T_db: N
     db_desc = np.concatenate([desc_model.descriptor(db_rgb[i:i + 16]) for i in range(0, len(db_rgb), 16)])
     ells = EllipsoidSet.from_splat(model, cfg.confidence_scale, cfg.opacity_min)
     collide = make_collision_fn(ells.in_band(0.1, 1.2), cam.rig.height, cfg.robot_radius)
-    scfg = PoseSearchConfig(n_trials=cfg.n_trials, batch_size=cfg.batch_size, seed=cfg.seed, n_seeds=cfg.n_seeds,
-                            refine_fraction=cfg.refine_fraction, grid_spacing=cfg.grid_spacing,
-                            grid_yaws=cfg.grid_yaws, grid_keep=cfg.grid_keep)
+    scfg = replace(cfg.search, seed=cfg.seed)
     coarse_metric = EfficientNetPerceptual(PerceptualConfig(size=(cfg.coarse_height, cfg.coarse_width)))
     out = PoseSearcher(cam=cam, coarse_cam=coarse_cam, act=model.activated(), metric=metric, desc_model=desc_model,
                        coarse_metric=coarse_metric, collide=collide, db_poses=db_poses, db_desc=db_desc, scfg=scfg,
-                       batch_size=cfg.batch_size)
-    if coarse and cfg.grid_spacing > 0:  # the coarse lattice is the same for every query: render it once
+                       batch_size=scfg.batch_size)
+    if coarse and scfg.grid_spacing > 0:  # the coarse lattice is the same for every query: render it once
         t0 = time.perf_counter()
         out.bank = build_coarse_bank(out._coarse_render, coarse_metric, collide, db_poses, scfg)
         out.bank_seconds = time.perf_counter() - t0

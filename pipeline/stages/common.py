@@ -16,12 +16,24 @@ if TYPE_CHECKING:
     from pipeline.sim.scenes import Scene
 
 EVAL_ENVS = ("tiny", "small", "medium", "large")
+ROBOT_RADIUS = 0.18
+"""The robot's body radius (m): the default of every stage's traversability grid, collision test and clearance
+map (:class:`pipeline.sim.robot.RobotConfig`'s default too, which the stages that hold one use)."""
+GRID_RESOLUTION = 0.05
+"""Cell size (m) of the stages' traversability grids."""
 ENV_HELP = "tiny|small|medium|large|train-<k>|val-<k>|<path to a .glb/.gltf/.obj/.ply mesh>"
 
 
 @dataclass(frozen=True)
 class CameraFields:
-    """The robot's forward camera (paper: 1280x720, 120 deg, 0.4 m; default 320x180, same FOV)."""
+    """The robot's forward camera (paper: 1280x720, 120 deg, 0.4 m; default 320x180, same FOV).
+
+    Attributes:
+        width, height: image size (px).
+        hfov_deg: horizontal field of view (deg).
+        cam_height: camera height above the floor (m).
+        antialias: supersampling factor of the simulator's renders (1: none).
+    """
 
     width: int = 320
     height: int = 180

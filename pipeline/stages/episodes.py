@@ -1,8 +1,8 @@
 """``episodes``: navigation trials (start/goal poses with a minimum geodesic distance, and their images).
 
-With ``start_image`` and ``goal_image`` set (``-p start_image=a.png -p goal_image=b.png``, e.g. two frames of a
-real robot's camera), the one episode is those two images instead: no scene is built, and their poses are
-unknown (NaN), so the localize stage estimates them in the splat and nothing is scored against a truth.
+With ``start_image`` and ``goal_image`` set (``-p episodes.start_image=a.png -p episodes.goal_image=b.png``, e.g.
+two frames of a real robot's camera), the one episode is those two images instead: no scene is built, and their poses
+are unknown (NaN), so the localize stage estimates them in the splat and nothing is scored against a truth.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError, InputError
 from pipeline.io import messages as fx
 from pipeline.io.schemas import pb
-from pipeline.stages.common import CameraFields, scene_grid
+from pipeline.stages.common import GRID_RESOLUTION, ROBOT_RADIUS, CameraFields, scene_grid
 
 
 @dataclass(frozen=True)
@@ -32,6 +32,7 @@ class EpisodesConfig(CameraFields):
     min_geodesic: minimum geodesic start-goal distance (m).
     max_geodesic: maximum geodesic distance (m).
     robot_radius: robot radius (m).
+    grid_resolution: cell size (m) of the traversability grid the episodes are sampled on.
     start_image, goal_image: image files of the start and goal views (one episode, no scene; see the module).
     """
 
@@ -39,8 +40,8 @@ class EpisodesConfig(CameraFields):
     seed: int = 0
     min_geodesic: float = 2.0
     max_geodesic: float = 1e9
-    robot_radius: float = 0.18
-    grid_resolution: float = 0.05
+    robot_radius: float = ROBOT_RADIUS
+    grid_resolution: float = GRID_RESOLUTION
     start_image: str = ""
     goal_image: str = ""
 

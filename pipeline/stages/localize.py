@@ -7,8 +7,8 @@ alignment to the true camera centres, which the pipeline itself never uses.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -18,25 +18,36 @@ from pipeline.artefacts.localize import TOPICS
 from pipeline.artefacts.scene import scene_name, success_radius
 from pipeline.artefacts.sfm import world_from_splat
 from pipeline.artefacts.splat import pose_searcher
-from pipeline.config import check_range
+from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.geometry import matrix_to_pose2d, to_metric
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
+from pipeline.stages.common import ROBOT_RADIUS
+
+if TYPE_CHECKING:
+    from pipeline.nav.posesearch import PoseSearchConfig
+
+
+def _search() -> PoseSearchConfig:
+    # The stage runs the coarse-to-fine lattice sweep before TPE (grid_spacing 0.5 m); the library's default
+    # (0: off) is the paper's pure TPE search, which its tests and benchmarks measure.
+    from pipeline.nav.posesearch import PoseSearchConfig
+
+    return PoseSearchConfig(grid_spacing=0.5)
 
 
 @dataclass(frozen=True)
 class LocalizeConfig:
     """Args:
-    n_trials: renders per query (TPE trials incl. retrieval seeds and local refinement).
-    batch_size: trials rendered together.
-    n_seeds: DB images enqueued by retrieval (0 = the paper's pure TPE).
-    refine_fraction: share of the trials spent on local refinement (0 = pure TPE).
-    grid_spacing: lattice step (m) of the coarse-to-fine sweep run before TPE (0 = off, the paper's search).
-    grid_yaws: headings per lattice cell.
-    grid_keep: coarse basins refined and handed to the fine search.
+    search: the pose search (:class:`pipeline.nav.posesearch.PoseSearchConfig`): ``n_trials`` (renders per
+        query: TPE trials incl. retrieval seeds and local refinement), ``batch_size`` (trials rendered
+        together), ``n_seeds`` (DB images enqueued by retrieval; 0 = the paper's pure TPE), ``refine_fraction``
+        (share of the trials spent on local refinement; 0 = pure TPE), ``grid_spacing`` (lattice step, m, of the
+        coarse-to-fine sweep run before TPE: 0.5 here; 0 = off, the paper's search and the library's default),
+        ``grid_yaws``, ``grid_keep``... Set by the stage: ``seed`` (from ``seed``).
     coarse_scale: render scale of the coarse sweep (fraction of the splat's training resolution).
     coarse_height, coarse_width: working resolution of the coarse sweep's EfficientNet distance (a low one
         widens the loss basin).
@@ -47,17 +58,13 @@ class LocalizeConfig:
     confidence_scale: ellipsoid semi-axes = confidence_scale x Gaussian scales.
     opacity_min: Gaussians below this opacity are ignored by the collision term (as in ``plan``).
     success_radius: PE-SR position radius (m); None = 1.0 on large, else 0.5.
+    yaw_threshold_deg: PE-SR heading tolerance (deg).
+    backend: rasterizer of the renders: auto (gsplat on CUDA, else our CPU kernels) | cpu | torch | gsplat.
     seed: sampler seed.
     log: the recorded robot log the DB came from (the explore stage's ``log``): there is no simulated scene.
     """
 
-    n_trials: int = 200
-    batch_size: int = 8
-    n_seeds: int = 5
-    refine_fraction: float = 0.5
-    grid_spacing: float = 0.5
-    grid_yaws: int = 12
-    grid_keep: int = 8
+    search: PoseSearchConfig = field(default_factory=_search, metadata={FIXED: ("seed",)})
     coarse_scale: float = 0.5
     coarse_height: int = 32
     coarse_width: int = 64
@@ -65,7 +72,7 @@ class LocalizeConfig:
     lpips_trunk: str = ""
     lpips_lin: str = ""
     render_scale: float = 1.0
-    robot_radius: float = 0.18
+    robot_radius: float = ROBOT_RADIUS
     confidence_scale: float = 1.0
     opacity_min: float = 0.5
     success_radius: float | None = None
@@ -75,12 +82,12 @@ class LocalizeConfig:
     log: str = ""
 
     def __post_init__(self) -> None:
-        check_range("localize", "n_trials", self.n_trials, 1, 100_000)
+        check_range("localize", "search.n_trials", self.search.n_trials, 1, 100_000)
         check_range("localize", "render_scale", self.render_scale, 0.1, 2.0)
         check_range("localize", "coarse_scale", self.coarse_scale, 0.05, 2.0)
-        check_range("localize", "grid_spacing", self.grid_spacing, 0.0, 100.0)
-        check_range("localize", "grid_yaws", self.grid_yaws, 1, 360)
-        check_range("localize", "grid_keep", self.grid_keep, 1, 1000)
+        check_range("localize", "search.grid_spacing", self.search.grid_spacing, 0.0, 100.0)
+        check_range("localize", "search.grid_yaws", self.search.grid_yaws, 1, 360)
+        check_range("localize", "search.grid_keep", self.search.grid_keep, 1, 1000)
         check_range("localize", "coarse_height", self.coarse_height, 32, 4096)
         check_range("localize", "coarse_width", self.coarse_width, 32, 4096)
         if self.metric == "lpips" and not (self.lpips_trunk and self.lpips_lin):

@@ -14,14 +14,24 @@ VF-SR measures.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from pipeline.artefacts import episodes as episodes_art
 from pipeline.artefacts.targets import TOPICS, TargetsInfo, write_info
-from pipeline.config import check_range
+from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.methods import get_method, method_names
-from pipeline.stages.common import CameraFields
+from pipeline.stages.common import GRID_RESOLUTION, ROBOT_RADIUS, CameraFields
+
+if TYPE_CHECKING:
+    from pipeline.baselines.itg import ItgConfig
+
+
+def _itg() -> ItgConfig:
+    from pipeline.baselines.itg import ItgConfig
+
+    return ItgConfig()
 
 
 @dataclass(frozen=True)
@@ -32,19 +42,20 @@ class TargetsConfig(CameraFields):
         along the true shortest path) | gsplatvnm-replan (the gsplatvnm targets; the rollout re-plans when stuck).
     spacing: distance between consecutive target views (m) for gsplatvnm/oracle.
     robot_radius: robot radius (m) of the oracle's traversability grid.
-    itg_threshold: ITG edge threshold in the distance head's units (steps of 0.5 s; the paper's 5 m is 40 steps
-        of 0.125 m, beyond our head's 20-step label range, so the default is 10 = 1.25 m).
-    itg_knn: candidate neighbours per node above 150 DB images (all pairs below).
+    grid_resolution: cell size (m) of that grid.
+    itg: the ITG baseline's graph (:class:`pipeline.baselines.itg.ItgConfig`): ``threshold_units`` (edge
+        threshold in the distance head's units, steps of 0.5 s; the paper's 5 m is 40 steps of 0.125 m, beyond
+        our head's 20-step label range, so the default is 10 = 1.25 m), ``knn`` (candidate neighbours per node
+        above 150 DB images; all pairs below)... Set by the stage: ``metres_per_unit`` (the vnm input's).
     success_radius, yaw_threshold_deg: PE success of the baselines' start/goal nodes (None: 1.0 m on large,
         else 0.5 m).
     """
 
     method: str = "gsplatvnm"
     spacing: float = 0.5
-    robot_radius: float = 0.18
-    grid_resolution: float = 0.05
-    itg_threshold: float = 10.0
-    itg_knn: int = 16
+    robot_radius: float = ROBOT_RADIUS
+    grid_resolution: float = GRID_RESOLUTION
+    itg: ItgConfig = field(default_factory=_itg, metadata={FIXED: ("metres_per_unit",)})
     success_radius: float | None = None
     yaw_threshold_deg: float = 30.0
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -115,6 +115,26 @@ class NavigatorConfig:
             raise VnmConfigError(f"NavigatorConfig.subgoal_offset must be >= 0, got {self.subgoal_offset}")
         if self.reach_patience < 1 or self.lost_patience < 1:
             raise VnmConfigError("NavigatorConfig.reach_patience and lost_patience must be >= 1")
+
+
+SIM_STEP_S = 0.5
+"""Our simulator's control period (s): the navigator's waypoint spacing in time and MPPI's step."""
+
+
+def simulator_navigator() -> NavigatorConfig:
+    """The closed loop's settings in our simulator (``rollout.navigator``'s default; chosen on val scenes): NoMaD's
+    except a localisation window of 1 node (NoMaD: 4) and the tracking-lost rule off (threshold 100, above the
+    distance head's 0-20 step labels); the reasons are in :class:`pipeline.stages.rollout.RolloutConfig`."""
+    return NavigatorConfig(radius=1, lost_threshold=100.0)
+
+
+def episode_navigator(nav: NavigatorConfig, metres_per_unit: float, seed: int, episode: int,
+                      step_s: float = SIM_STEP_S) -> NavigatorConfig:
+    """``nav`` for one episode: its diffusion and MPPI seeds (from ``seed`` and the episode index), the model's
+    waypoint scale and the control period."""
+    ep_seed = seed * 1_000_003 + episode * 10_007
+    return replace(nav, metres_per_unit=metres_per_unit, waypoint_dt=step_s, seed=ep_seed,
+                   mppi=replace(nav.mppi, dt=step_s, seed=ep_seed))
 
 
 @dataclass(frozen=True)

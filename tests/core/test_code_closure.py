@@ -119,7 +119,8 @@ def test_a_methods_key_covers_its_own_builder_only() -> None:
     oracle = code_closure(spec.code_modules(TargetsConfig(method="oracle")))
     gsplat = code_closure(spec.code_modules(TargetsConfig(method="gsplatvnm")))
     assert "pipeline.methods.oracle" in oracle and "pipeline.methods.gsplatvnm" not in oracle
-    for absent in ("pipeline.nav.searcher", "pipeline.nav.posesearch", "pipeline.baselines.itg", "pipeline.splat.ply",
+    # (pipeline.baselines.itg is in: TargetsConfig holds the ITG's ItgConfig, whatever the method)
+    for absent in ("pipeline.nav.searcher", "pipeline.nav.posesearch", "pipeline.methods.itg", "pipeline.splat.ply",
                    "pipeline.stages.localize", "pipeline.vnm.model"):
         assert absent not in oracle, absent
     assert "pipeline.sim.render" in oracle and "pipeline.splat.ply" in gsplat

@@ -14,7 +14,7 @@ from pipeline.io.mcap_io import McapReader
 from pipeline.methods import _REGISTRY, get_method, method_names, paper_methods
 from tests.conftest import show_manifest
 
-TINY = ["-p", "env=tiny", "-p", "trials=2", "-p", "width=64", "-p", "height=36", "-p", "min_geodesic=1.5"]
+TINY = ["-p", "env=tiny", "-p", "trials=2", "-p", "width=64", "-p", "height=36", "-p", "episodes.min_geodesic=1.5"]
 
 
 def test_builtin_registry() -> None:

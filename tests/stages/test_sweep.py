@@ -12,10 +12,11 @@ from pipeline.cli import main
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
 
-P = ["-p", "envs=tiny", "-p", "db_sizes=tiny:40", "-p", "methods=oracle", "-p", "trials=2", "-p", "max_steps=6",
-     "-p", "initial_spin=false", "-p", "min_geodesic=1.5", "-p", "width=96", "-p", "height=54",
-     "-p", "vnm.checkpoint=none", "-p", "vnm.steps=3", "-p", "vnm.num_scenes=1", "-p", "vnm.traj_len=24",
-     "-p", "vnm.batch_size=4"]
+P = ["-p", "sweep.envs=tiny", "-p", "sweep.db_sizes=tiny:40", "-p", "sweep.methods=oracle", "-p", "trials=2",
+     "-p", "sweep.max_steps=6", "-p", "explore.frontier.initial_spin=false", "-p", "episodes.min_geodesic=1.5",
+     "-p", "width=96", "-p", "height=54",
+     "-p", "vnm.checkpoint=none", "-p", "vnm.train.steps=3", "-p", "vnm.num_scenes=1", "-p", "vnm.traj_len=24",
+     "-p", "vnm.train.batch_size=4"]
 
 
 def test_sweep_writes_rows_summary_and_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -110,7 +111,7 @@ def test_sweep_maps_large_dbs_with_the_global_mapper() -> None:
     from pipeline.stages.sweep import SweepConfig, cells
 
     deps = cells(SweepConfig(methods=("oracle",)))
-    assert deps["large-3000-oracle"].params["sfm.mapper"] == "global"
-    assert deps["large-2000-oracle"].params["sfm.mapper"] == "global"
-    assert "sfm.mapper" not in deps["large-1000-oracle"].params
-    assert all("sfm.mapper" not in d.params for d in cells(SweepConfig(global_mapper_above=0)).values())
+    assert deps["large-3000-oracle"].params["sfm.colmap.mapper"] == "global"
+    assert deps["large-2000-oracle"].params["sfm.colmap.mapper"] == "global"
+    assert "sfm.colmap.mapper" not in deps["large-1000-oracle"].params
+    assert all("sfm.colmap.mapper" not in d.params for d in cells(SweepConfig(global_mapper_above=0)).values())

@@ -25,8 +25,8 @@ from pipeline.stages.vnm import DEFAULT_CHECKPOINT, REPO_ROOT
 from pipeline.vnm.model import load_checkpoint
 from tests.conftest import show_manifest
 
-TRAIN = ["-p", "vnm.checkpoint=none", "-p", "num_scenes=2", "-p", "traj_len=24", "-p", "data_width=48",
-         "-p", "data_height=27", "-p", "vnm.steps=3", "-p", "batch_size=4"]
+TRAIN = ["-p", "vnm.checkpoint=none", "-p", "vnm.num_scenes=2", "-p", "vnm.traj_len=24", "-p", "vnm.data_width=48",
+         "-p", "vnm.data_height=27", "-p", "vnm.train.steps=3", "-p", "vnm.train.batch_size=4"]
 SHIPPED = REPO_ROOT / DEFAULT_CHECKPOINT
 
 
@@ -36,14 +36,14 @@ def _show(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixtu
 
 def test_vnm_trains_only_on_training_scenes() -> None:
     load_stages()
-    params = {"vnm.checkpoint": "none", "num_scenes": "3", "env": "small", "seed": "7", "db_size": "999"}
+    params = {"vnm.checkpoint": "none", "vnm.num_scenes": "3", "env": "small", "seed": "7", "db_size": "999"}
     root = resolve("vnm", params)
     envs = sorted(n.config.env for n in topo_order(root) if n.name == "scene")
     assert envs == ["train-0", "train-1", "train-2"], "a user's env leaked into the training data"
     explores = sorted((n.config.seed, n.config.db_size, n.config.mode) for n in topo_order(root)
                       if n.name == "explore")
     assert explores == [(0, 300, "goals"), (1, 300, "goals"), (2, 300, "goals")]
-    loaded = resolve("vnm", {"vnm.checkpoint": str(SHIPPED), "num_scenes": "3"})
+    loaded = resolve("vnm", {"vnm.checkpoint": str(SHIPPED), "vnm.num_scenes": "3"})
     assert loaded.inputs == {}, "loading a checkpoint must not depend on training data"
 
 
@@ -139,7 +139,7 @@ def test_episode_without_targets_is_a_recorded_failure(tmp_path: Path) -> None:
 
 
 TINY_ORACLE = ["-p", "env=tiny", "-p", "method=oracle", "-p", "trials=5", "-p", "width=160",
-               "-p", "height=90", "-p", "max_steps=300"]
+               "-p", "height=90", "-p", "rollout.max_steps=300"]
 
 
 # The shipped checkpoint reaches the goal region in most of these 5 held-out episodes (datasets/checkpoints/
@@ -169,7 +169,7 @@ def test_rollout_on_tiny_follows_ground_truth_targets_to_the_goal(tmp_path: Path
     assert summary["success_rate"] == pytest.approx(len(wins) / 5) and summary["success_radius_m"] == 0.5
 
     # success_rule=stop: the robot must also stop inside the radius; passing through it is not enough.
-    stop = [*TINY_ORACLE, "-p", "trials=2", "-p", "success_rule=stop"]
+    stop = [*TINY_ORACLE, "-p", "trials=2", "-p", "rollout.success_rule=stop"]
     assert main(["run", "rollout", *stop, "--cache", str(cache)]) == 0
     with McapReader(Path(_show("rollout", cache, stop, capsys)["artefact"]), ROLLOUT_TOPICS) as r:
         outs = r.read_all("/rollout/outcome", pb.RolloutOutcome)
@@ -187,7 +187,7 @@ def test_rollout_lanes_batch_episodes_without_coupling_them(tmp_path: Path,
     """Three episodes sampled in one network batch (lanes=3) and episode 0 alone in the same 3-lane batch shape
     (padded): episode 0's trajectory must be the same, so the other lanes do not leak into it."""
     cache = tmp_path / "c"
-    base = [*TINY_ORACLE, "-p", "max_steps=30", "-p", "lanes=3"]
+    base = [*TINY_ORACLE, "-p", "rollout.max_steps=30", "-p", "rollout.lanes=3"]
 
     def run(trials: int) -> tuple[list[pb.RolloutStep], list[pb.RolloutOutcome]]:
         args = [*base, "-p", f"trials={trials}"]
@@ -217,7 +217,7 @@ def test_rollout_truth_localization_puts_the_closest_node_at_the_true_nearest_ta
     from pipeline.artefacts.targets import read_targets
 
     cache = tmp_path / "c"
-    args = [*TINY_ORACLE, "-p", "trials=2", "-p", "max_steps=25", "-p", "localization=truth"]
+    args = [*TINY_ORACLE, "-p", "trials=2", "-p", "rollout.max_steps=25", "-p", "rollout.localization=truth"]
     assert main(["run", "rollout", *args, "--cache", str(cache)]) == 0
     with McapReader(Path(_show("rollout", cache, args, capsys)["artefact"]), ROLLOUT_TOPICS) as r:
         steps = r.read_all("/rollout/steps", pb.RolloutStep)

@@ -10,6 +10,7 @@ import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from numpy.typing import NDArray
 
+from pipeline.artefacts import camera
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapReader, McapWriter, timestamp
 from pipeline.io.schemas import pb
@@ -18,7 +19,7 @@ TOPICS = {
     "/episodes": "gsplatvnm.Episode",
     "/episodes/start_image": "foxglove.CompressedImage",
     "/episodes/goal_image": "foxglove.CompressedImage",
-    "/camera/calibration": "foxglove.CameraCalibration",
+    camera.TOPIC: camera.SCHEMA,
 }
 METADATA = "gsplatvnm.episodes"
 ROLES = ("start", "goal")

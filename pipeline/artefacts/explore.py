@@ -11,12 +11,13 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.Odometry_pb2 import Odometry
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from numpy.typing import NDArray
 
+from pipeline.artefacts import camera
+from pipeline.artefacts.camera import read_calibration, write_calibration
 from pipeline.geometry import pose2d_to_matrix
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapReader, McapWriter, timestamp, timestamp_ns
@@ -24,7 +25,7 @@ from pipeline.io.schemas import pb
 
 TOPICS = {
     "/camera/image": "foxglove.CompressedImage",
-    "/camera/calibration": "foxglove.CameraCalibration",
+    camera.TOPIC: camera.SCHEMA,
     "/tf": "foxglove.FrameTransform",
     "/odom": "foxglove.Odometry",
     "/robot": "gsplatvnm.RobotState",
@@ -67,7 +68,7 @@ class ExploreDB:
 
 def read_explore(reader: McapReader, with_images: bool = True) -> ExploreDB:
     """Decode an open explore artefact (images only when ``with_images``)."""
-    cal = reader.first("/camera/calibration", CameraCalibration)
+    K, width, height = read_calibration(reader)
     tfs = reader.read_all("/tf", FrameTransform)
     states = reader.read_all("/robot", pb.RobotState)
     rgb = None
@@ -81,9 +82,9 @@ def read_explore(reader: McapReader, with_images: bool = True) -> ExploreDB:
         pose_gt=np.array([[s.pose_gt.x, s.pose_gt.y, s.pose_gt.yaw] for s in states]),
         segment=np.array([s.segment for s in states], dtype=np.int64),
         t_ns=np.array([timestamp_ns(m.timestamp) for m in tfs], dtype=np.int64),
-        K=fx.calibration_to_K(cal),
-        width=int(cal.width),
-        height=int(cal.height),
+        K=K,
+        width=width,
+        height=height,
     )
 
 
@@ -107,7 +108,7 @@ class ExploreWriter:
 
     def calibration(self, K: NDArray[np.float64], width: int, height: int) -> None:
         """The intrinsics (written once, at t = 0)."""
-        self.w.write("/camera/calibration", fx.camera_calibration(K, width, height, 0, "camera"), 0)
+        write_calibration(self.w, K, width, height)
 
     def frame(self, t: int, index: int, rgb: NDArray[np.uint8], T_world_cam: NDArray[np.float64],
               odom: tuple[float, float, float], pose_gt: tuple[float, float, float], v: float, w: float,

@@ -11,11 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from numpy.typing import NDArray
 
+from pipeline.artefacts import camera
+from pipeline.artefacts.camera import read_calibration
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapReader, timestamp_ns
 from pipeline.io.schemas import pb
@@ -23,7 +24,7 @@ from pipeline.io.schemas import pb
 TOPICS = {
     "/sfm/poses": "foxglove.PoseInFrame",
     "/sfm/points": "foxglove.PointCloud",
-    "/camera/calibration": "foxglove.CameraCalibration",
+    camera.TOPIC: camera.SCHEMA,
     "/sfm/stats": "gsplatvnm.SfmStats",
 }
 COLMAP_FILES = ("cameras.bin", "images.bin", "points3D.bin")
@@ -64,9 +65,9 @@ def read_sfm(reader: McapReader) -> SfmModel:
     sim, gt = np.eye(4), np.eye(4)
     sim[:3, :4] = np.asarray(stats.sim3_rowmajor_3x4, dtype=np.float64).reshape(3, 4)
     gt[:3, :4] = np.asarray(stats.gt_sim3_rowmajor_3x4, dtype=np.float64).reshape(3, 4)
-    cal = reader.first("/camera/calibration", CameraCalibration)
-    return SfmModel(poses=poses, xyz=xyz, rgb=rgb, K=fx.calibration_to_K(cal), width=int(cal.width),
-                    height=int(cal.height), sim3=sim, gt_sim3=gt, scale=float(stats.scale), stats=stats)
+    K, width, height = read_calibration(reader)
+    return SfmModel(poses=poses, xyz=xyz, rgb=rgb, K=K, width=width, height=height, sim3=sim, gt_sim3=gt,
+                    scale=float(stats.scale), stats=stats)
 
 
 def world_from_splat(reader: McapReader) -> NDArray[np.float64]:

@@ -11,10 +11,11 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from numpy.typing import NDArray
 
+from pipeline.artefacts import camera
+from pipeline.artefacts.camera import read_calibration
 from pipeline.io import messages as fx
 from pipeline.io.mcap_io import McapReader, timestamp_ns
 from pipeline.io.schemas import pb
@@ -24,7 +25,7 @@ TOPICS = {
     "/splat/info": "gsplatvnm.SplatInfo",
     "/splat/cameras": "foxglove.PoseInFrame",
     "/splat/train": "gsplatvnm.Scalars",
-    "/camera/calibration": "foxglove.CameraCalibration",
+    camera.TOPIC: camera.SCHEMA,
 }
 FRAME = "splat"  # metric (odometry-scaled, z up) frame the splat lives in
 PLY = "splat.ply"
@@ -58,13 +59,12 @@ def splat_camera(reader: McapReader, backend: str = "auto", scale: float = 1.0,
     from pipeline.nav.camera import CameraRig
 
     _, T = splat_cameras(reader)
-    cal = reader.first("/camera/calibration", CameraCalibration)
-    K = fx.calibration_to_K(cal)
+    K, cal_w, cal_h = read_calibration(reader)
     if width is not None:
-        scale = width / cal.width
-    W, H = max(8, round(cal.width * scale)), max(8, round(cal.height * scale))
-    K[0] *= W / cal.width
-    K[1] *= H / cal.height
+        scale = width / cal_w
+    W, H = max(8, round(cal_w * scale)), max(8, round(cal_h * scale))
+    K[0] *= W / cal_w
+    K[1] *= H / cal_h
     return SplatCamera(rig=CameraRig.from_training_cameras(T), K=K, width=W, height=H, backend=backend)
 
 

@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.artefacts.camera import write_calibration
 from pipeline.artefacts.episodes import METADATA, TOPICS, write_episode
 from pipeline.artefacts.scene import load_scene
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError, InputError
-from pipeline.io import messages as fx
 from pipeline.io.schemas import pb
 from pipeline.stages.common import GRID_RESOLUTION, ROBOT_RADIUS, CameraFields, scene_grid
 
@@ -86,7 +86,7 @@ def episodes_stage(ctx: StageContext, cfg: EpisodesConfig) -> None:
     cam = cfg.camera()
     renderer = Renderer(scene, cam)
     with ctx.writer() as w:
-        w.write("/camera/calibration", fx.camera_calibration(renderer.K, cam.width, cam.height, 0, "camera"), 0)
+        write_calibration(w, renderer.K, cam.width, cam.height)
         for e in eps:
             s, g = e.start, e.goal
             ep = pb.Episode(index=e.index, start=pb.Pose2D(x=s[0], y=s[1], yaw=s[2]),
@@ -126,7 +126,7 @@ def _user_episode(ctx: StageContext, cfg: EpisodesConfig) -> None:
     with ctx.writer() as w:
         w.add_metadata(METADATA, {"source": "images", "start_image": cfg.start_image,
                                   "goal_image": cfg.goal_image, "ground_truth": "none"})
-        w.write("/camera/calibration", fx.camera_calibration(cam.K, cam.width, cam.height, 0, "camera"), 0)
+        write_calibration(w, cam.K, cam.width, cam.height)
         write_episode(w, pb.Episode(index=0, start=unknown, goal=unknown, geodesic_m=math.nan, euclidean_m=math.nan),
                       views["start"], views["goal"])
     ctx.log(f"one episode from {cfg.start_image} -> {cfg.goal_image} (poses unknown: localize estimates them)")

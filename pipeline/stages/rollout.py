@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from pipeline.artefacts import episodes as episodes_art
 from pipeline.artefacts import targets as targets_art
+from pipeline.artefacts.camera import write_calibration
 from pipeline.artefacts.rollout import METADATA, TOPICS
 from pipeline.artefacts.scene import load_scene, scene_name, success_radius
 from pipeline.config import FIXED, check_range
@@ -521,8 +522,7 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
                           f"splat-oracle), not {method}")
     recovery = _recovery(ctx, cfg, targets) if get_method(method).replans else None
     with single_thread(), ctx.writer() as w, ctx.progress(len(episodes), f"rollout ({method or 'targets'})") as advance:
-        w.write("/camera/calibration",
-                fx.camera_calibration(renderer.K, cfg.width, cfg.height, 0, "camera"), 0)
+        write_calibration(w, renderer.K, cfg.width, cfg.height)
         results = run_episodes(w, episodes, {int(ep.index): targets.get(int(ep.index)) for ep in episodes}, vnm,
                                renderer, grid, cfg, radius, method, on_done=lambda _res: advance(),
                                recovery=recovery)

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pipeline.artefacts.camera import write_calibration
 from pipeline.artefacts.explore import is_log, read_explore
 from pipeline.artefacts.sfm import COLMAP_FILES, TOPICS
 from pipeline.config import FIXED, check_range
@@ -103,7 +104,7 @@ def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
             w.add_sidecar(f"colmap/{f}", ctx.out_dir / "colmap" / f)
         w.write("/sfm/stats", stats, 0)
         K = _camera_K(cam.model, cam.params)
-        w.write("/camera/calibration", fx.camera_calibration(K, cam.width, cam.height, 0, "camera"), 0)
+        write_calibration(w, K, cam.width, cam.height)
         for name in sorted(model.poses, key=lambda n: idx[n]):
             t = int(t_ns[idx[name]])
             w.write("/sfm/poses", fx.pose_in_frame(model.poses[name], t, "sfm"), t)

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from pipeline.artefacts.camera import write_calibration
 from pipeline.artefacts.explore import read_explore
 from pipeline.artefacts.sfm import read_sfm
 from pipeline.artefacts.splat import COMPACT, FRAME, METADATA, PLY, TOPICS
@@ -138,7 +139,7 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
         info.ply_sha256 = w.add_sidecar(PLY, ply, "application/x-ply")
         w.add_sidecar(COMPACT, gsc, "application/x-gsplatvnm-compact")
         w.write("/splat/info", info, 0)
-        w.write("/camera/calibration", fx.camera_calibration(K, W, H, 0, "camera"), 0)
+        write_calibration(w, K, W, H)
         for t, T in zip(times, T_metric, strict=True):
             w.write("/splat/cameras", fx.pose_in_frame(T, t, FRAME), t)
         for row in res.curve:

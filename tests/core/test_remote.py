@@ -35,7 +35,7 @@ def test_pushed_cells_resume_a_sweep_on_a_fresh_cache(tmp_path: Path, capsys: py
     assert "pushed 1 artefacts" in capsys.readouterr().out
     index = list(csv.DictReader(open(remote / "index.csv")))
     assert [r["stage"] for r in index] == ["evaluate"] and len(index[0]["commit"]) >= 7
-    assert json.loads(index[0]["config"]) == {"method": "oracle"}
+    assert json.loads(index[0]["config"]) == {}  # evaluate has no parameters: its targets input carries the method
 
     fresh = tmp_path / "fresh"
     assert main(["pull", str(remote), "--cache", str(fresh)]) == 0

@@ -105,9 +105,26 @@ def _module_file(name: str) -> tuple[Path, bool] | None:
     return origin, origin.name == "__init__.py"
 
 
+def _is_type_checking(test: ast.expr) -> bool:
+    """``TYPE_CHECKING`` or ``typing.TYPE_CHECKING`` (the guard of imports only a type checker runs)."""
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+
+
+class _DropTypeChecking(ast.NodeTransformer):
+    """Remove ``if TYPE_CHECKING:`` bodies (keeping any ``else``): their imports never run."""
+
+    def visit_If(self, node: ast.If) -> ast.AST | list[ast.stmt]:
+        self.generic_visit(node)
+        return node.orelse if _is_type_checking(node.test) else node
+
+
 @cache
 def _parse(path: Path) -> ast.Module:
-    return ast.parse(path.read_bytes(), filename=str(path))
+    """The module's AST without its ``if TYPE_CHECKING:`` blocks."""
+    tree = _DropTypeChecking().visit(ast.parse(path.read_bytes(), filename=str(path)))
+    assert isinstance(tree, ast.Module)
+    return tree
 
 
 def _absolute(node: ast.ImportFrom, package: str) -> str:
@@ -181,7 +198,8 @@ def code_closure(roots: tuple[str, ...]) -> dict[str, str]:
 
     A root counts whole (a package: all of its modules). A module reached through ``from m import f`` counts
     with what runs on import plus the imports inside ``f`` and the top-level definitions ``f`` mentions; each
-    module counted contributes the hash of its whole file. Dynamic imports are not seen: declare such modules
+    module counted contributes the hash of its whole file. Imports under ``if TYPE_CHECKING:`` never run and do not
+    count. Dynamic imports are not seen: declare such modules
     in the stage's ``code`` (or ``code_for``). The runner (:data:`CLOSURE_EXCLUDE`) is left out: it decides how
     artefacts are stored, not what they contain; but :data:`CLOSURE_ALWAYS`, which it runs around every stage
     and which changes results, is in every closure of ``pipeline`` code.

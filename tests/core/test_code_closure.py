@@ -133,3 +133,25 @@ def test_every_key_covers_the_thread_state_the_runner_settles() -> None:
     for spec in iter_specs():
         closure = code_closure(spec.code_modules(spec.config()))
         assert set(CLOSURE_ALWAYS) <= set(closure), spec.name
+
+
+def test_type_checking_imports_do_not_count(pkg: Path) -> None:
+    """An import only a type checker runs (``if TYPE_CHECKING:``) is not code the stage can execute; its
+    ``else`` branch is."""
+    (pkg / "typed.py").write_text(textwrap.dedent("""
+        from typing import TYPE_CHECKING
+
+        if TYPE_CHECKING:
+            from cc_pkg import other
+        else:
+            from cc_pkg import lazy
+
+
+        def f(x: "other.T") -> int:
+            return lazy.VALUE
+        """))
+    (pkg / "user.py").write_text("from cc_pkg.typed import f\n\n\ndef g():\n    return f(1)\n")
+    _forget()
+    for root in ("cc_pkg.typed", "cc_pkg.user"):
+        mods = set(code_closure((root,)))
+        assert "cc_pkg.lazy" in mods and "cc_pkg.other" not in mods, root

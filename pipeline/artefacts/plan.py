@@ -12,7 +12,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.io.mcap_io import McapReader
+from pipeline.io import messages as fx
+from pipeline.io.mcap_io import McapReader, McapWriter, timestamp
 from pipeline.io.schemas import pb
 
 TOPICS = {"/plan/paths": "gsplatvnm.Plan", "/plan/occupancy": "foxglove.Grid"}
@@ -25,6 +26,26 @@ class PlannedPath:
     poses: NDArray[np.float64]
     ok: bool
     reason: str
+
+
+def write_occupancy(w: McapWriter, cmap: Any, frame: str) -> None:
+    """The clearance map as a grid in ``frame`` (the splat's): 100 obstacle, 50 inflated, 0 free."""
+    grid = cmap.grid
+    occ = np.where(cmap.obstacle, 100, np.where(cmap.occupied, 50, 0)).astype(np.uint8)
+    w.write("/plan/occupancy", fx.grid_u8(occ, (grid.x_min, grid.y_min), grid.resolution, 0, frame), 0)
+
+
+def write_path(w: McapWriter, episode: int, poses: NDArray[np.float64] | None, length_m: float = 0.0,
+               reason: str = "") -> None:
+    """One episode's A* path (``poses`` (M, 3), splat frame), or its failure (``poses`` None and the reason)."""
+    t = episode * 1_000_000_000
+    if poses is None:
+        w.write("/plan/paths", pb.Plan(timestamp=timestamp(t), episode=episode, ok=False, reason=reason,
+                                       method="astar"), t)
+        return
+    w.write("/plan/paths", pb.Plan(
+        timestamp=timestamp(t), episode=episode, ok=True, method="astar", length_m=float(length_m),
+        poses=[pb.Pose2D(x=float(x), y=float(y), yaw=float(a)) for x, y, a in poses]), t)
 
 
 def plan_poses(msg: pb.Plan) -> NDArray[np.float64]:

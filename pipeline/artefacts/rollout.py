@@ -8,7 +8,10 @@ Topics: ``/rollout/steps`` (RolloutStep per step), ``/rollout/outcome`` (Rollout
 
 from __future__ import annotations
 
-from pipeline.io.mcap_io import McapReader
+from collections.abc import Mapping
+from typing import Any
+
+from pipeline.io.mcap_io import McapReader, McapWriter, timestamp
 from pipeline.io.schemas import pb
 
 TOPICS = {
@@ -16,6 +19,13 @@ TOPICS = {
     "/rollout/summary": "gsplatvnm.Scalars",
 }
 METADATA = "gsplatvnm.rollout"
+
+
+def write_summary(w: McapWriter, summary: Mapping[str, float], metadata: Mapping[str, Any]) -> None:
+    """The run's summary (success rate, SPL, episodes, success radius) and metadata ``gsplatvnm.rollout`` (env,
+    method, success rule, ..., then the summary's values)."""
+    w.write("/rollout/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=dict(summary)), 0)
+    w.add_metadata(METADATA, {**metadata, **summary})
 
 
 def read_outcomes(reader: McapReader) -> list[pb.RolloutOutcome]:

@@ -8,7 +8,9 @@ COLMAP binary model (``colmap/cameras.bin`` ...).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
@@ -16,9 +18,9 @@ from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from numpy.typing import NDArray
 
 from pipeline.artefacts import camera
-from pipeline.artefacts.camera import read_calibration
+from pipeline.artefacts.camera import read_calibration, write_calibration
 from pipeline.io import messages as fx
-from pipeline.io.mcap_io import McapReader, timestamp_ns
+from pipeline.io.mcap_io import McapReader, McapWriter, timestamp_ns
 from pipeline.io.schemas import pb
 
 TOPICS = {
@@ -54,6 +56,20 @@ class SfmModel:
     gt_sim3: NDArray[np.float64]
     scale: float
     stats: pb.SfmStats
+
+
+def write_sfm(w: McapWriter, colmap_dir: Path, stats: pb.SfmStats, K: NDArray[np.float64], width: int, height: int,
+              poses: Iterable[tuple[int, NDArray[np.float64]]], xyz: NDArray[np.floating],
+              rgb: NDArray[np.uint8] | None) -> None:
+    """An sfm artefact: the COLMAP model files in ``colmap_dir`` as sidecars (``colmap/<name>``), the stats, the
+    model camera's intrinsics, the registered poses ``(t_ns, T_sfm_cam)`` in DB order and the sparse points."""
+    for f in COLMAP_FILES:
+        w.add_sidecar(f"colmap/{f}", colmap_dir / f)
+    w.write("/sfm/stats", stats, 0)
+    write_calibration(w, K, width, height)
+    for t, T in poses:
+        w.write("/sfm/poses", fx.pose_in_frame(T, t, "sfm"), t)
+    w.write("/sfm/points", fx.point_cloud(xyz, rgb, 0, "sfm"), 0)
 
 
 def read_sfm(reader: McapReader) -> SfmModel:

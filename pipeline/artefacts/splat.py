@@ -8,6 +8,8 @@ training intrinsics), ``/splat/train`` and ``/splat/eval`` (curves), ``/splat/he
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,9 +17,9 @@ from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from numpy.typing import NDArray
 
 from pipeline.artefacts import camera
-from pipeline.artefacts.camera import read_calibration
+from pipeline.artefacts.camera import read_calibration, write_calibration
 from pipeline.io import messages as fx
-from pipeline.io.mcap_io import McapReader, timestamp_ns
+from pipeline.io.mcap_io import McapReader, McapWriter, timestamp, timestamp_ns
 from pipeline.io.schemas import pb
 from pipeline.nav.splatcam import SplatCamera
 
@@ -31,6 +33,40 @@ FRAME = "splat"  # metric (odometry-scaled, z up) frame the splat lives in
 PLY = "splat.ply"
 COMPACT = "splat.gsc"
 METADATA = "gsplatvnm.splat"
+
+
+def write_splat(w: McapWriter, ply: Path, compact: Path, info: pb.SplatInfo, K: NDArray[np.float64], width: int,
+                height: int, cameras: Sequence[tuple[int, NDArray[np.float64]]],
+                curve: Sequence[Mapping[str, float]], eval_curve: Sequence[Mapping[str, float]],
+                heldout: Sequence[tuple[int, NDArray[np.uint8], NDArray[np.uint8]]],
+                metadata: Mapping[str, Any]) -> None:
+    """A splat artefact.
+
+    Args:
+        w: the writer.
+        ply, compact: the PLY and compact files (sidecars; the PLY's sha256 goes into ``info.ply_sha256``).
+        info: the summary.
+        K, width, height: the training intrinsics and image size.
+        cameras: ``(t_ns, T_splat_cam (4, 4))`` of the training (DB) cameras.
+        curve, eval_curve: training and held-out curves, one mapping per logged step (``step`` and scalars).
+        heldout: ``(t_ns, render, truth)`` (H, W, 3) uint8 per held-out view.
+        metadata: ``gsplatvnm.splat``'s content besides the frame (train config, held-out metrics).
+    """
+    info.ply_sha256 = w.add_sidecar(PLY, ply, "application/x-ply")
+    w.add_sidecar(COMPACT, compact, "application/x-gsplatvnm-compact")
+    w.write("/splat/info", info, 0)
+    write_calibration(w, K, width, height)
+    for t, T in cameras:
+        w.write("/splat/cameras", fx.pose_in_frame(T, t, FRAME), t)
+    for topic, rows in (("/splat/train", curve), ("/splat/eval", eval_curve)):
+        for row in rows:
+            step = int(row["step"])
+            vals = {k: float(v) for k, v in row.items() if k != "step"}
+            w.write(topic, pb.Scalars(timestamp=timestamp(step), step=step, values=vals), step)
+    for j, (t, render, truth) in enumerate(heldout):
+        w.write("/splat/heldout/render", fx.compressed_image(fx.encode_png(render), "png", t, f"heldout/{j}"), t)
+        w.write("/splat/heldout/truth", fx.compressed_image(fx.encode_png(truth), "png", t, f"heldout/{j}"), t)
+    w.add_metadata(METADATA, {"frame": FRAME, **metadata})
 
 
 def load_splat(reader: McapReader) -> Any:

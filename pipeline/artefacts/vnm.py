@@ -5,12 +5,14 @@ provenance)."""
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pipeline.errors import InputError
-from pipeline.io.mcap_io import McapReader
+from pipeline.io.mcap_io import McapReader, McapWriter, timestamp
+from pipeline.io.schemas import pb
 
 if TYPE_CHECKING:
     from pipeline.core.stage import Artefact
@@ -28,6 +30,20 @@ class LoadedVnm:
     model: NoMaD
     metres_per_unit: float
     checkpoint: Path
+
+
+def write_vnm(w: McapWriter, checkpoint: Path, info: Mapping[str, float], curve: Sequence[Any],
+              metadata: Mapping[str, Any]) -> None:
+    """A vnm artefact: the checkpoint sidecar, the summary, the training curve (rows with ``step``, ``loss``,
+    ``dist_loss``, ``diffusion_loss``, ``lr``) and the metadata (``model_config``, ``metres_per_unit``, ...)."""
+    w.add_sidecar(CHECKPOINT_SIDECAR, checkpoint, "application/x-pytorch")
+    w.write("/vnm/info", pb.Scalars(timestamp=timestamp(0), step=len(curve), values=dict(info)), 0)
+    for row in curve:
+        t = row.step * 1_000_000
+        w.write("/vnm/train", pb.Scalars(timestamp=timestamp(t), step=row.step,
+                                         values={"loss": row.loss, "dist_loss": row.dist_loss,
+                                                 "diffusion_loss": row.diffusion_loss, "lr": row.lr}), t)
+    w.add_metadata(METADATA, metadata)
 
 
 def load_vnm(art: Artefact) -> LoadedVnm:

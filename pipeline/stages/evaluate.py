@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.artefacts.evaluate import TOPICS
+from pipeline.artefacts.evaluate import TOPICS, write_cell
 from pipeline.artefacts.rollout import read_outcomes
 from pipeline.artefacts.scene import scene_name
 from pipeline.artefacts.targets import final_nodes, read_info
@@ -68,26 +68,15 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
         for m in r.read_all("/targets/localization", pb.PoseEstimate):
             pe[m.episode] = pe.get(m.episode, True) and m.pe_success
     storage = info.storage_bytes
-    rows = []
+    rows = [pb.EvaluationRow(
+        timestamp=timestamp(o.episode * 1_000_000_000), env=env, db_size=db_size, method=method,
+        episode=o.episode, success=o.success, spl=o.spl,
+        pe_success=pe.get(o.episode, get_method(method).world_targets),
+        vf_success=followed.get(o.episode, False),
+        path_length_m=o.path_length_m, steps=o.steps, sim_time_s=0.5 * o.steps, storage_bytes=storage,
+        final_distance_m=o.final_distance_m, reason=o.reason, min_distance_m=o.min_distance_m) for o in outcomes]
     with ctx.writer() as w:
-        for o in outcomes:
-            row = pb.EvaluationRow(
-                timestamp=timestamp(o.episode * 1_000_000_000), env=env, db_size=db_size, method=method,
-                episode=o.episode, success=o.success, spl=o.spl,
-                pe_success=pe.get(o.episode, get_method(method).world_targets),
-                vf_success=followed.get(o.episode, False),
-                path_length_m=o.path_length_m, steps=o.steps, sim_time_s=0.5 * o.steps, storage_bytes=storage,
-                final_distance_m=o.final_distance_m, reason=o.reason, min_distance_m=o.min_distance_m)
-            rows.append(row)
-            w.write("/evaluate/rows", row, o.episode * 1_000_000_000)
-            t = o.episode * 1_000_000_000
-            if o.episode in episodes:
-                w.write("/evaluate/episodes", episodes[o.episode], t)
-            w.write("/evaluate/trajectory", pb.Plan(
-                timestamp=timestamp(t), episode=o.episode, poses=driven.get(o.episode, []),
-                length_m=o.path_length_m, ok=o.success, reason=o.reason, method=method), t)
-        w.write("/evaluate/summary", pb.Scalars(timestamp=timestamp(0),
-                                                values={**summarize(rows), "success_radius_m": radius}), 0)
+        write_cell(w, rows, episodes, driven, {**summarize(rows), "success_radius_m": radius})
     s = summarize(rows)
     ctx.log(f"{env} DB {db_size} {method}: SR {s['sr']:.2f} SPL {s['spl']:.2f} PE-SR {s['pe_sr']:.2f} "
             f"VF-SR {s['vf_sr']:.2f} storage {storage / 1e6:.1f} MB")

@@ -14,7 +14,7 @@ import numpy as np
 
 from pipeline.artefacts import episodes as episodes_art
 from pipeline.artefacts.explore import read_explore
-from pipeline.artefacts.localize import TOPICS
+from pipeline.artefacts.localize import TOPICS, write_estimate
 from pipeline.artefacts.scene import scene_name, success_radius
 from pipeline.artefacts.sfm import world_from_splat
 from pipeline.artefacts.splat import pose_searcher
@@ -22,8 +22,6 @@ from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.geometry import matrix_to_pose2d, to_metric
-from pipeline.io import messages as fx
-from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
 from pipeline.stages.common import ROBOT_RADIUS
 
@@ -147,14 +145,10 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
             world = matrix_to_pose2d(T_world)
             truth = ep.start if role == "start" else ep.goal
             pos_err, yaw_err = pose_error(world, (truth.x, truth.y, truth.yaw))
-            t = k * 1_000_000_000
-            w.write("/localize/estimates", pb.PoseEstimate(
-                timestamp=timestamp(t), episode=ep.index, role=role,
-                estimate=pb.Pose2D(x=est.x, y=est.y, yaw=est.yaw), truth=truth, loss=est.loss,
-                confidence=est.confidence, position_error_m=pos_err, yaw_error_deg=yaw_err, trials=est.trials,
-                pe_success=bool(pos_err <= radius and yaw_err <= cfg.yaw_threshold_deg)), t)
-            best = cam.render(act, np.array([[est.x, est.y, est.yaw]]))[0]
-            w.write("/localize/render", fx.compressed_image(fx.encode_png(best), "png", t,
-                                                            f"episode/{ep.index}/{role}"), t)
+            msg = pb.PoseEstimate(
+                episode=ep.index, role=role, estimate=pb.Pose2D(x=est.x, y=est.y, yaw=est.yaw), truth=truth,
+                loss=est.loss, confidence=est.confidence, position_error_m=pos_err, yaw_error_deg=yaw_err,
+                trials=est.trials, pe_success=bool(pos_err <= radius and yaw_err <= cfg.yaw_threshold_deg))
+            write_estimate(w, k, msg, cam.render(act, np.array([[est.x, est.y, est.yaw]]))[0])
             advance()
     ctx.record_timing("search_s_per_query", t_total / max(1, len(queries)))

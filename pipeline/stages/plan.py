@@ -5,17 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from pipeline.artefacts.localize import read_estimates
-from pipeline.artefacts.plan import TOPICS, clearance_map
+from pipeline.artefacts.plan import TOPICS, clearance_map, write_occupancy, write_path
 from pipeline.artefacts.splat import FRAME as SPLAT_FRAME
 from pipeline.artefacts.splat import load_splat, splat_cameras
 from pipeline.config import check_range
 from pipeline.core.stage import Dep, StageContext, stage
-from pipeline.io import messages as fx
-from pipeline.io.mcap_io import timestamp
-from pipeline.io.schemas import pb
 from pipeline.stages.common import ROBOT_RADIUS
 
 if TYPE_CHECKING:
@@ -85,19 +80,14 @@ def plan_stage(ctx: StageContext, cfg: PlanConfig) -> None:
     episodes = sorted({e for e, _ in est})
     n_ok = 0
     with ctx.writer() as w:
-        occ = np.where(cmap.obstacle, 100, np.where(cmap.occupied, 50, 0)).astype(np.uint8)
-        w.write("/plan/occupancy", fx.grid_u8(occ, (grid.x_min, grid.y_min), grid.resolution, 0, SPLAT_FRAME), 0)
+        write_occupancy(w, cmap, SPLAT_FRAME)
         for e in episodes:
             s, g = est[(e, "start")].estimate, est[(e, "goal")].estimate
-            t = e * 1_000_000_000
             try:
                 p = plan_path(cmap, (s.x, s.y, s.yaw), (g.x, g.y, g.yaw), pcfg)
             except ValueError as err:  # NoPathError / BlockedEndpointError: recorded, not fatal
-                w.write("/plan/paths", pb.Plan(timestamp=timestamp(t), episode=e, ok=False, reason=str(err),
-                                               method="astar"), t)
+                write_path(w, e, None, reason=str(err))
                 continue
             n_ok += 1
-            w.write("/plan/paths", pb.Plan(
-                timestamp=timestamp(t), episode=e, ok=True, method="astar", length_m=float(p.length),
-                poses=[pb.Pose2D(x=float(x), y=float(y), yaw=float(a)) for x, y, a in p.poses]), t)
+            write_path(w, e, p.poses, p.length)
     ctx.log(f"{n_ok}/{len(episodes)} episodes planned on a {grid.nx}x{grid.ny} grid")

@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from pipeline.artefacts import episodes as episodes_art
 from pipeline.artefacts import targets as targets_art
 from pipeline.artefacts.camera import write_calibration
-from pipeline.artefacts.rollout import METADATA, TOPICS
+from pipeline.artefacts.rollout import TOPICS, write_summary
 from pipeline.artefacts.scene import load_scene, scene_name, success_radius
 from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
@@ -536,10 +536,8 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
         }
         # Wall-clock times stay out of the artefact (deterministic outputs); they go to the log.
         control_ms = float(np.mean([r.control_ms for r in ran])) if ran else 0.0
-        w.write("/rollout/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=summary), 0)
-        w.add_metadata(METADATA, {"env": env_name, "method": method, "success_radius_m": radius,
-                                          "success_rule": cfg.success_rule,
-                                          "metres_per_unit": vnm.metres_per_unit, **summary})
+        write_summary(w, summary, {"env": env_name, "method": method, "success_radius_m": radius,
+                                   "success_rule": cfg.success_rule, "metres_per_unit": vnm.metres_per_unit})
     ctx.log(f"{env_name}/{method}: SR {summary['success_rate']:.2f}, SPL {summary['spl']:.2f} over "
             f"{len(results)} episodes, control step (VNM + MPPI) {control_ms:.0f} ms")
     if recovery is not None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
-from pipeline.artefacts.scene import FILES, TOPICS
+from pipeline.artefacts.scene import TOPICS, write_scene
 from pipeline.config import check_range
 from pipeline.core.stage import StageContext, stage
 from pipeline.errors import ConfigError
@@ -82,13 +82,7 @@ def scene_stage(ctx: StageContext, cfg: SceneConfig) -> None:
                               sort_keys=True, separators=(",", ":")),
     )
     with ctx.writer() as w:
-        for p in paths:
-            assert p.name in FILES
-            media = {"ply": "application/x-ply", "png": "image/png", "json": "application/json"}[p.suffix[1:]]
-            w.add_sidecar(p.name, p, media)
-        w.write("/scene/info", info, 0)
-        w.write("/scene/occupancy", fx.grid_u8(grid.layers()["occupancy"], grid.origin, grid.resolution, 0,
-                                               "world"), 0)
+        write_scene(w, paths, info, grid.layers()["occupancy"], grid.origin, grid.resolution)
         if len(scene.triangles) <= MESH_SCENE_MAX_TRIANGLES:  # Foxglove's 3D panel: the mesh, cut below the ceiling
             w.write("/scene/mesh", fx.mesh_scene(scene.vertices, scene.triangles, 0, colors=scene.vertex_colors), 0)
         else:

@@ -10,12 +10,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.artefacts.camera import write_calibration
 from pipeline.artefacts.explore import is_log, read_explore
-from pipeline.artefacts.sfm import COLMAP_FILES, TOPICS
+from pipeline.artefacts.sfm import COLMAP_FILES, TOPICS, write_sfm
 from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
-from pipeline.io import messages as fx
 from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
 
@@ -100,15 +98,9 @@ def sfm_stage(ctx: StageContext, cfg: SfmStageConfig) -> None:
         ctx.record_timing(name, sec)
     cam = model.camera
     with ctx.writer() as w:
-        for f in COLMAP_FILES:
-            w.add_sidecar(f"colmap/{f}", ctx.out_dir / "colmap" / f)
-        w.write("/sfm/stats", stats, 0)
-        K = _camera_K(cam.model, cam.params)
-        write_calibration(w, K, cam.width, cam.height)
-        for name in sorted(model.poses, key=lambda n: idx[n]):
-            t = int(t_ns[idx[name]])
-            w.write("/sfm/poses", fx.pose_in_frame(model.poses[name], t, "sfm"), t)
-        w.write("/sfm/points", fx.point_cloud(model.points_xyz, model.points_rgb, 0, "sfm"), 0)
+        write_sfm(w, ctx.out_dir / "colmap", stats, _camera_K(cam.model, cam.params), cam.width, cam.height,
+                  [(int(t_ns[idx[n]]), model.poses[n]) for n in sorted(model.poses, key=lambda n: idx[n])],
+                  model.points_xyz, model.points_rgb)
     ctx.log(f"registered {st.num_registered}/{st.num_images}, {st.num_points} points, "
             f"{st.mean_reprojection_error_px:.2f} px; vs {reference}: ATE {ev.ate_rmse_m * 100:.1f} cm, "
             f"rot {ev.rot_err_mean_deg:.2f} deg, odometry scale error {100 * scale_err:.1f} %")

@@ -8,15 +8,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from pipeline.artefacts.camera import write_calibration
 from pipeline.artefacts.explore import read_explore
 from pipeline.artefacts.sfm import read_sfm
-from pipeline.artefacts.splat import COMPACT, FRAME, METADATA, PLY, TOPICS
+from pipeline.artefacts.splat import COMPACT, PLY, TOPICS, write_splat
 from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError, InputError
 from pipeline.geometry import to_metric
-from pipeline.io import messages as fx
 from pipeline.io.images import resize_rgb
 from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
@@ -135,31 +133,16 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
         heldout_ssim=float(res.eval.get("ssim", float("nan"))), backend=tcfg.backend,
     )
     ctx.record_timing("train_s", res.elapsed_s)
+    curve = [{"step": row["step"], **{k: float(v) for k, v in row.items() if k not in ("step", *_WALL_CLOCK)
+                                       and not k.startswith("t_") and isinstance(v, (int, float))}}
+             for row in res.curve]
+    eval_curve = [{"step": row["step"], **{k: float(v) for k, v in row.items() if k not in ("step", *_WALL_CLOCK)}}
+                  for row in res.eval_curve]
+    heldout = [(int(times[i]), res.renders[j], images[i]) for j, i in enumerate(res.test_indices)]
     with ctx.writer() as w:
-        info.ply_sha256 = w.add_sidecar(PLY, ply, "application/x-ply")
-        w.add_sidecar(COMPACT, gsc, "application/x-gsplatvnm-compact")
-        w.write("/splat/info", info, 0)
-        write_calibration(w, K, W, H)
-        for t, T in zip(times, T_metric, strict=True):
-            w.write("/splat/cameras", fx.pose_in_frame(T, t, FRAME), t)
-        for row in res.curve:
-            step = int(row["step"])
-            vals = {k: float(v) for k, v in row.items() if k not in ("step", *_WALL_CLOCK) and
-                    not k.startswith("t_") and isinstance(v, (int, float))}
-            w.write("/splat/train", pb.Scalars(timestamp=timestamp(step), step=step, values=vals), step)
-        for row in res.eval_curve:
-            step = int(row["step"])
-            vals = {k: float(v) for k, v in row.items() if k not in ("step", *_WALL_CLOCK)}
-            w.write("/splat/eval", pb.Scalars(timestamp=timestamp(step), step=step, values=vals), step)
-        for j, i in enumerate(res.test_indices):
-            t = int(times[i])
-            w.write("/splat/heldout/render", fx.compressed_image(fx.encode_png(res.renders[j]), "png", t,
-                                                                 f"heldout/{j}"), t)
-            w.write("/splat/heldout/truth", fx.compressed_image(fx.encode_png(images[i]), "png", t,
-                                                                f"heldout/{j}"), t)
-        w.add_metadata(METADATA, {"frame": FRAME, "train_config": dataclasses.asdict(tcfg),
-                                           "heldout": {k: v for k, v in res.eval.items()
-                                                       if isinstance(v, (int, float, str))}})
+        write_splat(w, ply, gsc, info, K, W, H, list(zip(times, T_metric, strict=True)), curve, eval_curve, heldout,
+                    {"train_config": dataclasses.asdict(tcfg),
+                     "heldout": {k: v for k, v in res.eval.items() if isinstance(v, (int, float, str))}})
     ctx.log(f"{res.model.num_gaussians} Gaussians, held-out PSNR {info.heldout_psnr:.2f} dB SSIM "
             f"{info.heldout_ssim:.3f} perceptual {res.eval.get('perceptual', float('nan')):.3f}, "
             f"{res.elapsed_s:.0f} s, PLY {rep.ply_bytes / 1e6:.1f} MB")

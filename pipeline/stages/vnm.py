@@ -18,14 +18,11 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from pipeline.artefacts.vnm import CHECKPOINT_SIDECAR, TOPICS, load_vnm
-from pipeline.artefacts.vnm import METADATA as VNM_METADATA
+from pipeline.artefacts.vnm import CHECKPOINT_SIDECAR, TOPICS, load_vnm, write_vnm
 from pipeline.config import FIXED, check_range
 from pipeline.core.hashing import sha256_file
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError, InputError, PipelineError
-from pipeline.io.mcap_io import timestamp
-from pipeline.io.schemas import pb
 
 if TYPE_CHECKING:
     from pipeline.vnm.model import NoMaD
@@ -385,15 +382,8 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
             "train_steps": float(len(curve)),
             **{f"final_{k}": v for k, v in final.items()}}
     with ctx.writer() as w:
-        w.add_sidecar(CHECKPOINT_SIDECAR, ckpt, "application/x-pytorch")
-        w.write("/vnm/info", pb.Scalars(timestamp=timestamp(0), step=len(curve), values=info), 0)
-        for row in curve:
-            t = row.step * 1_000_000
-            w.write("/vnm/train", pb.Scalars(timestamp=timestamp(t), step=row.step,
-                                             values={"loss": row.loss, "dist_loss": row.dist_loss,
-                                                     "diffusion_loss": row.diffusion_loss, "lr": row.lr}), t)
-        w.add_metadata(VNM_METADATA, {"model_config": model.config.to_dict(), "metres_per_unit": mpu,
-                                      "provenance": prov, "final_loss": final})
+        write_vnm(w, ckpt, info, curve, {"model_config": model.config.to_dict(), "metres_per_unit": mpu,
+                                         "provenance": prov, "final_loss": final})
     ctx.log(f"{'trained' if cfg.trains else 'loaded'} NoMaD in {time.time() - t0:.0f} s "
             f"({int(info['num_parameters'])} parameters), {mpu} m/unit"
             + (f", final loss {final['loss']:.4f}" if final else ""))

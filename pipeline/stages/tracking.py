@@ -24,10 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.artefacts.tracking import METADATA, TOPICS
+from pipeline.artefacts.tracking import EPISODES_CSV, REPORT, TOPICS, write_tracking
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
-from pipeline.io.mcap_io import timestamp
 from pipeline.io.schemas import pb
 
 END_CLASSES = ("reached", "stopped early", "max_steps", "no targets")
@@ -208,7 +207,7 @@ def tracking_stage(ctx: StageContext, cfg: TrackingConfig) -> None:
     summary = summarize(rows)
     md = report_markdown(rows, f"Tracking benchmark ({cfg.method} targets, {cfg.trials} episodes per env, "
                                f"max {cfg.max_steps} steps)")
-    md_path, csv_path = ctx.path("report.md"), ctx.path("episodes.csv")
+    md_path, csv_path = ctx.path(REPORT), ctx.path(EPISODES_CSV)
     md_path.write_text(md, encoding="utf-8")
     fields = ("env", "episode", "success", "spl", "end", "steps", "geodesic_m", "final_distance_m",
               "node_within_one", "median_path_distance_m")
@@ -218,16 +217,11 @@ def tracking_stage(ctx: StageContext, cfg: TrackingConfig) -> None:
         for row in rows:
             wr.writerow([getattr(row, k) if not isinstance(getattr(row, k), float) else f"{getattr(row, k):.4f}"
                          for k in fields])
+    per_episode = [{"episode": float(row.episode), "success": float(row.success), "spl": row.spl,
+                    "end": float(END_CLASSES.index(row.end)), "steps": float(row.steps),
+                    "node_within_one": row.node_within_one, "median_path_distance_m": row.median_path_distance_m}
+                   for row in rows]
     with ctx.writer() as w:
-        w.write("/tracking/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=summary), 0)
-        for i, row in enumerate(rows):
-            w.write("/tracking/episodes", pb.Scalars(timestamp=timestamp(i), step=i, values={
-                "episode": float(row.episode), "success": float(row.success), "spl": row.spl,
-                "end": float(END_CLASSES.index(row.end)), "steps": float(row.steps),
-                "node_within_one": row.node_within_one,
-                "median_path_distance_m": row.median_path_distance_m}), i)
-        w.add_sidecar("report.md", md_path, "text/markdown")
-        w.add_sidecar("episodes.csv", csv_path, "text/csv")
-        w.add_metadata(METADATA, {"envs": [row.env for row in rows], "method": cfg.method,
-                                           "end_classes": list(END_CLASSES)})
+        write_tracking(w, summary, per_episode, md_path, csv_path,
+                       {"envs": [row.env for row in rows], "method": cfg.method, "end_classes": list(END_CLASSES)})
     ctx.log("\n" + md)

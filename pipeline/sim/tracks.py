@@ -176,7 +176,7 @@ class NoisyExpert:
         return v * max(0.0, 1.0 + c.noise_v * float(self.rng.standard_normal())), w + self._w_off
 
 
-def _reference(grid: OccupancyGrid, start: tuple[float, float, float], goal: tuple[float, float, float],
+def reference_path(grid: OccupancyGrid, start: tuple[float, float, float], goal: tuple[float, float, float],
                spacing: float) -> tuple[F64, F64]:
     """(dense path (N, 2), target poses (M, 3)): the oracle's targets along the smooth shortest path, then the
     goal pose with its own heading (the goal image)."""
@@ -284,7 +284,7 @@ def tracking_drives(
     while total < cfg.num_frames:
         specs = sample_episodes(grid, 1, cfg.min_geodesic, int(rng.integers(2**31)), max_geodesic=cfg.max_geodesic)
         start, goal = specs[0].start, specs[0].goal
-        path, targets = _reference(grid, start, goal, cfg.spacing)
+        path, targets = reference_path(grid, start, goal, cfg.spacing)
         off = rng.normal(0.0, cfg.start_offset_m, size=2)
         if grid.is_free(start[0] + off[0], start[1] + off[1]):
             start = (start[0] + float(off[0]), start[1] + float(off[1]), start[2])

@@ -20,7 +20,7 @@ from pipeline.core.stage import load_stages
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
 from pipeline.stages.tracking import distance_to_polyline, end_class
-from tests.conftest import show_manifest
+from tests.conftest import load_tool, show_manifest
 
 TRACK = ["-p", "vnm.checkpoint=none", "-p", "vnm.data=track", "-p", "vnm.num_scenes=1", "-p", "vnm.traj_len=24",
          "-p", "vnm.data_width=48", "-p", "vnm.data_height=27", "-p", "vnm.train.steps=3",
@@ -112,6 +112,12 @@ def test_tracking_benchmark_reports_sr_ends_and_node_accuracy(tmp_path: Path,
     assert 0.0 <= s["node_within_one"] <= 1.0 and s["median_path_distance_m"] >= 0.0
     assert "| val-0 | 2 |" in report and "| all | 2 |" in report
     assert {row["end"] for row in rows} <= {"reached", "stopped early", "max_steps", "no targets"}
+    # tools/action_error.py labels the visited states of those rollouts with the expert
+    capsys.readouterr()
+    assert load_tool("action_error").main([man["artefact"], "--stride", "1"]) == 0
+    table = capsys.readouterr().out
+    n_all = int(next(line for line in table.splitlines() if line.startswith("| all |")).split("|")[2])
+    assert 1 <= n_all <= 2 * 6
 
 
 def test_tracking_diagnostics() -> None:

@@ -104,13 +104,15 @@ def splat_camera(reader: McapReader, backend: str = "auto", scale: float = 1.0,
     return SplatCamera(rig=CameraRig.from_training_cameras(T), K=K, width=W, height=H, backend=backend)
 
 
-def pose_searcher(reader: McapReader, explore: Any, cfg: Any, coarse: bool = True) -> Any:
+def pose_searcher(reader: McapReader, explore: Any, cfg: Any, coarse: bool = True, model: Any = None) -> Any:
     """The :class:`~pipeline.nav.searcher.PoseSearcher` of the localize settings ``cfg`` over an open splat
     artefact and the :class:`~pipeline.artefacts.explore.ExploreDB` it was trained on (the DB images of the
-    splat's training cameras, matched by timestamp, seed the retrieval)."""
+    splat's training cameras, matched by timestamp, seed the retrieval). ``model``: the artefact's splat when the
+    caller has already loaded it (else it is read here)."""
     from pipeline.nav import searcher
 
-    model = load_splat(reader)
+    if model is None:
+        model = load_splat(reader)
     cam = splat_camera(reader, cfg.backend, cfg.render_scale)
     coarse_cam = splat_camera(reader, cfg.backend, cfg.coarse_scale)
     t_db, T_db = splat_cameras(reader)

@@ -69,11 +69,10 @@ def read_info(reader: McapReader) -> TargetsInfo:
     Raises:
         InputError: the metadata record is missing or malformed.
     """
-    meta = reader.metadata().get(METADATA)
+    meta = reader.metadata().get(METADATA) or {}
     try:
-        assert meta is not None
         return TargetsInfo(method=meta["method"], storage_bytes=int(json.loads(meta["storage_bytes"])))
-    except (AssertionError, KeyError, ValueError, TypeError):
+    except (KeyError, ValueError, TypeError):
         raise InputError(f"{reader.path}: metadata record {METADATA!r} (method, storage_bytes) is missing or "
                          "malformed") from None
 

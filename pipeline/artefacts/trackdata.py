@@ -6,8 +6,9 @@ Topic ``/trackdata/summary`` (Scalars: frames, episodes, targets); the arrays as
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Any
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,7 +48,7 @@ class TrackData:
 ARRAYS = tuple(f.name for f in fields(TrackData))
 
 
-def write_tracks(ctx_path: Any, w: McapWriter, data: TrackData) -> None:
+def write_tracks(ctx_path: Callable[[str], Path], w: McapWriter, data: TrackData) -> None:
     """Save each array as ``<name>.npy`` (``ctx_path(rel)`` gives the file's path in the output folder) and add it
     as a sidecar."""
     for name in ARRAYS:

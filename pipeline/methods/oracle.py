@@ -30,19 +30,17 @@ def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_
 
     scene = load_scene(ctx.input("scene"))
     renderer = Renderer(scene, cfg.camera())
-    shortest_path_targets(ctx, cfg, w, episodes, goal_images, advance, scene,
+    shortest_path_targets(cfg, w, episodes, goal_images, advance, scene,
                           lambda poses: [renderer.render_pose(float(x), float(y), float(a)).rgb for x, y, a in poses])
     return 0
 
 
-def shortest_path_targets(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any],
-                          goal_images: dict[int, Any], advance: Callable[[], None], scene: Any,
-                          render_poses: RenderFn) -> None:
+def shortest_path_targets(cfg: Any, w: McapWriter, episodes: list[Any], goal_images: dict[int, Any],
+                          advance: Callable[[], None], scene: Any, render_poses: RenderFn) -> None:
     """Targets ``cfg.spacing`` apart along each episode's smooth ground-truth shortest path (world frame), rendered
     by ``render_poses``, then the goal image."""
     from pipeline.nav.astar import resample_path
 
-    del ctx
     grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
     for ep in episodes:
         path = grid.shortest_path((ep.start.x, ep.start.y), (ep.goal.x, ep.goal.y), smooth=True)

@@ -40,5 +40,5 @@ def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_
                       for x, y, a in poses]).reshape(-1, 3)
         return cam.render(model, q)
 
-    shortest_path_targets(ctx, cfg, w, episodes, goal_images, advance, load_scene(ctx.input("scene")), render)
+    shortest_path_targets(cfg, w, episodes, goal_images, advance, load_scene(ctx.input("scene")), render)
     return storage

@@ -54,8 +54,6 @@ class PoseSearcher:
     def search(self, rgb: NDArray[np.uint8], seed: int | None = None) -> Any:
         """The :class:`pipeline.nav.posesearch.PoseEstimate` (splat frame) of one (H, W, 3) image, searched
         with the localize settings (``seed`` replaces their sampler seed)."""
-        from dataclasses import replace
-
         from pipeline.nav.posesearch import search_pose
 
         target = resize_rgb(rgb, self.cam.width, self.cam.height)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.artefacts.evaluate import TOPICS, write_cell
-from pipeline.artefacts.rollout import read_outcomes
+from pipeline.artefacts.rollout import read_outcomes, success_radius_of
 from pipeline.artefacts.scene import scene_name
 from pipeline.artefacts.targets import final_nodes, read_info
 from pipeline.core.stage import Dep, StageContext, stage
@@ -46,13 +46,16 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
     with ctx.open_input("scene") as r:
         env = scene_name(r)
     db_size = int(ctx.input("explore").manifest["components"]["config"]["db_size"])
+    pe: dict[int, bool] = {}
     with ctx.open_input("targets") as r:
         info = read_info(r)  # the method, and the bytes of the map it needs at run time (the paper's Table II)
         final = final_nodes(r)  # the final target node's world pose, per episode with targets
+        for m in r.read_all("/targets/localization", pb.PoseEstimate):  # where it believed start and goal were
+            pe[m.episode] = pe.get(m.episode, True) and m.pe_success
     method = info.method
     with ctx.open_input("rollout") as r:
         outcomes = read_outcomes(r)
-        radius = float(r.first("/rollout/summary", pb.Scalars).values["success_radius_m"])
+        radius = success_radius_of(r)
         followed: dict[int, bool] = {}
         driven: dict[int, list[pb.Pose2D]] = {}
         steps = r.read_all("/rollout/steps", pb.RolloutStep) if "/rollout/steps" in r.topics else []
@@ -63,10 +66,6 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
                 followed[m.episode] = math.hypot(m.pose_gt.x - fx_, m.pose_gt.y - fy_) <= radius
     with ctx.open_input("episodes") as r:
         episodes = {int(e.index): e for e in r.read_all("/episodes", pb.Episode)}
-    pe: dict[int, bool] = {}
-    with ctx.open_input("targets") as r:  # where the method believed start and goal were
-        for m in r.read_all("/targets/localization", pb.PoseEstimate):
-            pe[m.episode] = pe.get(m.episode, True) and m.pe_success
     storage = info.storage_bytes
     rows = [pb.EvaluationRow(
         timestamp=timestamp(o.episode * 1_000_000_000), env=env, db_size=db_size, method=method,

@@ -470,8 +470,8 @@ def _recovery(ctx: StageContext, cfg: RolloutConfig, targets: Mapping[int, Targe
     with ctx.open_input("localize") as r:
         est = read_estimates(r)
     with ctx.open_input("splat") as r:
-        searcher = pose_searcher(r, ex, lcfg)
         model = load_splat(r)
+        searcher = pose_searcher(r, ex, lcfg, model=model)
         _, T_db = splat_cameras(r)
         cam = splat_camera(r, width=cfg.width)  # the targets stage's camera (the robot's resolution)
     with ctx.open_input("sfm") as r:

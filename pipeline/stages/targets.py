@@ -21,7 +21,7 @@ from pipeline.artefacts import episodes as episodes_art
 from pipeline.artefacts.targets import TOPICS, TargetsInfo, write_info
 from pipeline.config import FIXED, check_range
 from pipeline.core.stage import Dep, StageContext, stage
-from pipeline.methods import get_method, method_names
+from pipeline.methods import get_method
 from pipeline.stages.common import GRID_RESOLUTION, ROBOT_RADIUS, CameraFields
 
 if TYPE_CHECKING:
@@ -61,8 +61,7 @@ class TargetsConfig(CameraFields):
 
     def __post_init__(self) -> None:
         check_range("targets", "spacing", self.spacing, 0.05, 5.0)
-        if self.method not in method_names():
-            get_method(self.method)  # raises, naming the known methods
+        get_method(self.method)  # raises, naming the known methods
 
 
 def _deps(cfg: TargetsConfig) -> dict[str, Dep]:

@@ -50,7 +50,7 @@ def test_a_plugin_method_runs_through_targets(tmp_path: Path, capsys: pytest.Cap
             def render(poses):
                 return [renderer.render_pose(*map(float, p)).rgb for p in poses[::-1]]
 
-            oracle.shortest_path_targets(ctx, cfg, w, episodes, goal_images, advance, scene, render)
+            oracle.shortest_path_targets(cfg, w, episodes, goal_images, advance, scene, render)
             return 7
     '''))
     monkeypatch.syspath_prepend(str(tmp_path))

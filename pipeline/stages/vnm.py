@@ -52,7 +52,8 @@ def _train() -> TrainConfig:
 class VnmStageConfig:
     """Args:
     model: lite (frozen ImageNet Lite0 trunk + trainable heads, 112x64; the CPU default), lite-fine (the
-        same trunk cut after block 4: 40x8x14 features, twice the spatial resolution), small (all trainable,
+        same trunk cut after block 4: 40x8x14 features, twice the spatial resolution), lite-corr (lite whose goal
+        token also reads the current frame's and the goal's feature correlation volume), small (all trainable,
         64x64) or full (published nomad.yaml, 96x96).
     data: goals (goal drives: shortest-path drives from random poses to random goals, where the goal decides
         the motion), explore (frontier exploration runs, as the image DBs) or track (tracking drives, the
@@ -98,7 +99,7 @@ class VnmStageConfig:
         bare state dict, 0.125 (sim full speed x 0.5 s) when trained here.
     """
 
-    model: Literal["lite", "lite-fine", "small", "full"] = "lite"
+    model: Literal["lite", "lite-fine", "lite-corr", "small", "full"] = "lite"
     data: Literal["goals", "explore", "track"] = "goals"
     num_scenes: int = 6
     traj_len: int = 300
@@ -228,7 +229,7 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
 def _model_config(name: str) -> Any:
     from pipeline.vnm.model import NomadConfig
 
-    return {"lite": NomadConfig.lite, "lite-fine": NomadConfig.lite_fine,
+    return {"lite": NomadConfig.lite, "lite-fine": NomadConfig.lite_fine, "lite-corr": NomadConfig.lite_corr,
             "small": NomadConfig.small}.get(name, NomadConfig)()
 
 

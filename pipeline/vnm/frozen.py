@@ -112,3 +112,45 @@ class GoalTokenHead(nn.Module):
         x = self.act(self.reduce(self.act(self.fuse(torch.cat([f_obs, f_goal], dim=1)))))
         out: torch.Tensor = self.proj(x.flatten(1))
         return out
+
+
+class CorrTokenHead(nn.Module):
+    """Current-frame and goal features -> (N, D) token through their correlation volume.
+
+    For every cell of the current frame's feature map, the cosine similarity of its feature vector to the goal's
+    at shifts of up to ``max_dx`` cells sideways and ``max_dy`` cells up or down (zero padding): where in the
+    current view the goal's content sits, which is the bearing (and, through the spread, the distance) of the
+    goal view. A 1x1 conv reduces the (2 max_dy + 1)(2 max_dx + 1) similarities per cell, then a linear map.
+
+    Args:
+        feature_shape: (C, h, w) trunk features.
+        dim: token size.
+        max_dx: sideways shifts (default: half the feature map's width, so every column meets every column).
+        max_dy: vertical shifts.
+        mid: channels after the 1x1 conv.
+    """
+
+    def __init__(self, feature_shape: tuple[int, int, int], dim: int, max_dx: int | None = None, max_dy: int = 1,
+                 mid: int = 16) -> None:
+        super().__init__()
+        _c, h, w = feature_shape
+        self.max_dx = w // 2 if max_dx is None else max_dx
+        self.max_dy = min(max_dy, h - 1)
+        k = (2 * self.max_dy + 1) * (2 * self.max_dx + 1)
+        self.reduce = nn.Conv2d(k, mid, 1)
+        self.act = nn.GELU()
+        self.proj = nn.Linear(mid * h * w, dim)
+
+    def volume(self, f_obs: torch.Tensor, f_goal: torch.Tensor) -> torch.Tensor:
+        """(N, C, h, w) x 2 -> (N, K, h, w) cosine similarities, K = shifts (row-major over (dy, dx))."""
+        h, w = f_obs.shape[-2:]
+        a = nn.functional.normalize(f_obs, dim=1)
+        b = nn.functional.pad(nn.functional.normalize(f_goal, dim=1),
+                              (self.max_dx, self.max_dx, self.max_dy, self.max_dy))
+        return torch.stack([(a * b[:, :, i:i + h, j:j + w]).sum(1)
+                            for i in range(2 * self.max_dy + 1) for j in range(2 * self.max_dx + 1)], 1)
+
+    def forward(self, f_obs: torch.Tensor, f_goal: torch.Tensor) -> torch.Tensor:
+        """(N, C, h, w) x 2 -> (N, D)."""
+        out: torch.Tensor = self.proj(self.act(self.reduce(self.volume(f_obs, f_goal))).flatten(1))
+        return out

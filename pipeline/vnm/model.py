@@ -19,7 +19,7 @@ from torch import nn
 
 from pipeline.vnm.efficientnet import EfficientNet
 from pipeline.vnm.errors import CheckpointError, InputShapeError, VnmConfigError
-from pipeline.vnm.frozen import FrozenLite0Trunk, GoalTokenHead, ObsTokenHead
+from pipeline.vnm.frozen import CorrTokenHead, FrozenLite0Trunk, GoalTokenHead, ObsTokenHead
 from pipeline.vnm.unet1d import ConditionalUnet1D
 
 ENCODERS = ("efficientnet", "lite0-frozen")
@@ -52,6 +52,8 @@ class NomadConfig:
             ``"lite0-frozen"`` (our CPU configuration: a frozen ImageNet EfficientNet-Lite0 trunk, cut after
             block ``feature_block``, with small trainable token heads; see :class:`FrozenLite0Trunk`).
         feature_block: last Lite0 block of the frozen trunk (``encoder="lite0-frozen"``).
+        goal_corr: frozen encoder only: the goal token also sums a correlation volume of the current frame's and
+            the goal's features (:class:`~pipeline.vnm.frozen.CorrTokenHead`, keys ``goal_corr_encoder.*``).
     """
 
     context_size: int = 3
@@ -74,6 +76,7 @@ class NomadConfig:
     num_diffusion_iters: int = 10
     encoder: str = "efficientnet"
     feature_block: int = 10
+    goal_corr: bool = False
 
     def __post_init__(self) -> None:
         """Validate field values.
@@ -99,6 +102,8 @@ class NomadConfig:
             raise VnmConfigError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
         if not 0 <= self.feature_block <= 15:
             raise VnmConfigError(f"feature_block must be in [0, 15], got {self.feature_block}")
+        if self.goal_corr and self.encoder != "lite0-frozen":
+            raise VnmConfigError("goal_corr needs encoder='lite0-frozen'")
 
     @staticmethod
     def small() -> NomadConfig:
@@ -133,6 +138,13 @@ class NomadConfig:
         """:meth:`lite` cut after block 4 instead of 10: 40x8x14 trunk features (twice the spatial resolution,
         each cell ~9 deg of the 120 deg view instead of ~17 deg) for finer waypoints, at the same token size."""
         return replace(NomadConfig.lite(), feature_block=4)
+
+    @staticmethod
+    def lite_corr() -> NomadConfig:
+        """:meth:`lite` whose goal token also reads the correlation volume of the current frame's and the goal's
+        features (where the goal's content sits in the view): a goal encoder that generalises across scenes
+        (``tools/probe_encoder.py``)."""
+        return replace(NomadConfig.lite(), goal_corr=True)
 
     @property
     def frozen_features(self) -> bool:
@@ -199,6 +211,8 @@ class NoMaDViNT(nn.Module):
             self.feature_shape = self.trunk.feature_shape
             self.obs_encoder: Any = ObsTokenHead(self.feature_shape, cfg.encoding_size)
             self.goal_encoder: Any = GoalTokenHead(self.feature_shape, cfg.encoding_size)
+            self.goal_corr_encoder: CorrTokenHead | None = (
+                CorrTokenHead(self.feature_shape, cfg.encoding_size) if cfg.goal_corr else None)
         else:
             enc_kw = dict(
                 width_coefficient=cfg.enc_width_coefficient,
@@ -291,7 +305,10 @@ class NoMaDViNT(nn.Module):
         """
         if self.frozen:
             per = goal_img.shape[1]
-            tok: torch.Tensor = self.goal_encoder(self.features(obs_img[:, -per:]), self.features(goal_img))
+            f_obs, f_goal = self.features(obs_img[:, -per:]), self.features(goal_img)
+            tok: torch.Tensor = self.goal_encoder(f_obs, f_goal)
+            if self.goal_corr_encoder is not None:
+                tok = tok + self.goal_corr_encoder(f_obs, f_goal)
             return tok.unsqueeze(1)
         obsgoal = torch.cat([obs_img[:, -3:], goal_img], dim=1)
         return self.compress_goal_enc(self.goal_encoder.pooled_features(obsgoal)).unsqueeze(1)

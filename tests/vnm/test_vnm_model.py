@@ -233,7 +233,8 @@ def test_pickled_module_checkpoint_needs_opt_in(tiny_config, tmp_path: Path) -> 
     assert all(torch.equal(sd0[k], sd1[k]) for k in sd0)
 
 
-@pytest.mark.parametrize(("make", "shape"), [(NomadConfig.lite, (112, 4, 7)), (NomadConfig.lite_fine, (40, 8, 14))])
+@pytest.mark.parametrize(("make", "shape"), [(NomadConfig.lite, (112, 4, 7)), (NomadConfig.lite_fine, (40, 8, 14)),
+                                            (NomadConfig.lite_corr, (112, 4, 7))])
 def test_lite_config_accepts_images_or_cached_features(
     tmp_path: Path, make: Callable[[], NomadConfig], shape: tuple[int, int, int]
 ) -> None:
@@ -280,3 +281,36 @@ def test_seeded_lite_init_does_not_depend_on_the_process_history() -> None:
     finally:
         frozen._TRUNKS.update(saved)
     assert all(torch.equal(first[k], again[k]) for k in first)
+
+
+def test_correlation_volume_finds_the_goal_s_shift() -> None:
+    """A goal whose features are the current frame's moved k cells sideways peaks at shift k in every cell that
+    sees it; the head's token depends on the goal."""
+    from pipeline.vnm.frozen import CorrTokenHead
+
+    head = CorrTokenHead((8, 4, 7), 16)
+    assert (head.max_dx, head.max_dy) == (3, 1)
+    g = torch.Generator().manual_seed(0)
+    f = torch.randn(2, 8, 4, 7, generator=g)
+    for k in (-2, 0, 1, 3):
+        goal = torch.zeros_like(f)
+        if k >= 0:
+            goal[..., k:] = f[..., : 7 - k]
+        else:
+            goal[..., :k] = f[..., -k:]
+        vol = head.volume(f, goal)  # (2, 3 * 7, 4, 7): row-major over (dy, dx)
+        assert vol.shape == (2, 21, 4, 7)
+        cols = range(max(0, -k), min(7, 7 - k))  # cells whose match lies inside the goal map
+        best = vol.argmax(1)[..., list(cols)]
+        assert bool((best == 1 * 7 + 3 + k).all()), k  # dy = 0, dx = k
+        assert torch.allclose(vol[:, 7 + 3 + k][..., list(cols)], torch.ones(2, 4, len(cols)), atol=1e-5)
+    assert not torch.allclose(head(f, f), head(f, torch.roll(f, 1, -1)))
+
+
+def test_goal_corr_needs_the_frozen_encoder() -> None:
+    with pytest.raises(VnmConfigError, match="goal_corr"):
+        NomadConfig(goal_corr=True)
+    m = build_model_seeded(NomadConfig.lite_corr(), 0)
+    assert any(k.startswith("vision_encoder.goal_corr_encoder.") for k in m.state_dict())
+    assert not any(k.startswith("vision_encoder.goal_corr_encoder.")
+                   for k in build_model_seeded(NomadConfig.lite(), 0).state_dict())

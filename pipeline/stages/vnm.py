@@ -69,7 +69,8 @@ class VnmStageConfig:
         head only on goal-conditioned samples; published: all samples, so half of them carry labels the masked
         goal cannot explain), ``goal_mask_prob``, ``negative_prob`` (negative goals with data=track),
         ``degraded_prob`` (goals shown as a splat-like degraded copy with data=track: robustness to
-        GSplatVNM's rendered targets)... Set by the stage: ``model`` (from ``model``), ``seed`` (``seed`` +
+        GSplatVNM's rendered targets), ``flip_prob`` (samples shown mirrored with data=track: left-right
+        flipped images, lateral waypoints negated)... Set by the stage: ``model`` (from ``model``), ``seed`` (``seed`` +
         the DAgger round) and the model's sizes in ``data``.
     track_start_offset_m, track_noise_w, track_burst_prob: the expert drives' disturbances with data=track
         (``trackdata.tracks.start_offset_m``, ``noise_w``, ``burst_prob``): larger values put more training states
@@ -137,6 +138,7 @@ class VnmStageConfig:
         check_range("vnm", "train.goal_mask_prob", t.goal_mask_prob, 0.0, 1.0)
         check_range("vnm", "train.negative_prob", t.negative_prob, 0.0, 1.0)
         check_range("vnm", "train.degraded_prob", t.degraded_prob, 0.0, 1.0)
+        check_range("vnm", "train.flip_prob", t.flip_prob, 0.0, 1.0)
         check_range("vnm", "track_start_offset_m", self.track_start_offset_m, 0.0, 10.0)
         check_range("vnm", "track_noise_w", self.track_noise_w, 0.0, 10.0)
         check_range("vnm", "track_burst_prob", self.track_burst_prob, 0.0, 1.0)

@@ -433,12 +433,17 @@ class TrackDataset:
     With ``degraded_prob`` > 0 a goal is, that often, a splat-like degraded copy of the target view
     (:func:`pipeline.vnm.images.degrade_like_splat`, one fixed copy per target, seeded by ``seed``).
 
+    With ``flip_prob`` > 0 a sample is, that often, shown in the mirrored world: context and goal flipped left to
+    right and the waypoints' lateral coordinate negated (the temporal distance is unchanged). A scene and its
+    mirror image are different scenes to the encoder, so this doubles the scenes it learns from.
+
     Args:
         tracks: the drives.
         cfg: sampling parameters (context size, horizon, image size, max_dist_cat).
         negative_prob: share of negatives.
         degraded_prob: share of goals shown as their degraded copy.
         seed: seed of the degradations.
+        flip_prob: share of samples shown mirrored.
     """
 
     tracks: list[TrackSequence]
@@ -446,6 +451,7 @@ class TrackDataset:
     negative_prob: float = 0.1
     degraded_prob: float = 0.0
     seed: int = 0
+    flip_prob: float = 0.0
 
     def __post_init__(self) -> None:
         """Resize the frames and targets and index the states.
@@ -465,12 +471,21 @@ class TrackDataset:
                               for t in self.tracks]
         self.index = [(ti, t) for ti, tr in enumerate(self.tracks) for t in range(tr.frames.shape[0])]
         self._features = False
+        # Mirrored copies (uint8 images flipped along their width), built only when they are drawn.
+        self._mirror: tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]] | None = None
+        if self.flip_prob > 0:
+            self._mirror = tuple([x.flip(-1) for x in xs]  # type: ignore[assignment]
+                                 for xs in (self._frames, self._targets, self._degraded))
 
     def use_features(self, extract: Callable[[torch.Tensor], torch.Tensor], chunk: int = 256) -> None:
-        """Replace frames and targets by frozen-trunk features (each image encoded once)."""
+        """Replace frames and targets (and their mirror images) by frozen-trunk features (each image encoded
+        once)."""
         self._frames = [encode_features(extract, f, chunk) for f in self._frames]
         self._targets = [encode_features(extract, g, chunk) for g in self._targets]
         self._degraded = [encode_features(extract, g, chunk) for g in self._degraded]
+        if self._mirror is not None:
+            self._mirror = tuple([encode_features(extract, x, chunk) for x in xs]  # type: ignore[assignment]
+                                 for xs in self._mirror)
         self._features = True
 
     def __len__(self) -> int:
@@ -484,14 +499,20 @@ class TrackDataset:
         c = self.cfg
         ti, t = self.index[i]
         tr = self.tracks[ti]
-        frames = self._frames[ti]
+        # The flip is drawn only when enabled, so flip_prob = 0 keeps every other draw (and artefact) as before.
+        flip = self._mirror is not None and rng.random() < self.flip_prob
+        all_frames, all_targets, all_degraded = (self._mirror if flip and self._mirror is not None
+                                                 else (self._frames, self._targets, self._degraded))
+        frames = all_frames[ti]
         ctx = [max(t - k * c.waypoint_spacing, 0) for k in range(c.context_size, -1, -1)]
         obs = frames[ctx].reshape(-1, *frames.shape[-2:])
         actions = tr.actions[t] / tr.metric_waypoint_spacing
+        if flip:
+            actions = actions * np.array([1.0, -1.0])
         if len(self.tracks) > 1 and rng.random() < self.negative_prob:
             tj = int(rng.integers(0, len(self.tracks) - 1))
             tj = tj + 1 if tj >= ti else tj
-            goal = self._targets[tj][int(rng.integers(0, self._targets[tj].shape[0]))]
+            goal = all_targets[tj][int(rng.integers(0, all_targets[tj].shape[0]))]
             return obs, goal, actions, float(c.max_dist_cat), 0.0, True
         steps = tr.target_steps[t]
         near = np.flatnonzero(steps <= c.max_dist_cat)
@@ -499,7 +520,7 @@ class TrackDataset:
         dist = float(min(steps[k], c.max_dist_cat))
         mask = 0.0 if tr.target_passed[t, k] else 1.0
         degraded = self._degraded and rng.random() < self.degraded_prob
-        goal = (self._degraded if degraded else self._targets)[ti][k]
+        goal = (all_degraded if degraded else all_targets)[ti][k]
         return obs, goal, actions, dist, mask, False
 
     def batch(self, indices: NDArray[np.int64], rng: np.random.Generator) -> Batch:

@@ -50,6 +50,7 @@ class TrainConfig:
             behaviour) trains the distance head on all samples.
         negative_prob: share of negative goals (another drive's target view) when training on tracking drives.
         degraded_prob: share of tracking-drive goals shown as a splat-like degraded copy.
+        flip_prob: share of tracking-drive samples shown mirrored (images flipped, lateral waypoints negated).
         ema_power: EMA warm-up power (published 0.75).
         ema_max_decay: EMA decay cap.
         seed: seed of every RNG.
@@ -67,6 +68,7 @@ class TrainConfig:
     mask_distance_loss: bool = False
     negative_prob: float = 0.1
     degraded_prob: float = 0.0
+    flip_prob: float = 0.0
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
     seed: int = 0
@@ -205,7 +207,7 @@ def make_dataset(data: list[Trajectory] | list[TrackSequence], cfg: TrainConfig)
     """
     if data and all(isinstance(d, TrackSequence) for d in data):
         return TrackDataset(list(data), cfg.dataset_config(), cfg.negative_prob,  # type: ignore[arg-type]
-                            cfg.degraded_prob, cfg.seed)
+                            cfg.degraded_prob, cfg.seed, cfg.flip_prob)
     if any(isinstance(d, TrackSequence) for d in data):
         raise DatasetError("training data mixes trajectories and tracking drives")
     return NomadDataset(list(data), cfg.dataset_config())  # type: ignore[arg-type]

@@ -243,3 +243,40 @@ def test_splat_like_degradation_and_degraded_goals() -> None:
         kinds["clean" if clean else "degraded"] += 1
         assert clean or any(torch.equal(goal, g) for g in ds._degraded[ti])
     assert kinds["clean"] > 25 and kinds["degraded"] > 25
+
+
+def test_mirrored_samples_flip_the_images_and_the_lateral_waypoints() -> None:
+    cfg = DatasetConfig(context_size=3, image_size=(24, 20))
+    tracks = [_track("a"), _track("b", seed=1)]
+    for tr in tracks:
+        tr.actions[..., 1] = 0.3 * tr.actions[..., 0]  # waypoints that veer left
+    plain = TrackDataset(tracks, cfg, negative_prob=0.0, flip_prob=0.0)
+    mixed = TrackDataset(tracks, cfg, negative_prob=0.0, flip_prob=0.5)
+    # flip_prob = 0 draws nothing extra: the samples are those of the default dataset.
+    a, b = plain.batch(np.arange(12), np.random.default_rng(4)), TrackDataset(tracks, cfg, negative_prob=0.0).batch(
+        np.arange(12), np.random.default_rng(4))
+    assert torch.equal(a.obs, b.obs) and torch.equal(a.goal, b.goal) and torch.equal(a.actions, b.actions)
+    rng = np.random.default_rng(0)
+    seen = {False: 0, True: 0}
+    for _ in range(100):
+        i = int(rng.integers(0, len(mixed)))
+        obs, goal, act, dist, mask, _neg = mixed.get(i, rng)
+        ti, t = mixed.index[i]
+        flipped = bool(act[-1, 1] < 0)
+        seen[flipped] += 1
+        assert act[:, 1] == pytest.approx((-0.3 if flipped else 0.3) * act[:, 0])
+        frames, targets = plain._frames[ti], plain._targets[ti]
+        want = frames[t].flip(-1) if flipped else frames[t]
+        assert torch.equal(obs[-3:], want), "the current frame, mirrored with its label"
+        assert any(torch.equal(goal, g.flip(-1) if flipped else g) for g in targets), "the goal mirrored with it"
+    assert seen[False] > 25 and seen[True] > 25
+    # Cached features: the mirror images are encoded too (features of the flipped frames, not flipped features).
+    def extract(x: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.avg_pool2d(x, 4)[:, :2] + x[:, :2, ::4, ::4]  # not flip-equivariant in general
+
+    mixed.use_features(extract)
+    assert mixed._mirror is not None
+    from pipeline.vnm.images import normalize_images
+
+    expect = extract(normalize_images(plain._frames[1].flip(-1)))
+    assert torch.allclose(mixed._mirror[0][1].float(), expect, atol=1e-2)

@@ -83,39 +83,15 @@ class TrackDataConfig(CameraFields):
                               "data never comes from validation or test envs")
 
 
+# DAgger's learner (driver=policy): the vnm artefact's loader and the driver, imported by name.
+POLICY_CODE = ("pipeline.artefacts.vnm", "pipeline.vnm.driver")
+
+
 def _deps(cfg: TrackDataConfig) -> dict[str, Dep]:
     deps = {"scene": Dep("scene", {"env": cfg.env})}
     if cfg.driver == "policy":
         deps["vnm"] = Dep("vnm")
     return deps
-
-
-class PolicyDriver:
-    """DAgger's driver: a NoMaD navigator following the episode's targets (the rollout stage's default loop
-    settings, :func:`pipeline.vnm.navigate.simulator_navigator`)."""
-
-    def __init__(self, vnm: Any, seed: int, max_frames: int) -> None:
-        self.vnm, self.seed, self.max_frames = vnm, seed, max_frames
-        self.nav: Any = None
-        self.episodes = 0
-        self.ticks = 0
-
-    def reset(self, episode: TrackEpisode) -> None:
-        from pipeline.vnm.navigate import Navigator, episode_navigator, simulator_navigator
-
-        cfg = episode_navigator(simulator_navigator(), self.vnm.metres_per_unit, self.seed, self.episodes)
-        self.nav = Navigator(self.vnm.model, episode.target_images, cfg)
-        self.episodes += 1
-        self.ticks = 0
-
-    def command(self, rgb: NDArray[np.uint8], pose: tuple[float, float, float],
-                expert: tuple[float, float]) -> tuple[float, float] | None:
-        del pose, expert
-        self.ticks += 1
-        out = self.nav.step(rgb)
-        if out.reached or self.ticks >= self.max_frames:
-            return None  # the learner stopped (or gave up): the episode ends here
-        return out.v, out.w
 
 
 def _save(ctx: StageContext, w: Any, episodes: list[TrackEpisode]) -> dict[str, float]:
@@ -145,10 +121,11 @@ def _save(ctx: StageContext, w: Any, episodes: list[TrackEpisode]) -> dict[str, 
 
 
 @stage("trackdata", config=TrackDataConfig, deps=_deps, topics=TOPICS,
-       code=("pipeline.sim",), libs=("numpy", "open3d", "torch"),
+       code=("pipeline.sim",), code_for=lambda cfg: POLICY_CODE if cfg.driver == "policy" else (),
+       libs=("numpy", "open3d", "torch"),
        description="tracking drives in a training scene labelled by the expert (DART noise or DAgger policy)")
 def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
-    from contextlib import nullcontext
+    import importlib
     from dataclasses import replace
 
     from pipeline.sim.render import Renderer
@@ -158,22 +135,21 @@ def trackdata_stage(ctx: StageContext, cfg: TrackDataConfig) -> None:
     grid = scene_grid(scene, cfg.robot.radius, cfg.grid_resolution)
     renderer = Renderer(scene, cfg.camera())
     tcfg = replace(cfg.tracks, seed=cfg.seed)
-    from pipeline.vnm.threads import single_thread
-
-    driver = None
     if cfg.driver == "policy":
-        from pipeline.artefacts.vnm import load_vnm
-
-        driver = PolicyDriver(load_vnm(ctx.input("vnm")), cfg.seed, cfg.policy_max_frames)
         tcfg = replace(tcfg, max_episode_frames=cfg.policy_max_frames + 1)
     with ctx.progress(tcfg.num_frames, f"tracking drives ({cfg.driver}) in {cfg.env}") as advance:
         def on_progress(done: int, total: int) -> None:
             del done, total
             advance()
 
-        # The learner's navigation loop runs torch single-threaded, as in rollout.
-        with single_thread() if driver is not None else nullcontext():
-            episodes = tracking_drives(renderer, grid, cfg.robot, tcfg, driver, on_progress)
+        if cfg.driver == "policy":
+            # By name (and in the key through code_for): the expert's drives do not depend on the model's code.
+            load, drives = (importlib.import_module(POLICY_CODE[0]).load_vnm,
+                            importlib.import_module(POLICY_CODE[1]).policy_drives)
+            episodes = drives(renderer, grid, cfg.robot, tcfg, load(ctx.input("vnm")), cfg.seed,
+                              cfg.policy_max_frames, on_progress)
+        else:
+            episodes = tracking_drives(renderer, grid, cfg.robot, tcfg, None, on_progress)
     with ctx.writer() as w:
         summary = _save(ctx, w, episodes)
         w.write("/trackdata/summary", pb.Scalars(timestamp=timestamp(0), step=0, values=summary), 0)

@@ -59,6 +59,20 @@ def test_dagger_on_top_of_a_checkpoint_takes_it_as_round_zero() -> None:
     assert all(n.config.tracks.off_path == "rejoin" for n in topo_order(root) if n.name == "trackdata")
 
 
+def test_the_expert_s_drives_are_keyed_without_the_model_s_code() -> None:
+    """Changing NoMaD must not invalidate the expert's drives (every recipe's training data); DAgger's drives,
+    which the model drives, cover its code."""
+    from pipeline.core.hashing import code_closure
+    from pipeline.stages.trackdata import TrackDataConfig
+
+    spec = load_stages()["trackdata"]
+    expert = code_closure(spec.code_modules(TrackDataConfig()))
+    policy = code_closure(spec.code_modules(TrackDataConfig(driver="policy")))
+    assert not [m for m in expert if m.startswith("pipeline.vnm")], expert
+    assert {"pipeline.artefacts.vnm", "pipeline.vnm.driver", "pipeline.vnm.model",
+            "pipeline.vnm.navigate"} <= set(policy)
+
+
 def test_trackdata_refuses_non_training_scenes(cache_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", "trackdata", "-p", "env=val-0", "--cache", str(cache_dir)]) == 2
     assert "trackdata.env" in capsys.readouterr().err

@@ -28,7 +28,7 @@ import argparse
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -105,8 +105,6 @@ def cached_episodes(trunk: FrozenLite0Trunk, paths: list[str], flip: bool = Fals
 
 def fresh_episodes(trunk: FrozenLite0Trunk, env: str, frames: int, seed: int, cfg: TrackConfig) -> list[Episode]:
     """Tracking drives (the expert with DART noise) in one scene at the training resolution (128x72)."""
-    from dataclasses import replace
-
     scene = build_scene(env)
     robot = RobotConfig()
     renderer = Renderer(scene, CameraConfig(width=128, height=72))
@@ -243,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - a CLI turns a bad parameter into one line
         print(f"probe_encoder: {e}", file=sys.stderr)
         return 2
-    print(f"drives: {tcfg}")
+    print(f"val drives: {replace(tcfg, num_frames=args.frames)}")
     for block in args.block or [10]:
         t0 = time.time()
         trunk = FrozenLite0Trunk(IMAGE_SIZE, block)

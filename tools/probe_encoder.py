@@ -40,13 +40,15 @@ from pipeline.sim.render import CameraConfig, Renderer
 from pipeline.sim.robot import RobotConfig
 from pipeline.sim.scenes import build_scene
 from pipeline.sim.tracks import TrackConfig, tracking_drives
-from pipeline.vnm.dataset import encode_features, to_local
+from pipeline.vnm.dataset import DatasetConfig, draw_target, encode_features, to_local
 from pipeline.vnm.frozen import CorrTokenHead, FrozenLite0Trunk, GoalTokenHead, ObsTokenHead
 from pipeline.vnm.images import resize_images
+from pipeline.vnm.model import NomadConfig
 
-IMAGE_SIZE = (112, 64)  # the lite configuration's input
-CONTEXT = 3
-MAX_DIST = 20
+LITE = NomadConfig.lite()
+IMAGE_SIZE = LITE.image_size  # the lite configuration's input (112x64)
+CONTEXT = LITE.context_size
+MAX_DIST = DatasetConfig().max_dist_cat  # TrackDataset's goal horizon (expert steps)
 
 
 @dataclass
@@ -130,15 +132,14 @@ class Samples:
 
 
 def draw(eps: list[Episode], n: int, rng: np.random.Generator) -> Samples:
-    """n states with an action label; goal drawn as TrackDataset draws it (within MAX_DIST steps, else nearest)."""
+    """n states with an action label; goal drawn by TrackDataset's rule (:func:`~pipeline.vnm.dataset.draw_target`)."""
     index = [(i, t) for i, e in enumerate(eps) for t in range(len(e.poses))]
     obs, goal, priv, lab = [], [], [], []
     while len(lab) < n:
         i, t = index[int(rng.integers(0, len(index)))]
         e = eps[i]
         steps = e.target_steps[t]
-        near = np.flatnonzero(steps <= MAX_DIST)
-        k = int(near[rng.integers(0, len(near))]) if len(near) else int(np.nanargmin(steps))
+        k = draw_target(steps, MAX_DIST, rng)
         if e.target_passed[t, k]:
             continue
         ctx = [max(t - j, 0) for j in range(CONTEXT, -1, -1)]

@@ -363,6 +363,22 @@ class TrackArrays(Protocol):
     target_images: NDArray[np.uint8]
 
 
+def draw_target(steps: NDArray[np.float64], max_dist_cat: int, rng: np.random.Generator) -> int:
+    """The goal of a tracking-drive sample: a target drawn uniformly among those within ``max_dist_cat`` expert
+    steps of the state (``steps``: (M,) steps to each target), the nearest one when none is."""
+    near = np.flatnonzero(steps <= max_dist_cat)
+    return int(near[rng.integers(0, len(near))]) if len(near) else int(np.argmin(steps))
+
+
+_ImageSets = tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]]
+
+
+def _map_sets(fn: Callable[[torch.Tensor], torch.Tensor], sets: _ImageSets) -> _ImageSets:
+    """``fn`` applied to every tensor of (frames, targets, degraded targets), per drive."""
+    a, b, c = ([fn(x) for x in xs] for xs in sets)
+    return a, b, c
+
+
 @dataclass(frozen=True, eq=False)
 class TrackSequence:
     """One tracking drive as training data (``pipeline.sim.tracks``): states labelled by an expert.
@@ -471,21 +487,20 @@ class TrackDataset:
                               for t in self.tracks]
         self.index = [(ti, t) for ti, tr in enumerate(self.tracks) for t in range(tr.frames.shape[0])]
         self._features = False
-        # Mirrored copies (uint8 images flipped along their width), built only when they are drawn.
-        self._mirror: tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]] | None = None
+        # Mirrored copies (frames, targets, degraded targets flipped along their width), only when flips are drawn.
+        self._mirror: _ImageSets | None = None
         if self.flip_prob > 0:
-            self._mirror = tuple([x.flip(-1) for x in xs]  # type: ignore[assignment]
-                                 for xs in (self._frames, self._targets, self._degraded))
+            self._mirror = _map_sets(lambda x: x.flip(-1), (self._frames, self._targets, self._degraded))
 
     def use_features(self, extract: Callable[[torch.Tensor], torch.Tensor], chunk: int = 256) -> None:
         """Replace frames and targets (and their mirror images) by frozen-trunk features (each image encoded
         once)."""
-        self._frames = [encode_features(extract, f, chunk) for f in self._frames]
-        self._targets = [encode_features(extract, g, chunk) for g in self._targets]
-        self._degraded = [encode_features(extract, g, chunk) for g in self._degraded]
+        def encode(x: torch.Tensor) -> torch.Tensor:
+            return encode_features(extract, x, chunk)
+
+        self._frames, self._targets, self._degraded = _map_sets(encode, (self._frames, self._targets, self._degraded))
         if self._mirror is not None:
-            self._mirror = tuple([encode_features(extract, x, chunk) for x in xs]  # type: ignore[assignment]
-                                 for xs in self._mirror)
+            self._mirror = _map_sets(encode, self._mirror)
         self._features = True
 
     def __len__(self) -> int:
@@ -500,9 +515,9 @@ class TrackDataset:
         ti, t = self.index[i]
         tr = self.tracks[ti]
         # The flip is drawn only when enabled, so flip_prob = 0 keeps every other draw (and artefact) as before.
-        flip = self._mirror is not None and rng.random() < self.flip_prob
-        all_frames, all_targets, all_degraded = (self._mirror if flip and self._mirror is not None
-                                                 else (self._frames, self._targets, self._degraded))
+        mirror = self._mirror if self._mirror is not None and rng.random() < self.flip_prob else None
+        flip = mirror is not None
+        all_frames, all_targets, all_degraded = mirror or (self._frames, self._targets, self._degraded)
         frames = all_frames[ti]
         ctx = [max(t - k * c.waypoint_spacing, 0) for k in range(c.context_size, -1, -1)]
         obs = frames[ctx].reshape(-1, *frames.shape[-2:])
@@ -515,8 +530,7 @@ class TrackDataset:
             goal = all_targets[tj][int(rng.integers(0, all_targets[tj].shape[0]))]
             return obs, goal, actions, float(c.max_dist_cat), 0.0, True
         steps = tr.target_steps[t]
-        near = np.flatnonzero(steps <= c.max_dist_cat)
-        k = int(near[rng.integers(0, len(near))]) if len(near) else int(np.argmin(steps))
+        k = draw_target(steps, c.max_dist_cat, rng)
         dist = float(min(steps[k], c.max_dist_cat))
         mask = 0.0 if tr.target_passed[t, k] else 1.0
         degraded = self._degraded and rng.random() < self.degraded_prob

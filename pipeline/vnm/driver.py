@@ -2,9 +2,8 @@
 loop, following the episode's target views.
 
 The ``trackdata`` stage imports this module (and the ``vnm`` artefact's loader) by name, and only for
-``driver=policy``, so that the cache key of the
-expert's drives (the training data of every recipe) does not cover the model's code: changing NoMaD does not
-invalidate them.
+``driver=policy``, so that the cache key of the expert's drives (the training data of every recipe) does not cover
+the model's code: changing NoMaD does not invalidate them.
 """
 
 from __future__ import annotations

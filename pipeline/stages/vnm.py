@@ -37,6 +37,8 @@ RESUME_FIELDS = ("resume_dir", "time_budget_s", "checkpoint_every")
 SIM_METRIC_WAYPOINT_SPACING = 0.125
 # The VNT deployment scale of the official nomad.pth (MAX_V / RATE), used when a file carries no scale.
 OFFICIAL_METRES_PER_UNIT = 0.05
+# A step of the simulated robot moves at most full speed x 0.5 s = 1 unit (SIM_METRIC_WAYPOINT_SPACING) each way.
+KINEMATIC_RANGE: tuple[tuple[float, float], tuple[float, float]] = ((-1.0, -1.0), (1.0, 1.0))
 
 
 def _train() -> TrainConfig:
@@ -55,6 +57,11 @@ class VnmStageConfig:
         same trunk cut after block 4: 40x8x14 features, twice the spatial resolution), lite-corr (lite whose goal
         token also reads the current frame's and the goal's feature correlation volume), small (all trainable,
         64x64) or full (published nomad.yaml, 96x96).
+    action_range: the waypoint deltas' range that the diffusion maps to [-1, 1] when training: ``nomad``
+        (NoMaD's real-robot range, [-2.5, 5] x [-4, 4] units: the simulator's deltas, at most 1 unit a step,
+        fill a tenth of it, so the actions sit far below the unit noise at every diffusion step) or
+        ``kinematic`` (the simulated robot's own bound, [-1, 1] units on both axes). Stored in the checkpoint's
+        model config, which deployment decodes with.
     data: goals (goal drives: shortest-path drives from random poses to random goals, where the goal decides
         the motion), explore (frontier exploration runs, as the image DBs) or track (tracking drives, the
         ``trackdata`` stage: target sequences 0.5 m apart along shortest paths, the expert driving them with
@@ -101,6 +108,7 @@ class VnmStageConfig:
     """
 
     model: Literal["lite", "lite-fine", "lite-corr", "small", "full"] = "lite"
+    action_range: Literal["nomad", "kinematic"] = "nomad"
     data: Literal["goals", "explore", "track"] = "goals"
     num_scenes: int = 6
     traj_len: int = 300
@@ -155,6 +163,11 @@ class VnmStageConfig:
         if not t.lr > 0:
             raise ConfigError(f"vnm.train.lr: {t.lr!r} must be > 0")
         model = _model_config(self.model)
+        if self.action_range == "kinematic":
+            if not self.trains:
+                raise ConfigError("vnm.action_range: 'kinematic' applies to training; a loaded checkpoint "
+                                  "brings its own range")
+            model = replace(model, action_min=KINEMATIC_RANGE[0], action_max=KINEMATIC_RANGE[1])
         if t.model != model:  # the model preset decides the network (train.model is not a parameter)
             object.__setattr__(self, "train", replace(t, model=model))
         if self.metres_per_unit is not None and not self.metres_per_unit > 0:

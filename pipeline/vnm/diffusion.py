@@ -7,7 +7,9 @@ visualnav-transformer), with an explicit ``torch.Generator`` for every random dr
 Actions: NoMaD predicts 8 future positions in the current robot frame (x forward, y left) divided by
 ``metric_waypoint_spacing * waypoint_spacing`` ("spacing units"). The diffusion runs on normalised deltas:
 deltas (zero prepended, differences), mapped from [ACTION_MIN, ACTION_MAX] to [-1, 1]; decoding
-un-normalises and takes the cumulative sum.
+un-normalises and takes the cumulative sum. The range is NoMaD's (its real-robot data); a model trained here may
+carry its own (``NomadConfig.action_min`` / ``action_max``): the simulator's deltas lie in [-1, 1] units, so under
+NoMaD's range they span a tenth of the diffusion's [-1, 1] (std ~0.1 against the unit noise).
 """
 
 from __future__ import annotations
@@ -180,32 +182,39 @@ def get_delta(actions: torch.Tensor) -> torch.Tensor:
     return ex[:, 1:] - ex[:, :-1]
 
 
-def normalize_deltas(deltas: torch.Tensor) -> torch.Tensor:
-    """Map deltas from [ACTION_MIN, ACTION_MAX] to [-1, 1] (per axis).
+Range = tuple[float, float]
+
+
+def normalize_deltas(deltas: torch.Tensor, lo: Range = ACTION_MIN, hi: Range = ACTION_MAX) -> torch.Tensor:
+    """Map deltas from [lo, hi] to [-1, 1] (per axis).
 
     Args:
         deltas: (..., 2).
+        lo: per-axis lower bound (x, y) in spacing units (NoMaD's by default).
+        hi: per-axis upper bound.
 
     Returns:
         (..., 2) normalised deltas.
     """
-    lo = torch.tensor(ACTION_MIN, dtype=deltas.dtype, device=deltas.device)
-    hi = torch.tensor(ACTION_MAX, dtype=deltas.dtype, device=deltas.device)
-    return (deltas - lo) / (hi - lo) * 2 - 1
+    lo_t = torch.tensor(lo, dtype=deltas.dtype, device=deltas.device)
+    hi_t = torch.tensor(hi, dtype=deltas.dtype, device=deltas.device)
+    return (deltas - lo_t) / (hi_t - lo_t) * 2 - 1
 
 
-def unnormalize_deltas(ndeltas: torch.Tensor) -> torch.Tensor:
+def unnormalize_deltas(ndeltas: torch.Tensor, lo: Range = ACTION_MIN, hi: Range = ACTION_MAX) -> torch.Tensor:
     """Inverse of :func:`normalize_deltas`."""
-    lo = torch.tensor(ACTION_MIN, dtype=ndeltas.dtype, device=ndeltas.device)
-    hi = torch.tensor(ACTION_MAX, dtype=ndeltas.dtype, device=ndeltas.device)
-    return (ndeltas + 1) / 2 * (hi - lo) + lo
+    lo_t = torch.tensor(lo, dtype=ndeltas.dtype, device=ndeltas.device)
+    hi_t = torch.tensor(hi, dtype=ndeltas.dtype, device=ndeltas.device)
+    return (ndeltas + 1) / 2 * (hi_t - lo_t) + lo_t
 
 
-def waypoints_to_naction(waypoints: torch.Tensor) -> torch.Tensor:
+def waypoints_to_naction(waypoints: torch.Tensor, lo: Range = ACTION_MIN, hi: Range = ACTION_MAX) -> torch.Tensor:
     """Training target: waypoints (spacing units) -> normalised deltas.
 
     Args:
         waypoints: (B, T, 2) future positions in the robot frame, in spacing units.
+        lo: the deltas' range, lower bound (:func:`normalize_deltas`).
+        hi: upper bound.
 
     Returns:
         (B, T, 2) normalised deltas.
@@ -215,19 +224,21 @@ def waypoints_to_naction(waypoints: torch.Tensor) -> torch.Tensor:
     """
     if waypoints.ndim != 3 or waypoints.shape[-1] != 2:
         raise InputShapeError(f"waypoints: expected (B, T, 2), got {tuple(waypoints.shape)}")
-    return normalize_deltas(get_delta(waypoints))
+    return normalize_deltas(get_delta(waypoints), lo, hi)
 
 
-def naction_to_waypoints(naction: torch.Tensor) -> torch.Tensor:
+def naction_to_waypoints(naction: torch.Tensor, lo: Range = ACTION_MIN, hi: Range = ACTION_MAX) -> torch.Tensor:
     """Decode diffusion output: normalised deltas -> waypoints in spacing units (``get_action``).
 
     Args:
         naction: (B, T, 2) normalised deltas.
+        lo: the deltas' range the model was trained with, lower bound.
+        hi: upper bound.
 
     Returns:
         (B, T, 2) cumulative positions in spacing units.
     """
-    return torch.cumsum(unnormalize_deltas(naction), dim=1)
+    return torch.cumsum(unnormalize_deltas(naction, lo, hi), dim=1)
 
 
 def metres_to_units(

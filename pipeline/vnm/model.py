@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from pipeline.vnm.diffusion import ACTION_MAX, ACTION_MIN
 from pipeline.vnm.efficientnet import EfficientNet
 from pipeline.vnm.errors import CheckpointError, InputShapeError, VnmConfigError
 from pipeline.vnm.frozen import CorrTokenHead, FrozenLite0Trunk, GoalTokenHead, ObsTokenHead
@@ -54,6 +55,9 @@ class NomadConfig:
         feature_block: last Lite0 block of the frozen trunk (``encoder="lite0-frozen"``).
         goal_corr: frozen encoder only: the goal token also sums a correlation volume of the current frame's and
             the goal's features (:class:`~pipeline.vnm.frozen.CorrTokenHead`, keys ``goal_corr_encoder.*``).
+        action_min: per-axis (x, y) lower bound of the waypoint deltas (spacing units) that the diffusion maps to
+            -1 (:func:`~pipeline.vnm.diffusion.normalize_deltas`); NoMaD's by default.
+        action_max: the upper bound, mapped to +1.
     """
 
     context_size: int = 3
@@ -77,6 +81,8 @@ class NomadConfig:
     encoder: str = "efficientnet"
     feature_block: int = 10
     goal_corr: bool = False
+    action_min: tuple[float, float] = ACTION_MIN
+    action_max: tuple[float, float] = ACTION_MAX
 
     def __post_init__(self) -> None:
         """Validate field values.
@@ -104,6 +110,10 @@ class NomadConfig:
             raise VnmConfigError(f"feature_block must be in [0, 15], got {self.feature_block}")
         if self.goal_corr and self.encoder != "lite0-frozen":
             raise VnmConfigError("goal_corr needs encoder='lite0-frozen'")
+        if len(self.action_min) != 2 or len(self.action_max) != 2 or not all(
+                lo < hi for lo, hi in zip(self.action_min, self.action_max, strict=True)):
+            raise VnmConfigError(f"action_min {self.action_min} must be below action_max {self.action_max} "
+                                 "on both axes")
 
     @staticmethod
     def small() -> NomadConfig:

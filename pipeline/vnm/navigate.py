@@ -511,7 +511,7 @@ def sample_lanes(
         )
 
     nact = scheduler.sample_lanes(eps_fn, (k, t_len, 2), gens)
-    wp = naction_to_waypoints(nact) * metres_per_unit
+    wp = naction_to_waypoints(nact, model.config.action_min, model.config.action_max) * metres_per_unit
     return wp.double().numpy().reshape(lanes, k, t_len, 2)
 
 
@@ -543,4 +543,5 @@ def sample_batch(model: NoMaD, conds: torch.Tensor, num_samples: int, seed: int)
         return out
 
     nact = scheduler.sample(eps, (x.shape[0], mc.len_traj_pred, 2), gen)
-    return naction_to_waypoints(nact).reshape(conds.shape[0], num_samples, mc.len_traj_pred, 2)
+    wp = naction_to_waypoints(nact, mc.action_min, mc.action_max)
+    return wp.reshape(conds.shape[0], num_samples, mc.len_traj_pred, 2)

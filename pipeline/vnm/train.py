@@ -180,7 +180,7 @@ def nomad_losses(
         # Published: a scalar MSE times mean(1 - m) / (1e-2 + mean(1 - m)) ~ 0.98: all samples count.
         dist_loss = F.mse_loss(dist_pred, batch.distance)
         dist_loss = dist_loss * used.mean() / (1e-2 + used.mean())
-    naction = waypoints_to_naction(batch.actions)
+    naction = waypoints_to_naction(batch.actions, model.config.action_min, model.config.action_max)
     noise = torch.randn(naction.shape, generator=gen)
     t = torch.randint(0, scheduler.num_train_timesteps, (b,), generator=gen)
     noisy = scheduler.add_noise(naction, noise, t)

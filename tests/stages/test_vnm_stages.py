@@ -47,6 +47,17 @@ def test_vnm_trains_only_on_training_scenes() -> None:
     assert loaded.inputs == {}, "loading a checkpoint must not depend on training data"
 
 
+def test_vnm_action_range_sets_the_trained_models_range_and_refuses_a_loaded_one() -> None:
+    from pipeline.errors import ConfigError
+    from pipeline.stages.vnm import KINEMATIC_RANGE, VnmStageConfig
+
+    cfg = VnmStageConfig(checkpoint="none", model="lite", action_range="kinematic")
+    assert (cfg.train.model.action_min, cfg.train.model.action_max) == KINEMATIC_RANGE
+    assert VnmStageConfig(checkpoint="none", model="lite").train.model.action_min == (-2.5, -4.0)
+    with pytest.raises(ConfigError, match="vnm.action_range"):
+        VnmStageConfig(action_range="kinematic")  # the shipped checkpoint brings its own
+
+
 def test_vnm_stage_writes_a_checkpoint_that_reloads_strictly(tmp_path: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
     cache = tmp_path / "c"

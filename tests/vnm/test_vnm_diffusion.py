@@ -84,3 +84,17 @@ def test_action_normalisation_round_trip() -> None:
     assert torch.allclose(metres_to_units(torch.tensor([0.5, 0.0]), 0.25), torch.tensor([2.0, 0.0]))
     with pytest.raises(InputShapeError):
         waypoints_to_naction(torch.zeros(8, 2))
+
+
+def test_a_custom_action_range_maps_its_bounds_to_the_unit_interval() -> None:
+    lo, hi = (-1.0, -1.0), (1.0, 1.0)
+    assert torch.allclose(normalize_deltas(torch.tensor([[-1.0, 1.0], [0.5, 0.0]]), lo, hi),
+                          torch.tensor([[-1.0, 1.0], [0.5, 0.0]]))
+    wp = torch.cumsum(torch.tensor([[[1.0, 0.0], [0.8, 0.3], [0.5, 0.7], [0.0, 1.0]] * 2]), dim=1)
+    n = waypoints_to_naction(wp, lo, hi)
+    assert torch.allclose(naction_to_waypoints(n, lo, hi), wp, atol=1e-5)
+    # the same actions under NoMaD's range: about a quarter of the spread on each axis, and they decode wrongly
+    # with the other range
+    spread = n.reshape(-1, 2).std(0)
+    assert bool((waypoints_to_naction(wp).reshape(-1, 2).std(0) < 0.3 * spread).all())
+    assert not torch.allclose(naction_to_waypoints(n), wp, atol=0.1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -9,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from pipeline.vnm.diffusion import ACTION_MIN
 from pipeline.vnm.errors import CheckpointError, InputShapeError, VnmConfigError
 from pipeline.vnm.model import (
     NomadConfig,
@@ -185,6 +187,12 @@ def test_small_config_and_validation(tiny_config) -> None:  # type: ignore[no-un
         NomadConfig(len_traj_pred=6)
     with pytest.raises(VnmConfigError, match="unknown"):
         NomadConfig.from_dict({"bogus": 1})
+    with pytest.raises(VnmConfigError, match="action_min"):
+        replace(tiny_config, action_min=(1.0, -1.0), action_max=(1.0, 1.0))
+    kin = replace(tiny_config, action_min=(-1.0, -1.0), action_max=(1.0, 1.0))
+    assert NomadConfig.from_dict(json.loads(json.dumps(kin.to_dict()))) == kin, "the range survives the file"
+    old = {k: v for k, v in tiny_config.to_dict().items() if k not in ("action_min", "action_max")}
+    assert NomadConfig.from_dict(old).action_min == ACTION_MIN, "a file without a range has NoMaD's"
     model = build_model_seeded(tiny_config, 0)
     with pytest.raises(InputShapeError, match="obs_img"):
         model(

@@ -164,6 +164,20 @@ def test_sample_batch_draws_the_whole_batch_from_one_generator(model: NoMaD) -> 
     assert not torch.allclose(same[0], same[1]), "each context has its own rows of noise"
 
 
+def test_sampling_decodes_with_the_models_action_range(tiny_config) -> None:  # type: ignore[no-untyped-def]
+    """Same weights and noise, a range twice as wide: the waypoints scale about the range's centre (0 here)."""
+    from dataclasses import replace
+
+    narrow = build_model_seeded(replace(tiny_config, action_min=(-1.0, -1.0), action_max=(1.0, 1.0)), 0).eval()
+    wide = build_model_seeded(replace(tiny_config, action_min=(-2.0, -2.0), action_max=(2.0, 2.0)), 0).eval()
+    conds = torch.randn(2, tiny_config.encoding_size, generator=torch.Generator().manual_seed(1))
+    a, b = sample_batch(narrow, conds, 3, 4), sample_batch(wide, conds, 3, 4)
+    torch.testing.assert_close(b, 2 * a)
+    sched = DDPMScheduler(tiny_config.num_diffusion_iters)
+    np.testing.assert_allclose(sample_lanes(wide, sched, conds[:1], [4], 3, 1.0),
+                               2 * sample_lanes(narrow, sched, conds[:1], [4], 3, 1.0), atol=1e-5)
+
+
 def test_set_targets_follows_a_new_sequence_and_keeps_the_context(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
     frames = tiny_trajectories[0].images
     nav = Navigator(model, frames[::3], NavigatorConfig(radius=1, num_samples=2), start_node=6)

@@ -110,7 +110,7 @@ def main() -> None:
     """Run the benchmark and print the table."""
     ap = argparse.ArgumentParser(description="VNM control-step and training benchmark")
     ap.add_argument("--threads", default="1,2", help="torch thread counts to compare, comma-separated")
-    ap.add_argument("--configs", default="", help="subset of: full, small, small96, lite (default all)")
+    ap.add_argument("--configs", default="", help="subset of: full, small, small96, lite, lite-corr (default all)")
     ap.add_argument("--ticks", type=int, default=10)
     ap.add_argument("--radius", type=int, default=4)
     ap.add_argument("--samples", type=int, default=8)
@@ -125,6 +125,7 @@ def main() -> None:
         "small": ("small (64x64)", NomadConfig.small()),
         "small96": ("small @ 96x96", replace(NomadConfig.small(), image_size=(96, 96))),
         "lite": ("lite (frozen Lite0, 112x64)", NomadConfig.lite()),
+        "lite-corr": ("lite-corr (the shipped checkpoint's)", NomadConfig.lite_corr()),
     }
     chosen = [c.strip() for c in args.configs.split(",") if c.strip()] or list(configs)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")

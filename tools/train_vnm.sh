@@ -1,17 +1,17 @@
 #!/usr/bin/env bash
 # Train the shipped NoMaD checkpoint (lite-corr config: frozen ImageNet Lite0 trunk, kinematic action range) with the
-# `vnm` stage: tracking drives with DART noise in train-0..95 (datasets/checkpoints/recipe-kinematic.toml; add
+# `vnm` stage: tracking drives with DART noise in train-0..95 (datasets/checkpoints/recipe-kinematic-15k.toml; add
 # -p vnm.rounds=1 for a DAgger round).
 # Copy it, with the training MCAP, to datasets/checkpoints/, then measure it with the tracking benchmark on the
 # validation scenes (val-0..7, 5 episodes each: the numbers every default is chosen on).
-# Usage: tools/train_vnm.sh [CACHE_DIR] [RESUME_DIR]   (about 55 min on 2 cores; the training state is kept in
+# Usage: tools/train_vnm.sh [CACHE_DIR] [RESUME_DIR]   (about 1 h 50 min on 2 cores; the training state is kept in
 # RESUME_DIR, so an interrupted run goes on where it stopped when started again)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CACHE="${1:-/tmp/vnm-train}"
 RESUME="${2:-$CACHE/resume}"
 export OMP_WAIT_POLICY=PASSIVE
-TRAIN=(--config datasets/checkpoints/recipe-kinematic.toml -p "vnm.resume_dir=$RESUME")
+TRAIN=(--config datasets/checkpoints/recipe-kinematic-15k.toml -p "vnm.resume_dir=$RESUME")
 .venv/bin/pipeline run vnm "${TRAIN[@]}" --cache "$CACHE" --executor process -j 2
 ART="$(.venv/bin/pipeline show vnm "${TRAIN[@]}" --json --cache "$CACHE" \
        | .venv/bin/python -c 'import json,sys; print(json.load(sys.stdin)["artefact"])')"

@@ -6,7 +6,9 @@ and the targets of ``method`` (``oracle``: simulator renders along the true shor
 navigation model is measured). The report gives SR with its Wilson interval, SPL, how episodes ended (reached /
 stopped early = a false arrival / max_steps) and two diagnostics of the navigator's localisation along the
 sequence: the share of steps whose closest node is within one node of the true nearest target, and the
-median distance of the robot to the target path (the polyline start -> targets -> goal).
+median distance of the robot to the target path (the polyline start -> targets -> goal). Two more say why an
+episode failed: the share of steps the robot was pressed against an obstacle (a forward command that barely
+moved it), and the SR of the episodes that start facing away from the path (more than 90 degrees to turn).
 
 Every default of the navigation model and loop is chosen with this benchmark on ``val-<k>`` scenes; the test
 envs (small, medium, large) are only run to report (``envs=small,medium,large``).
@@ -19,6 +21,7 @@ in env order; the env of each is in the ``gsplatvnm.tracking`` metadata record),
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -103,6 +106,40 @@ def distance_to_polyline(points: NDArray[np.float64], poly: NDArray[np.float64])
     return np.asarray(np.linalg.norm(points[:, None, :] - proj, axis=2).min(axis=1))
 
 
+def blocked_steps(pos: NDArray[np.float64], v: NDArray[np.float64], dt: float, frac: float = 0.25,
+                  v_min: float = 0.05) -> int:
+    """Steps on which the robot was pressed against an obstacle: a forward command of at least ``v_min`` (m/s)
+    moved it less than ``frac`` of ``v dt`` (the simulator blocks or deflects a step into an occupied cell).
+
+    Args:
+        pos: (N, 2) true positions at the steps.
+        v: (N,) forward commands issued at them (step i moves pos[i] to pos[i + 1]).
+        dt: control period (s).
+    """
+    if len(pos) < 2:
+        return 0
+    moved = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    cmd = v[:-1]
+    return int(np.sum((cmd >= v_min) & (moved < frac * cmd * dt)))
+
+
+def start_turn_deg(start: tuple[float, float, float], poly: NDArray[np.float64], ahead_m: float = 1.0) -> float:
+    """How far the robot must turn at the start to face the target path: the absolute angle (degrees) between
+    its heading and the bearing of the first path point at least ``ahead_m`` away (else the last point).
+
+    Args:
+        start: (x, y, yaw) start pose.
+        poly: (K, 2) the target path (nodes, then the goal).
+    """
+    if not len(poly):
+        return float("nan")
+    d = np.hypot(poly[:, 0] - start[0], poly[:, 1] - start[1])
+    far = np.flatnonzero(d >= ahead_m)
+    q = poly[far[0]] if len(far) else poly[-1]
+    bearing = math.atan2(q[1] - start[1], q[0] - start[0])
+    return abs(math.degrees(math.remainder(bearing - start[2], 2 * math.pi)))
+
+
 @dataclass(frozen=True)
 class EpisodeTracking:
     """Tracking diagnostics of one episode."""
@@ -120,6 +157,8 @@ class EpisodeTracking:
     node_hits: int
     node_steps: int
     path_distances: NDArray[np.float64]
+    blocked_steps: int = 0  # steps pressed against an obstacle (see blocked_steps)
+    start_turn_deg: float = float("nan")  # turn needed at the start to face the target path
 
 
 def episode_tracking(env: str, outcome: pb.RolloutOutcome, steps: list[pb.RolloutStep], plan: pb.Plan | None,
@@ -141,13 +180,17 @@ def episode_tracking(env: str, outcome: pb.RolloutOutcome, steps: list[pb.Rollou
         est = np.array([s.closest_node for s in steps])
         hits = int(np.sum(np.abs(est - true_near) <= 1))
         path_d = distance_to_polyline(pos, poly)
+    stamps = np.array([s.timestamp.seconds + 1e-9 * s.timestamp.nanos for s in steps])
+    dt = float(np.median(np.diff(stamps))) if len(stamps) > 1 and np.median(np.diff(stamps)) > 0 else 0.5
+    blocked = blocked_steps(pos, np.array([s.v for s in steps], dtype=np.float64), dt)
     return EpisodeTracking(
         env=env, episode=int(outcome.episode), success=bool(outcome.success), spl=float(outcome.spl),
         end=end_class(outcome.success, outcome.reason), steps=int(outcome.steps),
         geodesic_m=float(outcome.geodesic_m), final_distance_m=float(outcome.final_distance_m),
         node_within_one=hits / len(pos) if len(pos) else float("nan"),
         median_path_distance_m=float(np.median(path_d)) if len(path_d) else float("nan"),
-        node_hits=hits, node_steps=len(pos), path_distances=path_d)
+        node_hits=hits, node_steps=len(pos), path_distances=path_d, blocked_steps=blocked,
+        start_turn_deg=start_turn_deg((episode.start.x, episode.start.y, episode.start.yaw), nodes))
 
 
 def summarize(rows: list[EpisodeTracking]) -> dict[str, float]:
@@ -167,14 +210,19 @@ def summarize(rows: list[EpisodeTracking]) -> dict[str, float]:
     for c in END_CLASSES:
         out[c.replace(" ", "_")] = float(sum(r.end == c for r in rows))
     out["false_arrival_rate"] = out["stopped_early"] / max(n, 1)
+    out["blocked_share"] = sum(r.blocked_steps for r in rows) / steps if steps else float("nan")
+    away = [r for r in rows if r.start_turn_deg > 90.0]
+    out["facing_away"] = float(len(away))
+    out["sr_facing_away"] = sum(r.success for r in away) / len(away) if away else float("nan")
     return out
 
 
 def report_markdown(rows: list[EpisodeTracking], title: str) -> str:
     """The benchmark's tables: one line per env and the total."""
     lines = [f"# {title}", "",
-             "| env | n | SR | 95 % CI | SPL | reached | stopped early | max_steps | node +-1 | median path m |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| env | n | SR | 95 % CI | SPL | reached | stopped early | max_steps | node +-1 | median path m "
+             "| blocked steps | SR facing away (n) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     groups: dict[str, list[EpisodeTracking]] = {}
     for r in rows:
         groups.setdefault(r.env, []).append(r)
@@ -182,7 +230,12 @@ def report_markdown(rows: list[EpisodeTracking], title: str) -> str:
         s = summarize(rs)
         lines.append(f"| {env} | {int(s['episodes'])} | {s['sr']:.2f} | {s['sr_low']:.2f}-{s['sr_high']:.2f} | "
                      f"{s['spl']:.2f} | {int(s['reached'])} | {int(s['stopped_early'])} | {int(s['max_steps'])} | "
-                     f"{s['node_within_one']:.2f} | {s['median_path_distance_m']:.2f} |")
+                     f"{s['node_within_one']:.2f} | {s['median_path_distance_m']:.2f} | "
+                     f"{100 * s['blocked_share']:.1f} % | {s['sr_facing_away']:.2f} ({int(s['facing_away'])}) |")
+    lines += ["", "node +-1: share of steps whose closest node is within one node of the true nearest target; "
+              "median path m: median distance of the robot to the target path; blocked steps: share of steps "
+              "a forward command was blocked by an obstacle; facing away: episodes that start more than 90 deg "
+              "from the bearing of the target path."]
     return "\n".join(lines) + "\n"
 
 
@@ -210,7 +263,7 @@ def tracking_stage(ctx: StageContext, cfg: TrackingConfig) -> None:
     md_path, csv_path = ctx.path(REPORT), ctx.path(EPISODES_CSV)
     md_path.write_text(md, encoding="utf-8")
     fields = ("env", "episode", "success", "spl", "end", "steps", "geodesic_m", "final_distance_m",
-              "node_within_one", "median_path_distance_m")
+              "node_within_one", "median_path_distance_m", "blocked_steps", "start_turn_deg")
     with csv_path.open("w", newline="", encoding="utf-8") as f:
         wr = csv.writer(f)
         wr.writerow(fields)
@@ -219,7 +272,8 @@ def tracking_stage(ctx: StageContext, cfg: TrackingConfig) -> None:
                          for k in fields])
     per_episode = [{"episode": float(row.episode), "success": float(row.success), "spl": row.spl,
                     "end": float(END_CLASSES.index(row.end)), "steps": float(row.steps),
-                    "node_within_one": row.node_within_one, "median_path_distance_m": row.median_path_distance_m}
+                    "node_within_one": row.node_within_one, "median_path_distance_m": row.median_path_distance_m,
+                    "blocked_steps": float(row.blocked_steps), "start_turn_deg": row.start_turn_deg}
                    for row in rows]
     with ctx.writer() as w:
         write_tracking(w, summary, per_episode, md_path, csv_path,

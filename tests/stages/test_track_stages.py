@@ -19,7 +19,7 @@ from pipeline.core.graph import resolve, topo_order
 from pipeline.core.stage import load_stages
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
-from pipeline.stages.tracking import distance_to_polyline, end_class
+from pipeline.stages.tracking import blocked_steps, distance_to_polyline, end_class, start_turn_deg
 from tests.conftest import load_tool, show_manifest
 
 TRACK = ["-p", "vnm.checkpoint=none", "-p", "vnm.data=track", "-p", "vnm.num_scenes=1", "-p", "vnm.traj_len=24",
@@ -124,7 +124,9 @@ def test_tracking_benchmark_reports_sr_ends_and_node_accuracy(tmp_path: Path,
     assert s["reached"] + s["stopped_early"] + s["max_steps"] + s["no_targets"] == 2
     assert 0.0 <= s["sr_low"] <= s["sr"] <= s["sr_high"] <= 1.0
     assert 0.0 <= s["node_within_one"] <= 1.0 and s["median_path_distance_m"] >= 0.0
-    assert "| val-0 | 2 |" in report and "| all | 2 |" in report
+    assert "| val-0 | 2 |" in report and "| all | 2 |" in report and "blocked steps" in report
+    assert 0.0 <= s["blocked_share"] <= 1.0 and s["facing_away"] <= 2
+    assert all(0.0 <= float(row["start_turn_deg"]) <= 180.0 and int(row["blocked_steps"]) <= 6 for row in rows)
     assert {row["end"] for row in rows} <= {"reached", "stopped early", "max_steps", "no targets"}
     # tools/action_error.py labels the visited states of those rollouts with the expert
     capsys.readouterr()
@@ -167,3 +169,15 @@ def test_vnm_training_pauses_and_resumes_across_runs(tmp_path: Path, capsys: pyt
         assert [m.values["loss"] for m in r.read_all("/vnm/train", pb.Scalars)] == \
             [m.values["loss"] for m in q.read_all("/vnm/train", pb.Scalars)]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_blocked_steps_and_start_turn() -> None:
+    # three steps of 0.1 m/s for 0.5 s: the first moves 0.05 m, the second is blocked, the third is a turn in place
+    pos = np.array([[0.0, 0.0], [0.05, 0.0], [0.052, 0.0], [0.052, 0.0]])
+    assert blocked_steps(pos, np.array([0.1, 0.1, 0.0, 0.1]), 0.5) == 1
+    assert blocked_steps(pos[:1], np.array([0.1]), 0.5) == 0
+    path = np.array([[0.3, 0.0], [1.5, 0.0], [1.5, 2.0]])
+    assert start_turn_deg((0.0, 0.0, 0.0), path) == pytest.approx(0.0)  # the first point 1 m away is (1.5, 0)
+    assert start_turn_deg((0.0, 0.0, np.pi), path) == pytest.approx(180.0)
+    assert start_turn_deg((1.5, -0.5, 0.0), path[1:]) == pytest.approx(90.0)  # (1.5, 2) is the first 1 m away
+    assert start_turn_deg((1.5, -0.5, -np.pi / 2), path[1:]) == pytest.approx(180.0)

@@ -22,16 +22,19 @@ def deps(cfg: Any) -> dict[str, Dep]:
 def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_images: dict[int, Any],
           advance: Callable[[], None]) -> int:
     """Write every episode's targets; returns the splat's PLY bytes (the run-time map)."""
+    from pipeline.artefacts.localize import read_estimates
     from pipeline.artefacts.plan import read_plans
     from pipeline.artefacts.sfm import world_from_splat
     from pipeline.artefacts.splat import load_splat, read_info, splat_camera
     from pipeline.geometry import matrix_to_pose2d, to_metric
+    from pipeline.nav.astar import turn_poses
 
     with ctx.open_input("plan") as r:
         plans = read_plans(r)
     with ctx.open_input("localize") as r:
         for t, m in r.messages("/localize/estimates"):
             w.write("/targets/localization", m, t)
+        est = read_estimates(r)
     with ctx.open_input("splat") as r:
         model = load_splat(r)
         cam = splat_camera(r, width=cfg.width)  # the robot camera's resolution
@@ -45,6 +48,11 @@ def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_
             advance()
             continue
         poses = plan.poses[1:]
+        s = est[(ep.index, "start")].estimate if (ep.index, "start") in est else None
+        if s is not None and len(poses):  # turn from the estimated start heading towards the path first
+            turn = turn_poses((plan.poses[0, 0], plan.poses[0, 1], s.yaw), (poses[0, 0], poses[0, 1]),
+                              cfg.turn_step_deg)
+            poses = np.concatenate([turn, poses])
         world = np.array([matrix_to_pose2d(to_metric(world_from_s, cam.rig.T_world_cam(p[None])[0]))
                           for p in poses]).reshape(-1, 3)
         out.write_plan(w, ep.index, poses, True, "", cfg.method, world=world)

@@ -38,8 +38,9 @@ def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_
 def shortest_path_targets(cfg: Any, w: McapWriter, episodes: list[Any], goal_images: dict[int, Any],
                           advance: Callable[[], None], scene: Any, render_poses: RenderFn) -> None:
     """Targets ``cfg.spacing`` apart along each episode's smooth ground-truth shortest path (world frame), rendered
-    by ``render_poses``, then the goal image."""
-    from pipeline.nav.astar import resample_path
+    by ``render_poses``, then the goal image; with ``cfg.turn_step_deg``, views that turn the robot at the start
+    towards the first of them come first."""
+    from pipeline.nav.astar import resample_path, turn_poses
 
     grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
     for ep in episodes:
@@ -49,6 +50,10 @@ def shortest_path_targets(cfg: Any, w: McapWriter, episodes: list[Any], goal_ima
             advance()
             continue
         poses = resample_path(path, cfg.spacing)[1:]  # the start view is the robot's own observation
+        if len(poses):
+            turn = turn_poses((ep.start.x, ep.start.y, ep.start.yaw), (poses[0, 0], poses[0, 1]),
+                              cfg.turn_step_deg)
+            poses = np.concatenate([turn, poses])
         out.write_plan(w, ep.index, poses, True, "", cfg.method)
         out.write_rendered(w, ep.index, render_poses(poses))
         out.write_goal(w, ep.index, len(poses), goal_images[ep.index])

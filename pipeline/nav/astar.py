@@ -181,6 +181,31 @@ def resample_path(xy: F64, spacing: float) -> F64:
     return np.column_stack([pts, yaw])
 
 
+def turn_poses(start: tuple[float, float, float], toward: tuple[float, float], step_deg: float) -> F64:
+    """Poses at the start position that turn the robot from its heading to the bearing of ``toward``.
+
+    A target sequence that begins behind the robot shows it nothing it can recognise; these views, rendered at
+    the start position, lead it round first.
+
+    Args:
+        start: (x, y, yaw) start pose.
+        toward: (x, y) the point to face (the first target along the path).
+        step_deg: the largest turn between consecutive poses (degrees); <= 0: no poses.
+
+    Returns:
+        (n, 3) poses ``(x, y, yaw)``, the start heading excluded and the last facing ``toward``, evenly spaced by
+        the shorter way round; empty (0, 3) when the turn is at most ``step_deg``.
+    """
+    x, y, yaw = (float(v) for v in start)
+    bearing = math.atan2(float(toward[1]) - y, float(toward[0]) - x)
+    turn = math.remainder(bearing - yaw, 2.0 * math.pi)
+    if step_deg <= 0.0 or abs(math.degrees(turn)) <= step_deg:
+        return np.zeros((0, 3))
+    n = math.ceil(abs(math.degrees(turn)) / step_deg - 1e-9)
+    yaws = [math.remainder(yaw + turn * k / n, 2.0 * math.pi) for k in range(1, n + 1)]
+    return np.array([[x, y, a] for a in yaws], dtype=np.float64)
+
+
 # ---------------------------------------------------------------------- internals
 def _endpoint_cell(
     cmap: ClearanceMap, p: tuple[float, ...], name: str, snap_radius: float

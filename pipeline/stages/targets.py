@@ -41,6 +41,9 @@ class TargetsConfig(CameraFields):
         no-itg (DB images) | oracle (simulator renders along the true shortest path) | splat-oracle (splat renders
         along the true shortest path) | gsplatvnm-replan (the gsplatvnm targets; the rollout re-plans when stuck).
     spacing: distance between consecutive target views (m) for gsplatvnm/oracle.
+    turn_step_deg: rendering methods (gsplatvnm, oracle, splat-oracle) start the sequence with views at the start
+        position that turn from the start heading towards the path, at most this many degrees apart, when the path
+        starts more than that far off the heading (:func:`pipeline.nav.astar.turn_poses`); 0: none (the paper).
     robot_radius: robot radius (m) of the oracle's traversability grid.
     grid_resolution: cell size (m) of that grid.
     itg: the ITG baseline's graph (:class:`pipeline.baselines.itg.ItgConfig`): ``threshold_units`` (edge
@@ -53,6 +56,7 @@ class TargetsConfig(CameraFields):
 
     method: str = "gsplatvnm"
     spacing: float = 0.5
+    turn_step_deg: float = 0.0
     robot_radius: float = ROBOT_RADIUS
     grid_resolution: float = GRID_RESOLUTION
     itg: ItgConfig = field(default_factory=_itg, metadata={FIXED: ("metres_per_unit",)})
@@ -61,6 +65,7 @@ class TargetsConfig(CameraFields):
 
     def __post_init__(self) -> None:
         check_range("targets", "spacing", self.spacing, 0.05, 5.0)
+        check_range("targets", "turn_step_deg", self.turn_step_deg, 0.0, 180.0)
         get_method(self.method)  # raises, naming the known methods
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -125,3 +127,20 @@ def test_resample_path_spacing_and_yaw() -> None:
     assert np.all(steps <= 0.3 + 1e-9) and len(poses) == 8
     np.testing.assert_allclose(poses[-1, :2], [1.0, 1.0])
     assert poses[0, 2] == 0.0 and poses[-1, 2] == pytest.approx(np.pi / 2)
+
+
+def test_turn_poses_lead_the_robot_round_to_the_path() -> None:
+    from pipeline.nav.astar import turn_poses
+
+    # the path starts behind the robot (160 deg to its left): four views 40 deg apart, the last facing it
+    start = (1.0, 2.0, 0.0)
+    toward = (1.0 + math.cos(math.radians(160)), 2.0 + math.sin(math.radians(160)))
+    p = turn_poses(start, toward, 45.0)
+    assert p.shape == (4, 3) and np.allclose(p[:, :2], [1.0, 2.0])
+    assert np.degrees(p[:, 2]) == pytest.approx([40.0, 80.0, 120.0, 160.0])
+    # the shorter way round, across the +-180 deg seam: from 170 deg to -100 deg is a 90 deg left turn
+    q = turn_poses((0.0, 0.0, math.radians(170)), (math.cos(math.radians(-100)), math.sin(math.radians(-100))), 45)
+    assert np.degrees(q[:, 2]) == pytest.approx([-145.0, -100.0])
+    # a path already within step_deg of the heading, or step_deg 0: no views
+    assert turn_poses(start, (2.0, 2.5), 45.0).shape == (0, 3)
+    assert turn_poses(start, toward, 0.0).shape == (0, 3)

@@ -99,6 +99,40 @@ def test_splat_oracle_renders_the_oracle_poses_in_the_splat(cache: Path, capsys:
     assert np.mean(same) > np.mean(other) + 1.0, "splat renders look like the simulator's at the same pose"
 
 
+def test_turn_views_lead_the_sequence_from_the_start_heading(cache: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """targets.turn_step_deg: views at the start position turning to face the path come before the path's."""
+    turn = ["-p", "targets.turn_step_deg=30"]
+    with McapReader(_artefact("episodes", cache, P, capsys)) as r:
+        eps = {e.index: e for e in r.read_all("/episodes", pb.Episode)}
+    with McapReader(_artefact("localize", cache, P, capsys)) as r:
+        start_yaw = {m.episode: m.estimate.yaw for m in r.read_all("/localize/estimates", pb.PoseEstimate)
+                     if m.role == "start"}
+    with McapReader(_artefact("plan", cache, P, capsys)) as r:
+        plan_start = {p.episode: (p.poses[0].x, p.poses[0].y) for p in r.read_all("/plan/paths", pb.Plan) if p.ok}
+    added = 0
+    for method in ("oracle", "gsplatvnm"):
+        base = read_targets(McapReader(_artefact("targets", cache, [*P, "-p", f"method={method}"], capsys)))
+        assert main(["run", "targets", *P, *turn, "-p", f"method={method}", "--cache", str(cache)]) == 0
+        seqs = read_targets(McapReader(_artefact("targets", cache, [*P, *turn, "-p", f"method={method}"], capsys)))
+        for e, s in seqs.items():
+            if not s.ok:
+                continue
+            b = base[e].poses
+            k = len(s.poses) - len(b)
+            assert k >= 0 and np.allclose(s.poses[k:], b), "the path's views follow, unchanged"
+            assert len(s.images) == len(s.poses) + 1 and np.array_equal(s.images[k:], base[e].images)
+            x, y, yaw = ((eps[e].start.x, eps[e].start.y, eps[e].start.yaw) if method == "oracle"
+                         else (*plan_start[e], start_yaw[e]))
+            need = abs(math.degrees(math.remainder(math.atan2(b[0, 1] - y, b[0, 0] - x) - yaw, 2 * math.pi)))
+            assert k == (math.ceil(need / 30 - 1e-9) if need > 30 else 0)
+            assert np.allclose(s.poses[:k, :2], [x, y])
+            steps = np.abs(np.degrees(np.diff(np.unwrap(np.concatenate([[yaw], s.poses[:k, 2]])))))
+            assert np.all(steps <= 30 + 1e-6)
+            added += k
+    assert added > 0, "some start faces away from its path"
+
+
 def test_pose_search_recovers_a_heldout_view(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """DB views the splat was not trained on are found within 0.3 m and 15 degrees (splat frame).
 

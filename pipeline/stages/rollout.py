@@ -102,6 +102,12 @@ class RolloutConfig(CameraFields):
     localization: vnm (the distance head picks the closest node, as deployed) | truth (a diagnostic for the
         world-frame targets of oracle / splat-oracle: the closest node is the target nearest the robot's true
         position and the subgoal the one after it, so that the action head is measured alone).
+    align_start_deg: when the first target lies more than this many degrees off the start heading, the robot
+        first turns in place to face it (at the robot's top turn rate; these steps count towards ``max_steps``),
+        as a planner's rotation shim does before handing over to its path follower; 0: off (the paper). The
+        heading comes from the start pose the targets were made from: the true start (oracle, splat-oracle) or
+        the localised one against the plan (gsplatvnm, gsplatvnm-replan); itg / no-itg have no metric start and
+        never turn first.
     max_steps: control steps (0.5 s each) before an episode is abandoned (paper: 500).
     success_radius: success radius around the goal (m); None: 1.0 m on env `large`, else 0.5 m.
     success_rule: reach (success as soon as the robot is within the radius; the episode ends there) or stop
@@ -120,6 +126,7 @@ class RolloutConfig(CameraFields):
     robot: RobotConfig = field(default_factory=_robot)
     replan: ReplanConfig = field(default_factory=_replan)
     localization: Literal["vnm", "truth"] = "vnm"
+    align_start_deg: float = 0.0
     max_steps: int = 500
     success_radius: float | None = None
     success_rule: Literal["reach", "stop"] = "reach"
@@ -136,6 +143,7 @@ class RolloutConfig(CameraFields):
         check_range("rollout", "navigator.advance_min_m", nav.advance_min_m, 0.0, 100.0)
         check_range("rollout", "navigator.subgoal_offset", nav.subgoal_offset, 0, 100)
         check_range("rollout", "max_steps", self.max_steps, 1, 1_000_000)
+        check_range("rollout", "align_start_deg", self.align_start_deg, 0.0, 180.0)
         if self.success_radius is not None:
             check_range("rollout", "success_radius", self.success_radius, 0.01, 100.0)
         check_range("rollout", "robot.radius", self.robot.radius, 0.01, 1.0)
@@ -251,6 +259,7 @@ class _Lane:
     monitor: Any = None  # pipeline.nav.replan.StallMonitor (gsplatvnm-replan)
     nodes: Any = None  # (N, 2) world positions of the target nodes (localization=truth)
     last_odom: Any = None  # the odometry pose of the previous tick
+    align: float = 0.0  # turn (rad) still to make in place before the navigation loop starts (align_start_deg)
 
     @property
     def index(self) -> int:
@@ -270,6 +279,7 @@ def run_episodes(
     method: str,
     on_done: Callable[[EpisodeResult], None] | None = None,
     recovery: Recovery | None = None,
+    start_turns: Mapping[int, float] | None = None,
 ) -> list[EpisodeResult]:
     """Run episodes in closed loop, ``cfg.lanes`` at a time, and write their steps, images and outcomes.
 
@@ -294,6 +304,8 @@ def run_episodes(
         on_done: called with each result once written (progress).
         recovery: re-plan when stuck (gsplatvnm-replan): each re-plan writes ``/rollout/relocalization``
             (the pose search's estimate, scored against the true pose) and ``/rollout/replan`` (the new plan).
+        start_turns: per episode index, the turn (rad, left positive) to make in place before the navigation
+            loop (:func:`start_turns`); missing: none.
 
     Returns:
         The results, in the order of ``episodes``.
@@ -351,6 +363,27 @@ def run_episodes(
         record(lane.episode, lane.buf, lane.t0, success, lane.ticks, lane.length, lane.dist, lane.closest, reason,
                1000.0 * lane.ctl / max(1, lane.ticks))
 
+    def turn_step(lane: _Lane) -> None:
+        """One tick of the in-place turn before the navigation loop: no network call; the step is logged with
+        the first target as its subgoal."""
+        pose, odom = lane.robot.pose, lane.robot.odom
+        w_max = cfg.robot.w_max
+        w_cmd = float(np.clip(lane.align / 0.5, -w_max, w_max))
+        obs = renderer.render_pose(*pose).rgb
+        t = seconds_to_ns(lane.t_base + lane.ticks * 0.5)
+        i = lane.index
+        lane.buf.append(("/rollout/steps", pb.RolloutStep(
+            timestamp=timestamp(t), episode=i, step=lane.ticks, pose_gt=pb.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]),
+            odom=pb.Pose2D(x=odom[0], y=odom[1], yaw=odom[2]), v=0.0, w=w_cmd, closest_node=0, subgoal=0), t))
+        lane.buf.append(("/rollout/observation",
+                         fx.compressed_image(fx.encode_jpeg(obs, 90), "jpeg", t, f"episode/{i}"), t))
+        lane.buf.append(("/rollout/subgoal",
+                         fx.compressed_image(fx.encode_jpeg(lane.images[0], 90), "jpeg", t, f"episode/{i}/subgoal"),
+                         t))
+        lane.ticks += 1
+        lane.robot.step(0.0, w_cmd)
+        lane.align = 0.0 if abs(lane.align - w_cmd * 0.5) < 1e-9 else lane.align - w_cmd * 0.5
+
     queue = deque(episodes)
 
     def next_lane() -> _Lane | None:
@@ -375,7 +408,7 @@ def run_episodes(
                 monitor = StallMonitor(recovery.cfg)
             nodes = np.concatenate([tg.poses[:, :2], goal[None]]) if cfg.localization == "truth" else None
             return _Lane(ep, nav, robot, goal, i * block, t0, start_dist, start_dist, images=tg.images,
-                         monitor=monitor, nodes=nodes)
+                         monitor=monitor, nodes=nodes, align=(start_turns or {}).get(i, 0.0))
         return None
 
     n_lanes = cfg.lanes
@@ -390,6 +423,11 @@ def run_episodes(
         live = [lane for lane in slots if lane is not None]
         if not live:
             break
+        for lane in [lane for lane in live if lane.align != 0.0]:  # turning in place first (align_start_deg)
+            turn_step(lane)
+        live = [lane for lane in live if lane.align == 0.0]
+        if not live:
+            continue
         begun = []
         for lane in live:
             pose, odom = lane.robot.pose, lane.robot.odom
@@ -439,6 +477,32 @@ def run_episodes(
             lane.dist = float(np.hypot(*(np.array(lane.robot.pose[:2]) - lane.goal)))
             lane.closest = min(lane.closest, lane.dist)
     return results
+
+
+def start_turns(episodes: Sequence[Any], targets: Mapping[int, TargetSequence | None],
+                starts: Mapping[int, tuple[float, float, float]], min_deg: float) -> dict[int, float]:
+    """The in-place turn (rad, left positive) that faces each episode's first target from its start pose.
+
+    Args:
+        episodes: ``gsplatvnm.Episode`` messages.
+        targets: target sequences by episode index (poses in the frame of ``starts``).
+        starts: the start pose per episode index, in the targets' frame (the truth, or the localised estimate).
+        min_deg: only turns larger than this many degrees are made (<= 0: none).
+
+    Returns:
+        ``{episode index: turn}`` for the episodes that turn first.
+    """
+    out = {}
+    for ep in episodes:
+        i = int(ep.index)
+        tg, st = targets.get(i), starts.get(i)
+        if min_deg <= 0.0 or tg is None or not tg.ok or not len(tg.poses) or st is None:
+            continue
+        bearing = math.atan2(tg.poses[0, 1] - st[1], tg.poses[0, 0] - st[0])
+        turn = math.remainder(bearing - st[2], 2.0 * math.pi)
+        if abs(math.degrees(turn)) > min_deg:
+            out[i] = turn
+    return out
 
 
 def _deps(cfg: RolloutConfig) -> dict[str, Dep]:
@@ -521,11 +585,23 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
         raise ConfigError(f"rollout.localization=truth: needs targets at world poses (method oracle or "
                           f"splat-oracle), not {method}")
     recovery = _recovery(ctx, cfg, targets) if get_method(method).replans else None
+    turns: dict[int, float] = {}
+    if cfg.align_start_deg > 0.0:
+        if get_method(method).world_targets:
+            starts = {int(e.index): (float(e.start.x), float(e.start.y), float(e.start.yaw)) for e in episodes}
+        else:  # the localised start (splat frame), where the method knows one
+            from pipeline.artefacts.localize import read_estimates
+
+            with ctx.open_input("targets") as r:
+                est = read_estimates(r, "/targets/localization") if "/targets/localization" in r.topics else {}
+            starts = {e: (m.estimate.x, m.estimate.y, m.estimate.yaw) for (e, role), m in est.items()
+                      if role == "start"}
+        turns = start_turns(episodes, targets, starts, cfg.align_start_deg)
     with single_thread(), ctx.writer() as w, ctx.progress(len(episodes), f"rollout ({method or 'targets'})") as advance:
         write_calibration(w, renderer.K, cfg.width, cfg.height)
         results = run_episodes(w, episodes, {int(ep.index): targets.get(int(ep.index)) for ep in episodes}, vnm,
                                renderer, grid, cfg, radius, method, on_done=lambda _res: advance(),
-                               recovery=recovery)
+                               recovery=recovery, start_turns=turns)
         n = max(1, len(results))
         ran = [r for r in results if r.steps > 0]
         summary = {

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -242,3 +243,37 @@ def test_rollout_truth_localization_puts_the_closest_node_at_the_true_nearest_ta
         nodes = np.concatenate([targets[s.episode].poses[:, :2], [goals[s.episode]]])
         near = int(np.argmin(np.linalg.norm(nodes - [s.pose_gt.x, s.pose_gt.y], axis=1)))
         assert s.closest_node == near and s.subgoal == min(near + 1, len(nodes) - 1)
+
+
+def test_rollout_turns_in_place_to_face_the_first_target_before_navigating(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """rollout.align_start_deg: a start facing more than that far away from the first target turns in place (no
+    network tick, v = 0, at the top turn rate) until it faces it; the navigation loop then starts from there."""
+    from pipeline.artefacts.targets import read_targets
+    from pipeline.sim.robot import RobotConfig
+
+    cache = tmp_path / "c"
+    args = [*TINY_ORACLE, "-p", "rollout.max_steps=12", "-p", "rollout.align_start_deg=30"]
+    assert main(["run", "rollout", *args, "--cache", str(cache)]) == 0
+    with McapReader(Path(_show("rollout", cache, args, capsys)["artefact"]), ROLLOUT_TOPICS) as r:
+        steps = r.read_all("/rollout/steps", pb.RolloutStep)
+    with McapReader(Path(_show("targets", cache, args, capsys)["artefact"])) as r:
+        targets = read_targets(r)
+    with McapReader(Path(_show("episodes", cache, args, capsys)["artefact"])) as r:
+        eps = {e.index: e for e in r.read_all("/episodes", pb.Episode)}
+    per_tick = RobotConfig().w_max * 0.5
+    turned = 0
+    for i, ep in eps.items():
+        ss = [s for s in steps if s.episode == i]
+        first = targets[i].poses[0]
+        bearing = math.atan2(first[1] - ep.start.y, first[0] - ep.start.x)
+        turn = math.remainder(bearing - ep.start.yaw, 2 * math.pi)
+        n = math.ceil(abs(turn) / per_tick - 1e-9) if abs(math.degrees(turn)) > 30 else 0
+        for s in ss[:n]:  # the in-place turn: no waypoints, no distances, the robot stays where it started
+            assert s.v == 0.0 and not s.distances and abs(s.w) <= per_tick / 0.5 + 1e-9
+            assert (s.pose_gt.x, s.pose_gt.y) == pytest.approx((ep.start.x, ep.start.y))
+        if 0 < n < len(ss):  # then it faces the first target and the navigator runs
+            assert math.remainder(ss[n].pose_gt.yaw - bearing, 2 * math.pi) == pytest.approx(0, abs=1e-6)
+            assert len(ss[n].distances) > 0
+        turned += n > 0
+    assert turned >= 1, "some start faces away from its first target"

@@ -166,20 +166,23 @@ def episode_tracking(env: str, outcome: pb.RolloutOutcome, steps: list[pb.Rollou
     """Diagnostics of one rollout episode against its target sequence (plan poses, then the goal).
 
     The target nodes are the plan's poses followed by the goal image's pose (the goal), as the navigator
-    sees them; the true nearest node of a step is the one whose position is nearest to the robot's.
+    sees them; the true nearest node of a step is the one whose position is nearest to the robot's. The node
+    and path diagnostics count the navigator's steps (an in-place turn before the loop has no distances).
     """
     nodes = np.array([[q.x, q.y] for q in plan.poses] if plan is not None else [], dtype=np.float64).reshape(-1, 2)
     goal = np.array([[episode.goal.x, episode.goal.y]])
     nodes = np.concatenate([nodes, goal])
     poly = np.concatenate([np.array([[episode.start.x, episode.start.y]]), nodes])
     pos = np.array([[s.pose_gt.x, s.pose_gt.y] for s in steps], dtype=np.float64).reshape(-1, 2)
+    # The navigator's steps: an in-place turn before the loop (rollout.align_start_deg) localises nothing.
+    nav = np.array([len(s.distances) > 0 for s in steps], dtype=bool)
     hits = 0
     path_d = np.zeros(0)
-    if len(pos):
-        true_near = np.argmin(np.linalg.norm(pos[:, None, :] - nodes[None], axis=2), axis=1)
-        est = np.array([s.closest_node for s in steps])
+    if nav.any():
+        true_near = np.argmin(np.linalg.norm(pos[nav, None, :] - nodes[None], axis=2), axis=1)
+        est = np.array([s.closest_node for s in steps])[nav]
         hits = int(np.sum(np.abs(est - true_near) <= 1))
-        path_d = distance_to_polyline(pos, poly)
+        path_d = distance_to_polyline(pos[nav], poly)
     stamps = np.array([s.timestamp.seconds + 1e-9 * s.timestamp.nanos for s in steps])
     dt = float(np.median(np.diff(stamps))) if len(stamps) > 1 and np.median(np.diff(stamps)) > 0 else 0.5
     blocked = blocked_steps(pos, np.array([s.v for s in steps], dtype=np.float64), dt)
@@ -187,9 +190,9 @@ def episode_tracking(env: str, outcome: pb.RolloutOutcome, steps: list[pb.Rollou
         env=env, episode=int(outcome.episode), success=bool(outcome.success), spl=float(outcome.spl),
         end=end_class(outcome.success, outcome.reason), steps=int(outcome.steps),
         geodesic_m=float(outcome.geodesic_m), final_distance_m=float(outcome.final_distance_m),
-        node_within_one=hits / len(pos) if len(pos) else float("nan"),
+        node_within_one=hits / int(nav.sum()) if nav.any() else float("nan"),
         median_path_distance_m=float(np.median(path_d)) if len(path_d) else float("nan"),
-        node_hits=hits, node_steps=len(pos), path_distances=path_d, blocked_steps=blocked,
+        node_hits=hits, node_steps=int(nav.sum()), path_distances=path_d, blocked_steps=blocked,
         start_turn_deg=start_turn_deg((episode.start.x, episode.start.y, episode.start.yaw), nodes))
 
 

@@ -104,10 +104,13 @@ class RolloutConfig(CameraFields):
         position and the subgoal the one after it, so that the action head is measured alone).
     align_start_deg: when the first target lies more than this many degrees off the start heading, the robot
         first turns in place to face it (at the robot's top turn rate; these steps count towards ``max_steps``),
-        as a planner's rotation shim does before handing over to its path follower; 0: off (the paper). The
+        as a planner's rotation shim does before handing over to its path follower; 0: off. The
         heading comes from the start pose the targets were made from: the true start (oracle, splat-oracle) or
         the localised one against the plan (gsplatvnm, gsplatvnm-replan); itg / no-itg have no metric start and
-        never turn first.
+        never turn first. 90 (the default) was chosen on val: with the shipped checkpoint and oracle targets
+        it reaches 116 of 120 val runs against 110 of 120 with 0 (6 runs only it reaches, none only 0; 8 of the
+        10 failures without it started facing away; datasets/results/long-training-2026-12-18). Set 0 for the
+        paper's loop.
     max_steps: control steps (0.5 s each) before an episode is abandoned (paper: 500).
     success_radius: success radius around the goal (m); None: 1.0 m on env `large`, else 0.5 m.
     success_rule: reach (success as soon as the robot is within the radius; the episode ends there) or stop
@@ -126,7 +129,7 @@ class RolloutConfig(CameraFields):
     robot: RobotConfig = field(default_factory=_robot)
     replan: ReplanConfig = field(default_factory=_replan)
     localization: Literal["vnm", "truth"] = "vnm"
-    align_start_deg: float = 0.0
+    align_start_deg: float = 90.0
     max_steps: int = 500
     success_radius: float | None = None
     success_rule: Literal["reach", "stop"] = "reach"

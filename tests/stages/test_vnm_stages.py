@@ -240,6 +240,9 @@ def test_rollout_truth_localization_puts_the_closest_node_at_the_true_nearest_ta
         goals = {e.index: (e.goal.x, e.goal.y) for e in r.read_all("/episodes", pb.Episode)}
     assert len(outs) == 2 and steps
     for s in steps:
+        if not s.distances:  # the in-place turn towards the first target (rollout.align_start_deg)
+            assert s.v == 0.0
+            continue
         nodes = np.concatenate([targets[s.episode].poses[:, :2], [goals[s.episode]]])
         near = int(np.argmin(np.linalg.norm(nodes - [s.pose_gt.x, s.pose_gt.y], axis=1)))
         assert s.closest_node == near and s.subgoal == min(near + 1, len(nodes) - 1)

@@ -268,3 +268,33 @@ def test_rollout_method_must_match_the_targets(cache: Path, capsys: pytest.Captu
                  "--cache", str(cache)])
     err = capsys.readouterr().err
     assert code == 2 and "rollout.localization=truth" in err and "gsplatvnm" in err
+
+
+def test_gsplatvnm_turns_from_its_localised_start_towards_its_plan(cache: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """rollout.align_start_deg for gsplatvnm: the turn is the bearing of the first target in the splat frame from
+    the localised start estimate, minus its heading (the truth is not used); the robot turns by that much."""
+    from pipeline.artefacts.localize import read_estimates
+
+    args = [*P, "-p", "rollout.max_steps=8", "-p", "rollout.align_start_deg=20"]
+    assert main(["run", "rollout", *args, "--cache", str(cache)]) == 0
+    with McapReader(_artefact("rollout", cache, args, capsys)) as r:
+        steps = r.read_all("/rollout/steps", pb.RolloutStep)
+    with McapReader(_artefact("targets", cache, args, capsys)) as r:
+        seqs = read_targets(r)
+        est = read_estimates(r, "/targets/localization")
+    turned = 0
+    for e, s in seqs.items():
+        if not s.ok:
+            continue
+        st = est[(e, "start")].estimate
+        turn = math.remainder(math.atan2(s.poses[0, 1] - st.y, s.poses[0, 0] - st.x) - st.yaw, 2 * math.pi)
+        n = math.ceil(abs(turn) / 0.25 - 1e-9) if abs(math.degrees(turn)) > 20 else 0
+        mine = [m for m in steps if m.episode == e]
+        lead = next((k for k, m in enumerate(mine) if m.distances), len(mine))
+        assert lead == min(n, len(mine)), "the in-place turn takes ceil(turn / (w_max dt)) ticks"
+        if 0 < n < len(mine):
+            assert math.remainder(mine[n].pose_gt.yaw - mine[0].pose_gt.yaw - turn, 2 * math.pi) == \
+                pytest.approx(0.0, abs=1e-6)
+        turned += n > 0
+    assert turned >= 1

@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
                 if len(path) < 2:
                     continue
                 for s in steps[:: args.stride]:
-                    if s.reached:
+                    if s.reached or not s.waypoints:  # arrived, or the in-place turn before the loop
                         continue
                     pose = (s.pose_gt.x, s.pose_gt.y, s.pose_gt.yaw)
                     label, _, _ = expert_labels(grid, robot, path, tposes, pose, tcfg)

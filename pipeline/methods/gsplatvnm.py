@@ -22,7 +22,6 @@ def deps(cfg: Any) -> dict[str, Dep]:
 def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_images: dict[int, Any],
           advance: Callable[[], None]) -> int:
     """Write every episode's targets; returns the splat's PLY bytes (the run-time map)."""
-    from pipeline.artefacts.localize import read_estimates
     from pipeline.artefacts.plan import read_plans
     from pipeline.artefacts.sfm import world_from_splat
     from pipeline.artefacts.splat import load_splat, read_info, splat_camera
@@ -31,10 +30,11 @@ def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_
 
     with ctx.open_input("plan") as r:
         plans = read_plans(r)
+    est = {}
     with ctx.open_input("localize") as r:
         for t, m in r.messages("/localize/estimates"):
             w.write("/targets/localization", m, t)
-        est = read_estimates(r)
+            est[(m.episode, m.role)] = m
     with ctx.open_input("splat") as r:
         model = load_splat(r)
         cam = splat_camera(r, width=cfg.width)  # the robot camera's resolution

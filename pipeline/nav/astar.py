@@ -181,6 +181,13 @@ def resample_path(xy: F64, spacing: float) -> F64:
     return np.column_stack([pts, yaw])
 
 
+def facing_turn(start: tuple[float, float, float], toward: tuple[float, float]) -> float:
+    """The in-place turn (rad, left positive, the shorter way round, in [-pi, pi]) that makes a robot at ``start``
+    (x, y, yaw) face the point ``toward`` (x, y)."""
+    bearing = math.atan2(float(toward[1]) - float(start[1]), float(toward[0]) - float(start[0]))
+    return math.remainder(bearing - float(start[2]), 2.0 * math.pi)
+
+
 def turn_poses(start: tuple[float, float, float], toward: tuple[float, float], step_deg: float) -> F64:
     """Poses at the start position that turn the robot from its heading to the bearing of ``toward``.
 
@@ -197,8 +204,7 @@ def turn_poses(start: tuple[float, float, float], toward: tuple[float, float], s
         the shorter way round; empty (0, 3) when the turn is at most ``step_deg``.
     """
     x, y, yaw = (float(v) for v in start)
-    bearing = math.atan2(float(toward[1]) - y, float(toward[0]) - x)
-    turn = math.remainder(bearing - yaw, 2.0 * math.pi)
+    turn = facing_turn(start, toward)
     if step_deg <= 0.0 or abs(math.degrees(turn)) <= step_deg:
         return np.zeros((0, 3))
     n = math.ceil(abs(math.degrees(turn)) / step_deg - 1e-9)

@@ -366,23 +366,27 @@ def run_episodes(
         record(lane.episode, lane.buf, lane.t0, success, lane.ticks, lane.length, lane.dist, lane.closest, reason,
                1000.0 * lane.ctl / max(1, lane.ticks))
 
+    def log_tick(lane: _Lane, pose: Any, odom: Any, obs: Any, subgoal: int, **step: Any) -> int:
+        """Buffer one tick's step record, observation and subgoal image; returns its log time (ns)."""
+        t = seconds_to_ns(lane.t_base + lane.ticks * 0.5)
+        i = lane.index
+        lane.buf.append(("/rollout/steps", pb.RolloutStep(
+            timestamp=timestamp(t), episode=i, step=lane.ticks,
+            pose_gt=pb.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]),
+            odom=pb.Pose2D(x=odom[0], y=odom[1], yaw=odom[2]), subgoal=subgoal, **step), t))
+        lane.buf.append(("/rollout/observation",
+                         fx.compressed_image(fx.encode_jpeg(obs, 90), "jpeg", t, f"episode/{i}"), t))
+        lane.buf.append(("/rollout/subgoal", fx.compressed_image(fx.encode_jpeg(lane.images[subgoal], 90), "jpeg", t,
+                                                                 f"episode/{i}/subgoal"), t))
+        return t
+
     def turn_step(lane: _Lane) -> None:
         """One tick of the in-place turn before the navigation loop: no network call; the step is logged with
         the first target as its subgoal."""
         pose, odom = lane.robot.pose, lane.robot.odom
         w_max = cfg.robot.w_max
         w_cmd = float(np.clip(lane.align / 0.5, -w_max, w_max))
-        obs = renderer.render_pose(*pose).rgb
-        t = seconds_to_ns(lane.t_base + lane.ticks * 0.5)
-        i = lane.index
-        lane.buf.append(("/rollout/steps", pb.RolloutStep(
-            timestamp=timestamp(t), episode=i, step=lane.ticks, pose_gt=pb.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]),
-            odom=pb.Pose2D(x=odom[0], y=odom[1], yaw=odom[2]), v=0.0, w=w_cmd, closest_node=0, subgoal=0), t))
-        lane.buf.append(("/rollout/observation",
-                         fx.compressed_image(fx.encode_jpeg(obs, 90), "jpeg", t, f"episode/{i}"), t))
-        lane.buf.append(("/rollout/subgoal",
-                         fx.compressed_image(fx.encode_jpeg(lane.images[0], 90), "jpeg", t, f"episode/{i}/subgoal"),
-                         t))
+        log_tick(lane, pose, odom, renderer.render_pose(*pose).rgb, 0, v=0.0, w=w_cmd, closest_node=0)
         lane.ticks += 1
         lane.robot.step(0.0, w_cmd)
         lane.align = 0.0 if abs(lane.align - w_cmd * 0.5) < 1e-9 else lane.align - w_cmd * 0.5
@@ -455,21 +459,11 @@ def run_episodes(
             c0 = time.perf_counter()
             out = lane.nav.finish(tick, samples[j])
             lane.ctl += time.perf_counter() - c0 + share
-            t = seconds_to_ns(lane.t_base + lane.ticks * 0.5)
             i = lane.index
-            lane.buf.append(("/rollout/steps", pb.RolloutStep(
-                timestamp=timestamp(t), episode=i, step=lane.ticks,
-                pose_gt=pb.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]),
-                odom=pb.Pose2D(x=odom[0], y=odom[1], yaw=odom[2]),
-                v=0.0 if out.reached else out.v, w=0.0 if out.reached else out.w,
-                waypoints=[float(v) for v in out.waypoints.reshape(-1)], closest_node=out.closest_node,
-                subgoal=out.subgoal_idx, distances=[float(d) for d in out.distances], reached=out.reached,
-                lost=out.lost), t))
-            lane.buf.append(("/rollout/observation",
-                             fx.compressed_image(fx.encode_jpeg(obs, 90), "jpeg", t, f"episode/{i}"), t))
-            sub = lane.images[out.subgoal_idx]
-            lane.buf.append(("/rollout/subgoal",
-                             fx.compressed_image(fx.encode_jpeg(sub, 90), "jpeg", t, f"episode/{i}/subgoal"), t))
+            t = log_tick(lane, pose, odom, obs, out.subgoal_idx,
+                         v=0.0 if out.reached else out.v, w=0.0 if out.reached else out.w,
+                         waypoints=[float(v) for v in out.waypoints.reshape(-1)], closest_node=out.closest_node,
+                         distances=[float(d) for d in out.distances], reached=out.reached, lost=out.lost)
             lane.ticks += 1
             if out.reached:
                 lane.reached_by_navigator = True
@@ -495,14 +489,15 @@ def start_turns(episodes: Sequence[Any], targets: Mapping[int, TargetSequence | 
     Returns:
         ``{episode index: turn}`` for the episodes that turn first.
     """
+    from pipeline.nav.astar import facing_turn
+
     out = {}
     for ep in episodes:
         i = int(ep.index)
         tg, st = targets.get(i), starts.get(i)
         if min_deg <= 0.0 or tg is None or not tg.ok or not len(tg.poses) or st is None:
             continue
-        bearing = math.atan2(tg.poses[0, 1] - st[1], tg.poses[0, 0] - st[0])
-        turn = math.remainder(bearing - st[2], 2.0 * math.pi)
+        turn = facing_turn(st, (tg.poses[0, 0], tg.poses[0, 1]))
         if abs(math.degrees(turn)) > min_deg:
             out[i] = turn
     return out
@@ -565,6 +560,7 @@ def _recovery(ctx: StageContext, cfg: RolloutConfig, targets: Mapping[int, Targe
        code=("pipeline.vnm", "pipeline.sim"), libs=("numpy", "torch", "open3d", "pillow"),
        description="closed-loop NoMaD + MPPI rollouts in the simulator following the target sequences")
 def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
+    from pipeline.artefacts.localize import read_estimates
     from pipeline.artefacts.vnm import load_vnm
     from pipeline.sim.render import Renderer
     from pipeline.vnm.threads import single_thread
@@ -577,6 +573,8 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
     with ctx.open_input("targets") as r:
         targets = targets_art.read_targets(r)
         method = targets_art.read_info(r).method
+        # gsplatvnm's localised starts (splat frame), for the turn before the loop (align_start_deg)
+        localised = (read_estimates(r, "/targets/localization") if "/targets/localization" in r.topics else {})
     if method != cfg.method:
         raise ConfigError(f"rollout.method: {cfg.method!r}, but the targets are {method!r}'s: set the global "
                           f"`method` (-p method={method}) so that both agree")
@@ -592,12 +590,8 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
     if cfg.align_start_deg > 0.0:
         if get_method(method).world_targets:
             starts = {int(e.index): (float(e.start.x), float(e.start.y), float(e.start.yaw)) for e in episodes}
-        else:  # the localised start (splat frame), where the method knows one
-            from pipeline.artefacts.localize import read_estimates
-
-            with ctx.open_input("targets") as r:
-                est = read_estimates(r, "/targets/localization") if "/targets/localization" in r.topics else {}
-            starts = {e: (m.estimate.x, m.estimate.y, m.estimate.yaw) for (e, role), m in est.items()
+        else:  # the localised start, where the method knows one
+            starts = {e: (m.estimate.x, m.estimate.y, m.estimate.yaw) for (e, role), m in localised.items()
                       if role == "start"}
         turns = start_turns(episodes, targets, starts, cfg.align_start_deg)
     with single_thread(), ctx.writer() as w, ctx.progress(len(episodes), f"rollout ({method or 'targets'})") as advance:

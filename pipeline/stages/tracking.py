@@ -31,6 +31,7 @@ from pipeline.artefacts.tracking import EPISODES_CSV, REPORT, TOPICS, write_trac
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.io.schemas import pb
+from pipeline.nav.astar import facing_turn
 
 END_CLASSES = ("reached", "stopped early", "max_steps", "no targets")
 
@@ -136,8 +137,7 @@ def start_turn_deg(start: tuple[float, float, float], poly: NDArray[np.float64],
     d = np.hypot(poly[:, 0] - start[0], poly[:, 1] - start[1])
     far = np.flatnonzero(d >= ahead_m)
     q = poly[far[0]] if len(far) else poly[-1]
-    bearing = math.atan2(q[1] - start[1], q[0] - start[0])
-    return abs(math.degrees(math.remainder(bearing - start[2], 2 * math.pi)))
+    return abs(math.degrees(facing_turn(start, (q[0], q[1]))))
 
 
 @dataclass(frozen=True)
@@ -184,7 +184,8 @@ def episode_tracking(env: str, outcome: pb.RolloutOutcome, steps: list[pb.Rollou
         hits = int(np.sum(np.abs(est - true_near) <= 1))
         path_d = distance_to_polyline(pos[nav], poly)
     stamps = np.array([s.timestamp.seconds + 1e-9 * s.timestamp.nanos for s in steps])
-    dt = float(np.median(np.diff(stamps))) if len(stamps) > 1 and np.median(np.diff(stamps)) > 0 else 0.5
+    dt = float(np.median(np.diff(stamps))) if len(stamps) > 1 else 0.0
+    dt = dt if dt > 0 else 0.5  # the control period, from the step stamps
     blocked = blocked_steps(pos, np.array([s.v for s in steps], dtype=np.float64), dt)
     return EpisodeTracking(
         env=env, episode=int(outcome.episode), success=bool(outcome.success), spl=float(outcome.spl),

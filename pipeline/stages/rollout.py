@@ -430,9 +430,10 @@ def run_episodes(
         live = [lane for lane in slots if lane is not None]
         if not live:
             break
-        for lane in [lane for lane in live if lane.align != 0.0]:  # turning in place first (align_start_deg)
+        turning = [lane for lane in live if lane.align != 0.0]  # turning in place first (align_start_deg)
+        for lane in turning:
             turn_step(lane)
-        live = [lane for lane in live if lane.align == 0.0]
+        live = [lane for lane in live if lane not in turning]  # one tick each: the step limit is checked above
         if not live:
             continue
         begun = []

@@ -280,3 +280,10 @@ def test_rollout_turns_in_place_to_face_the_first_target_before_navigating(
             assert len(ss[n].distances) > 0
         turned += n > 0
     assert turned >= 1, "some start faces away from its first target"
+    # the turn's ticks count towards max_steps: a turn that ends on the last allowed tick ends the episode
+    short = [*TINY_ORACLE, "-p", "rollout.max_steps=3", "-p", "rollout.align_start_deg=30"]
+    assert main(["run", "rollout", *short, "--cache", str(cache)]) == 0
+    with McapReader(Path(_show("rollout", cache, short, capsys)["artefact"]), ROLLOUT_TOPICS) as r:
+        outs = read_outcomes(r)
+        steps = r.read_all("/rollout/steps", pb.RolloutStep)
+    assert all(o.steps <= 3 for o in outs) and len(steps) == sum(o.steps for o in outs)

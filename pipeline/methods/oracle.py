@@ -37,14 +37,16 @@ def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_
 
 def shortest_path_targets(cfg: Any, w: McapWriter, episodes: list[Any], goal_images: dict[int, Any],
                           advance: Callable[[], None], scene: Any, render_poses: RenderFn) -> None:
-    """Targets ``cfg.spacing`` apart along each episode's smooth ground-truth shortest path (world frame), rendered
+    """Targets ``cfg.spacing`` apart along each episode's smooth ground-truth shortest path (world frame; with
+    ``cfg.path_margin``, one that keeps that clearance from the inflated obstacles where there is room), rendered
     by ``render_poses``, then the goal image; with ``cfg.turn_step_deg``, views that turn the robot at the start
     towards the first of them come first."""
     from pipeline.nav.astar import resample_path, turn_poses
 
     grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
     for ep in episodes:
-        path = grid.shortest_path((ep.start.x, ep.start.y), (ep.goal.x, ep.goal.y), smooth=True)
+        path = grid.shortest_path((ep.start.x, ep.start.y), (ep.goal.x, ep.goal.y), smooth=True,
+                                  margin=cfg.path_margin)
         if len(path) == 0:
             out.write_plan(w, ep.index, np.zeros((0, 3)), False, "goal unreachable", cfg.method)
             advance()

@@ -281,6 +281,30 @@ class OccupancyGrid:
         s = np.linspace(0.0, 1.0, n)[:, None]
         return bool(self.is_free_many(a + s * (b - a)).all())
 
+    def clearance_many(self, xy: NDArray[Any]) -> F64:
+        """Clearance (m) of the cells holding (N, 2) points: the distance from the cell centre to the nearest
+        obstacle cell centre; 0 outside the grid and on cells that are not free."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        i, j = self.world_to_cell(xy[:, 0], xy[:, 1])
+        H, W = self.shape
+        ok = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+        out = np.zeros(len(xy), dtype=np.float64)
+        out[ok] = np.where(self.free[i[ok], j[ok]], self.clearance[i[ok], j[ok]], 0.0)
+        return out
+
+    def _segment_clearance(self, a_xy: F64, b_xy: F64) -> float:
+        """The least clearance along the segment a-b (sampled at a quarter cell, as :meth:`segment_free`)."""
+        n = int(np.ceil(np.linalg.norm(b_xy - a_xy) / (0.25 * self.resolution))) + 1
+        s = np.linspace(0.0, 1.0, n)[:, None]
+        return float(self.clearance_many(a_xy + s * (b_xy - a_xy)).min())
+
+    def margin_cost(self, margin: float, weight: float = 2.0) -> F32:
+        """(H, W) Dijkstra cost multiplier that keeps paths ``margin`` (m) beyond the robot radius from obstacles
+        where there is room: ``1 + weight * max(0, 1 - excess / margin)`` with ``excess`` the cell's clearance
+        beyond what a free cell needs (the proximity term of :mod:`pipeline.nav.astar`)."""
+        excess = np.minimum(self.clearance, 1e30) - 0.5 * self.resolution - self.robot_radius
+        return (1.0 + weight * np.clip(1.0 - excess / margin, 0.0, 1.0)).astype(np.float32)
+
     def label_at(self, x: float, y: float) -> int:
         """Component label of the cell at (x, y) (0 when not free or outside)."""
         i, j = self.world_to_cell(x, y)
@@ -342,15 +366,24 @@ class OccupancyGrid:
             return math.inf
         return max(float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()), euclid)
 
-    def _string_pull(self, path: F64) -> F64:
-        """Shorten a grid path greedily with line-of-sight checks (any-angle path, still collision-free)."""
+    def _string_pull(self, path: F64, margin: float = 0.0) -> F64:
+        """Shorten a grid path greedily with line-of-sight checks (any-angle path, still collision-free).
+
+        With ``margin`` > 0 a shortcut must also keep ``margin`` beyond the clearance a free cell needs, or, where
+        the cell path itself comes closer over the stretch it replaces, as much as the cell path keeps there: the
+        shortened path never grazes an obstacle that the cell path gave room.
+        """
         if len(path) <= 2:
             return path
+        keep = self.clearance_many(path) if margin > 0 else None
+        need = 0.5 * self.resolution + self.robot_radius + margin
         out = [path[0]]
         anchor = 0
         k = anchor + 1
         while k < len(path) - 1:
-            if self.segment_free(tuple(path[anchor]), tuple(path[k + 1])):
+            if self.segment_free(tuple(path[anchor]), tuple(path[k + 1])) and (
+                    keep is None or self._segment_clearance(path[anchor], path[k + 1])
+                    >= min(need, float(keep[anchor:k + 2].min())) - 1e-9):
                 k += 1
                 continue
             out.append(path[k])
@@ -370,6 +403,7 @@ class OccupancyGrid:
         b_xy: tuple[float, float],
         cost: F32 | None = None,
         smooth: bool = False,
+        margin: float = 0.0,
     ) -> F64:
         """Polyline from a to b through free space; empty (0, 2) if unreachable.
 
@@ -377,12 +411,19 @@ class OccupancyGrid:
             a_xy, b_xy: endpoints.
             cost: optional (H, W) per-cell cost multiplier (>= 1), e.g. to keep away from walls.
             smooth: shorten the cell path by line-of-sight string pulling (any-angle, fewer vertices).
+            margin: clearance (m) beyond the robot radius to keep where there is room (0: the shortest path,
+                which grazes the inflated obstacles at corners): without ``cost``, the cell path's cost is
+                :meth:`margin_cost`, and the string pulling keeps the margin (see :meth:`_string_pull`).
 
         Returns:
             (N, 2) world xy, a and b included (cell centres in between unless smoothed).
         """
         if not self.reachable(a_xy, b_xy):
             return np.zeros((0, 2))
+        if not margin >= 0:
+            raise ConfigError(f"margin must be >= 0, got {margin}")
+        if margin > 0 and cost is None:
+            cost = self.margin_cost(margin)
         src, d0 = self._sources((float(a_xy[0]), float(a_xy[1])))
         bi, bj = self.world_to_cell(b_xy[0], b_xy[1])
         target = int(bi) * self.shape[1] + int(bj)
@@ -392,7 +433,7 @@ class OccupancyGrid:
             return np.zeros((0, 2))
         cx, cy = self.cell_center(cells // self.shape[1], cells % self.shape[1])
         path = np.concatenate([[a_xy], np.stack([cx, cy], axis=1), [b_xy]]).astype(np.float64)
-        return self._string_pull(path) if smooth else path
+        return self._string_pull(path, margin) if smooth else path
 
     # ------------------------------------------------------------------ sampling / export
     def sample_free(

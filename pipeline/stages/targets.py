@@ -44,6 +44,9 @@ class TargetsConfig(CameraFields):
     turn_step_deg: rendering methods (gsplatvnm, oracle, splat-oracle) start the sequence with views at the start
         position that turn from the start heading towards the path, at most this many degrees apart, when the path
         starts more than that far off the heading (:func:`pipeline.nav.astar.turn_poses`); 0: none (the paper).
+    path_margin: oracle / splat-oracle: the ground-truth path keeps this much clearance (m) beyond the robot radius
+        where there is room (:meth:`pipeline.sim.occupancy.OccupancyGrid.shortest_path`); 0: the shortest path,
+        which grazes the inflated obstacles at corners.
     robot_radius: robot radius (m) of the oracle's traversability grid.
     grid_resolution: cell size (m) of that grid.
     itg: the ITG baseline's graph (:class:`pipeline.baselines.itg.ItgConfig`): ``threshold_units`` (edge
@@ -57,6 +60,7 @@ class TargetsConfig(CameraFields):
     method: str = "gsplatvnm"
     spacing: float = 0.5
     turn_step_deg: float = 0.0
+    path_margin: float = 0.0
     robot_radius: float = ROBOT_RADIUS
     grid_resolution: float = GRID_RESOLUTION
     itg: ItgConfig = field(default_factory=_itg, metadata={FIXED: ("metres_per_unit",)})
@@ -66,6 +70,7 @@ class TargetsConfig(CameraFields):
     def __post_init__(self) -> None:
         check_range("targets", "spacing", self.spacing, 0.05, 5.0)
         check_range("targets", "turn_step_deg", self.turn_step_deg, 0.0, 180.0)
+        check_range("targets", "path_margin", self.path_margin, 0.0, 2.0)
         get_method(self.method)  # raises, naming the known methods
 
 

@@ -105,3 +105,40 @@ def test_sample_free_is_seeded_and_free(tiny_grid: OccupancyGrid) -> None:
     b = tiny_grid.sample_free(np.random.default_rng(3), n=50)
     assert np.array_equal(a, b)
     assert tiny_grid.is_free_many(a).all()
+
+
+def _excess(grid: OccupancyGrid, path: np.ndarray) -> np.ndarray:
+    """Clearance beyond what a free cell needs, densely along a polyline."""
+    pts = np.concatenate([path[i] + np.linspace(0.0, 1.0, 80)[:, None] * (path[i + 1] - path[i])
+                          for i in range(len(path) - 1)])
+    return grid.clearance_many(pts) - 0.5 * grid.resolution - grid.robot_radius
+
+
+def test_a_path_margin_keeps_clear_of_a_corner_and_still_passes_a_narrow_door() -> None:
+    res, r = 0.05, 0.18
+    obstacle = np.zeros((100, 100), dtype=bool)  # 5 m x 5 m
+    obstacle[[0, -1], :] = obstacle[:, [0, -1]] = True
+    obstacle[40:60, 40:60] = True  # a 1 m pillar between start and goal
+    grid = OccupancyGrid.from_obstacles(obstacle, (0.0, 0.0), res, r)
+    a, b = (1.0, 1.2), (4.0, 3.8)
+    plain = grid.shortest_path(a, b, smooth=True)
+    kept = grid.shortest_path(a, b, smooth=True, margin=0.3)
+    assert _excess(grid, plain).min() < 0.05, "the shortest path grazes the pillar's inflated corner"
+    assert _excess(grid, kept).min() >= 0.3 - 2 * res, "the margin path keeps its margin where there is room"
+    assert np.allclose(kept[[0, -1]], [a, b]) and grid.is_free_many(kept).all()
+    length = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())  # noqa: E731
+    assert length(plain) < length(kept) < 1.2 * length(plain)
+    # in open space the margin changes nothing
+    assert np.allclose(grid.shortest_path((0.5, 0.5), (1.5, 3.0), smooth=True, margin=0.3),
+                       grid.shortest_path((0.5, 0.5), (1.5, 3.0), smooth=True))
+    # a door narrower than robot + margin on both sides: the path still goes through it, as wide as the door allows
+    walled = np.zeros((100, 100), dtype=bool)
+    walled[[0, -1], :] = walled[:, [0, -1]] = True
+    walled[48:52, :] = True
+    walled[48:52, 40:50] = False  # a 0.5 m door
+    door = OccupancyGrid.from_obstacles(walled, (0.0, 0.0), res, r)
+    through = door.shortest_path((1.0, 1.0), (4.0, 4.0), smooth=True, margin=0.3)
+    assert len(through) >= 2 and door.is_free_many(through).all()
+    assert _excess(door, through).min() >= -1e-6
+    with pytest.raises(Exception, match="margin"):
+        grid.shortest_path(a, b, margin=-0.1)

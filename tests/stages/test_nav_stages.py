@@ -298,3 +298,27 @@ def test_gsplatvnm_turns_from_its_localised_start_towards_its_plan(cache: Path,
                 pytest.approx(0.0, abs=1e-6)
         turned += n > 0
     assert turned >= 1
+
+
+def test_oracle_path_margin_keeps_the_targets_off_the_inflated_obstacles(tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """targets.path_margin: no oracle target path of tiny's episodes comes within 5 cm of an inflated obstacle,
+    while some shortest paths (margin 0) graze one."""
+    from pipeline.sim.scenes import build_scene
+    from pipeline.stages.common import GRID_RESOLUTION, ROBOT_RADIUS, scene_grid
+
+    grid = scene_grid(build_scene("tiny"), ROBOT_RADIUS, GRID_RESOLUTION)
+    grazing = {}
+    for margin in ("0", "0.25"):
+        args = ["-p", "env=tiny", "-p", "method=oracle", "-p", "trials=8", "-p", f"targets.path_margin={margin}"]
+        assert main(["run", "targets", *args, "--cache", str(tmp_path)]) == 0
+        seqs = read_targets(McapReader(_artefact("targets", tmp_path, args, capsys)))
+        assert len(seqs) == 8 and all(s.ok for s in seqs.values())
+        n = 0
+        for s in seqs.values():
+            p = s.poses[:, :2]
+            pts = np.concatenate([p[i] + np.linspace(0.0, 1.0, 40)[:, None] * (p[i + 1] - p[i])
+                                  for i in range(len(p) - 1)])
+            n += (grid.clearance_many(pts) - 0.5 * grid.resolution - grid.robot_radius).min() < 0.05
+        grazing[margin] = n
+    assert grazing["0"] >= 1 and grazing["0.25"] == 0, grazing

@@ -56,7 +56,7 @@ def compare_csv(paths: list[Path]) -> int:
             print(f"{p.name:>40} | {len(keys):8d} | {sr:.2f} | (base)")
             continue
         a, b, pv = mcnemar_exact([base[k] for k in keys], [run[k] for k in keys])
-        print(f"{p.name:>40} | {len(keys):8d} | {sr:.2f} | {a} / {b} | {pv:.3f}")
+        print(f"{p.name:>40} | {len(keys):8d} | {sr:.2f} | {a} / {b} | {pv:.3g}")
     return 0
 
 
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         cmp = "-"
         if i:
             a, b, p = mcnemar_exact(first, ok)
-            cmp = f"{a} / {b} / {p:.3f}"
+            cmp = f"{a} / {b} / {p:.3g}"
         lines.append(f"| {Path(ck).name} | {int(s['episodes'])} | {s['sr']:.2f} | {s['sr_low']:.2f}-{s['sr_high']:.2f} "
                      f"| {s['spl']:.2f} | {int(s['reached'])} | {int(s['stopped_early'])} | {int(s['max_steps'])} "
                      f"| {s['node_within_one']:.2f} | {s['median_path_distance_m']:.2f} | {cmp} |")

@@ -177,7 +177,7 @@ class NoisyExpert:
 
 
 def reference_path(grid: OccupancyGrid, start: tuple[float, float, float], goal: tuple[float, float, float],
-               spacing: float) -> tuple[F64, F64]:
+                   spacing: float) -> tuple[F64, F64]:
     """(dense path (N, 2), target poses (M, 3)): the oracle's targets along the smooth shortest path, then the
     goal pose with its own heading (the goal image)."""
     from pipeline.nav.astar import resample_path

@@ -46,7 +46,7 @@ class TargetsConfig(CameraFields):
         starts more than that far off the heading (:func:`pipeline.nav.astar.turn_poses`); 0: none (the paper).
     path_margin: oracle / splat-oracle: the ground-truth path keeps this much clearance (m) beyond the robot radius
         where there is room (:meth:`pipeline.sim.occupancy.OccupancyGrid.shortest_path`); 0: the shortest path,
-        which grazes the inflated obstacles at corners.
+        which grazes the inflated obstacles at corners. 0.2 was chosen on val (datasets/results/path-margin-2026-12-18).
     robot_radius: robot radius (m) of the oracle's traversability grid.
     grid_resolution: cell size (m) of that grid.
     itg: the ITG baseline's graph (:class:`pipeline.baselines.itg.ItgConfig`): ``threshold_units`` (edge
@@ -60,7 +60,7 @@ class TargetsConfig(CameraFields):
     method: str = "gsplatvnm"
     spacing: float = 0.5
     turn_step_deg: float = 0.0
-    path_margin: float = 0.0
+    path_margin: float = 0.2
     robot_radius: float = ROBOT_RADIUS
     grid_resolution: float = GRID_RESOLUTION
     itg: ItgConfig = field(default_factory=_itg, metadata={FIXED: ("metres_per_unit",)})

@@ -15,7 +15,8 @@ Test envs (``--envs small,medium,large``) are for reporting a shipped checkpoint
 
 ``--compare BASE.csv OTHER.csv ...`` runs nothing: it pairs ``episodes.csv`` files that tracking runs wrote
 (their sidecars, e.g. under ``datasets/results/``) by (env, episode) and prints each file's SR against the
-first one's with the same exact McNemar test.
+first one's with the same exact McNemar test. A run given as comma-joined files (``b0.csv,b1.csv,b2.csv``, one per
+rollout seed) pools them: its k-th file pairs with the k-th file of every other run.
 """
 
 from __future__ import annotations
@@ -38,25 +39,41 @@ def mcnemar_exact(a: list[bool], b: list[bool]) -> tuple[int, int, float]:
 
 
 def compare_csv(paths: list[Path]) -> int:
-    """Paired comparison of tracking ``episodes.csv`` files against the first; returns the exit code."""
+    """Paired comparison of tracking ``episodes.csv`` files against the first; returns the exit code.
+
+    A path holding commas is a pooled run: its k-th file's episodes pair with the k-th file of the others.
+    """
+    from pipeline.report import wilson_interval
+
     runs = []
-    for p in paths:
-        try:
-            with p.open(newline="") as f:
-                runs.append({(r["env"], r["episode"]): r["success"] == "True" for r in csv.DictReader(f)})
-        except (OSError, KeyError) as e:
-            print(f"bench_tracking: {p}: not a tracking episodes.csv ({e})", file=sys.stderr)
-            return 2
+    groups = [[Path(q) for q in str(p).split(",")] for p in paths]
+    if len({len(g) for g in groups}) != 1:
+        print(f"bench_tracking: --compare: every run needs as many files (seeds), got {[len(g) for g in groups]}",
+              file=sys.stderr)
+        return 2
+    for group in groups:
+        run: dict[tuple[int, str, str], bool] = {}
+        for k, p in enumerate(group):
+            try:
+                with p.open(newline="") as f:
+                    run.update({(k, r["env"], r["episode"]): r["success"] == "True" for r in csv.DictReader(f)})
+            except (OSError, KeyError) as e:
+                print(f"bench_tracking: {p}: not a tracking episodes.csv ({e})", file=sys.stderr)
+                return 2
+        runs.append(run)
     base = runs[0]
-    print(f"{'file':>40} | episodes | SR | only base / only this | McNemar p")
-    for p, run in zip(paths, runs, strict=True):
+    print(f"{'file':>40} | episodes | SR | 95 % CI | only base / only this | McNemar p")
+    for group, run in zip(groups, runs, strict=True):
         keys = sorted(set(base) & set(run))
-        sr = sum(run[k] for k in keys) / max(1, len(keys))
+        x = sum(run[k] for k in keys)
+        lo, hi = wilson_interval(x, len(keys))
+        name = group[0].name + (f" (+{len(group) - 1} pooled)" if len(group) > 1 else "")
+        head = f"{name:>40} | {len(keys):8d} | {x / max(1, len(keys)):.2f} | {lo:.2f}-{hi:.2f}"
         if run is base:
-            print(f"{p.name:>40} | {len(keys):8d} | {sr:.2f} | (base)")
+            print(f"{head} | (base)")
             continue
         a, b, pv = mcnemar_exact([base[k] for k in keys], [run[k] for k in keys])
-        print(f"{p.name:>40} | {len(keys):8d} | {sr:.2f} | {a} / {b} | {pv:.3g}")
+        print(f"{head} | {a} / {b} | {pv:.3g}")
     return 0
 
 
@@ -64,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cache", type=Path, default=None, help="the cache (required unless --compare)")
     ap.add_argument("--compare", type=Path, nargs="+", default=None, metavar="EPISODES_CSV",
-                    help="compare tracking episodes.csv files (the first is the base); runs nothing")
+                    help="compare tracking episodes.csv files (the first is the base; a,b,c pools seeds); runs nothing")
     ap.add_argument("--checkpoint", action="append", default=[], help="vnm.checkpoint value (default: shipped)")
     ap.add_argument("--scenes", type=int, default=8)
     ap.add_argument("--first-scene", type=int, default=0)

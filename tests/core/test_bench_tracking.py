@@ -31,9 +31,26 @@ def test_compare_pairs_episodes_and_tests_the_discordant_ones(tmp_path: Path,
     assert tool.main(["--compare", str(a), str(b)]) == 0
     out = capsys.readouterr().out.splitlines()
     row = [line for line in out if line.strip().startswith("other.csv")][0].split("|")
-    assert int(row[1]) == 10 and row[2].strip() == "0.30"
-    assert row[3].strip() == "6 / 1"
-    assert float(row[4]) == pytest.approx(0.125)  # binomial two-sided, 1 of 7
+    assert int(row[1]) == 10 and row[2].strip() == "0.30" and row[3].strip() == "0.11-0.60"  # Wilson, 3 of 10
+    assert row[4].strip() == "6 / 1"
+    assert float(row[5]) == pytest.approx(0.125)  # binomial two-sided, 1 of 7
+
+
+def test_compare_pools_seeds_pairing_the_kth_file_of_each_run(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    tool = _tool()
+    # two seeds of the same 4 episodes: the other run loses episode 0 on seed 0 and wins episode 3 on seeds 0 and 1
+    b0 = _csv(tmp_path / "b0.csv", [("val-0", i, i < 3) for i in range(4)])
+    b1 = _csv(tmp_path / "b1.csv", [("val-0", i, i < 3) for i in range(4)])
+    o0 = _csv(tmp_path / "o0.csv", [("val-0", i, i != 0) for i in range(4)])
+    o1 = _csv(tmp_path / "o1.csv", [("val-0", i, True) for i in range(4)])
+    assert tool.main(["--compare", f"{b0},{b1}", f"{o0},{o1}"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    row = [line for line in out if line.strip().startswith("o0.csv (+1 pooled)")][0].split("|")
+    assert int(row[1]) == 8 and row[2].strip() == "0.88" and row[4].strip() == "1 / 2"
+    assert float(row[5]) == pytest.approx(1.0)
+    assert tool.main(["--compare", f"{b0},{b1}", str(o0)]) == 2
+    assert "as many files" in capsys.readouterr().err
 
 
 def test_compare_refuses_a_file_that_is_not_an_episodes_csv(tmp_path: Path,

@@ -89,7 +89,8 @@ def test_from_a_ros2_bag_and_two_of_its_images_to_a_topomap(sim: tuple[Path, dic
     cache = tmp_path / "c"
     args = ["-p", f"log={log}", "-p", "db_size=40", "-p", f"episodes.start_image={tmp_path / 'start.png'}",
             "-p", f"episodes.goal_image={tmp_path / 'goal.png'}", "-p", "method=gsplatvnm",
-            "-p", "splat.train.iterations=200", "-p", "splat.train.cap_max=3000", "-p", "localize.search.n_trials=40"]
+            "-p", "splat.train.iterations=200", "-p", "splat.train.cap_max=3000", "-p", "localize.search.n_trials=40",
+            "-p", "sfm.colmap.num_threads=1"]  # repeatable SfM (see tests/stages/test_nav_stages.py)
     capsys.readouterr()
     assert main(["run", "targets", *args, "--cache", str(cache)]) == 0
     assert "vs odometry: ATE" in capsys.readouterr().err, "a log's sfm is compared with its odometry, not a truth"

@@ -19,7 +19,10 @@ from tests.conftest import show_manifest
 
 P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "explore.frontier.initial_spin=false", "-p", "explore.depth=true",
      "-p", "splat.train.iterations=600", "-p", "splat.train.cap_max=6000", "-p", "trials=2",
-     "-p", "episodes.min_geodesic=1.5", "-p", "localize.search.n_trials=48"]
+     "-p", "episodes.min_geodesic=1.5", "-p", "localize.search.n_trials=48",
+     # one SfM thread: with more, feature extraction and matching are not always repeatable (sfm config), and a
+     # different tiny map can move the pose estimates enough that A* finds no path in the splat
+     "-p", "sfm.colmap.num_threads=1"]
 
 
 def _artefact(target: str, cache: Path, args: list[str], capsys: pytest.CaptureFixture[str]) -> Path:

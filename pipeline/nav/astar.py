@@ -23,6 +23,7 @@ from __future__ import annotations
 import heapq
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -127,9 +128,8 @@ def plan_path(
             )
     s_cell, s_snapped = _endpoint_cell(cmap, start, "start", cfg.snap_radius)
     g_cell, g_snapped = _endpoint_cell(cmap, goal, "goal", cfg.snap_radius)
-    mult = 1.0 + cfg.proximity_weight * np.clip(
-        1.0 - (np.minimum(cmap.clearance, 1e300) - cmap.robot_radius) / cfg.proximity_margin, 0.0, 1.0
-    )
+    mult = np.asarray(proximity_cost(np.minimum(cmap.clearance, 1e300) - cmap.robot_radius, cfg.proximity_margin,
+                                     cfg.proximity_weight), dtype=np.float64)
     if loss_map is not None:
         mult = mult + cfg.loss_weight * loss_map
     cells, cost = _astar(cmap.occupied, mult, s_cell, g_cell)
@@ -150,6 +150,12 @@ def plan_path(
     seg = np.diff(xy, axis=0)
     length = float(np.linalg.norm(seg, axis=1).sum())
     return Plan(poses, np.asarray(cells, dtype=np.intp), length, cost * grid.resolution)
+
+
+def proximity_cost(excess: NDArray[np.floating[Any]], margin: float, weight: float) -> NDArray[np.floating[Any]]:
+    """The move-cost multiplier of the proximity term, ``1 + weight * max(0, 1 - excess / margin)``, of cells
+    whose clearance beyond the robot radius is ``excess`` (any shape; 1 from ``margin`` on)."""
+    return 1.0 + weight * np.clip(1.0 - excess / margin, 0.0, 1.0)
 
 
 def resample_path(xy: F64, spacing: float) -> F64:

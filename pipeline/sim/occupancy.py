@@ -274,12 +274,15 @@ class OccupancyGrid:
         out[ok] = self.free[i[ok], j[ok]]
         return out
 
-    def segment_free(self, a_xy: tuple[float, float], b_xy: tuple[float, float]) -> bool:
-        """Whether the straight segment a-b stays in free space (sampled at a quarter cell)."""
+    def _segment_points(self, a_xy: Any, b_xy: Any) -> F64:
+        """(N, 2) points along the segment a-b, a quarter cell apart, both ends included."""
         a, b = np.asarray(a_xy, dtype=np.float64), np.asarray(b_xy, dtype=np.float64)
         n = int(np.ceil(np.linalg.norm(b - a) / (0.25 * self.resolution))) + 1
-        s = np.linspace(0.0, 1.0, n)[:, None]
-        return bool(self.is_free_many(a + s * (b - a)).all())
+        return a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+
+    def segment_free(self, a_xy: tuple[float, float], b_xy: tuple[float, float]) -> bool:
+        """Whether the straight segment a-b stays in free space (sampled at a quarter cell)."""
+        return bool(self.is_free_many(self._segment_points(a_xy, b_xy)).all())
 
     def clearance_many(self, xy: NDArray[Any]) -> F64:
         """Clearance (m) of the cells holding (N, 2) points: the distance from the cell centre to the nearest
@@ -292,18 +295,14 @@ class OccupancyGrid:
         out[ok] = np.where(self.free[i[ok], j[ok]], self.clearance[i[ok], j[ok]], 0.0)
         return out
 
-    def _segment_clearance(self, a_xy: F64, b_xy: F64) -> float:
-        """The least clearance along the segment a-b (sampled at a quarter cell, as :meth:`segment_free`)."""
-        n = int(np.ceil(np.linalg.norm(b_xy - a_xy) / (0.25 * self.resolution))) + 1
-        s = np.linspace(0.0, 1.0, n)[:, None]
-        return float(self.clearance_many(a_xy + s * (b_xy - a_xy)).min())
-
     def margin_cost(self, margin: float, weight: float = 2.0) -> F32:
         """(H, W) Dijkstra cost multiplier that keeps paths ``margin`` (m) beyond the robot radius from obstacles
-        where there is room: ``1 + weight * max(0, 1 - excess / margin)`` with ``excess`` the cell's clearance
-        beyond what a free cell needs (the proximity term of :mod:`pipeline.nav.astar`)."""
+        where there is room: the A* planner's proximity term (:func:`pipeline.nav.astar.proximity_cost`) of each
+        cell's clearance beyond what a free cell needs."""
+        from pipeline.nav.astar import proximity_cost
+
         excess = np.minimum(self.clearance, 1e30) - 0.5 * self.resolution - self.robot_radius
-        return (1.0 + weight * np.clip(1.0 - excess / margin, 0.0, 1.0)).astype(np.float32)
+        return proximity_cost(excess, margin, weight).astype(np.float32)
 
     def label_at(self, x: float, y: float) -> int:
         """Component label of the cell at (x, y) (0 when not free or outside)."""
@@ -381,9 +380,12 @@ class OccupancyGrid:
         anchor = 0
         k = anchor + 1
         while k < len(path) - 1:
-            if self.segment_free(tuple(path[anchor]), tuple(path[k + 1])) and (
-                    keep is None or self._segment_clearance(path[anchor], path[k + 1])
-                    >= min(need, float(keep[anchor:k + 2].min())) - 1e-9):
+            if keep is None:
+                ok = self.segment_free(tuple(path[anchor]), tuple(path[k + 1]))
+            else:  # the floor is > 0 and clearance_many is 0 off free cells, so this is also segment_free
+                floor = min(need, float(keep[anchor:k + 2].min())) - 1e-9
+                ok = bool(self.clearance_many(self._segment_points(path[anchor], path[k + 1])).min() >= floor)
+            if ok:
                 k += 1
                 continue
             out.append(path[k])

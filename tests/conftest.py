@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import pytest
 
@@ -13,6 +14,14 @@ ROOT = Path(__file__).resolve().parents[1]
 PLUGIN = "tests.core.fixture_stages"
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def clearance_excess_along(grid: Any, path: Any) -> Any:
+    """Clearance beyond what a free cell needs (m), at points a quarter cell apart along a polyline (N, 2) on an
+    ``OccupancyGrid``; negative off free cells."""
+    from pipeline.sim.drives import densify
+
+    return grid.clearance_many(densify(path, 0.25 * grid.resolution)) - 0.5 * grid.resolution - grid.robot_radius
 
 
 def load_tool(name: str) -> ModuleType:

@@ -11,6 +11,7 @@ import pytest
 from pipeline.sim.meshbuild import MeshBuilder
 from pipeline.sim.occupancy import OccupancyGrid
 from pipeline.sim.scenes import build_scene
+from tests.conftest import clearance_excess_along
 from tests.sim.conftest import EMPTY_ROOM, write_toml
 
 
@@ -107,13 +108,6 @@ def test_sample_free_is_seeded_and_free(tiny_grid: OccupancyGrid) -> None:
     assert tiny_grid.is_free_many(a).all()
 
 
-def _excess(grid: OccupancyGrid, path: np.ndarray) -> np.ndarray:
-    """Clearance beyond what a free cell needs, densely along a polyline."""
-    pts = np.concatenate([path[i] + np.linspace(0.0, 1.0, 80)[:, None] * (path[i + 1] - path[i])
-                          for i in range(len(path) - 1)])
-    return grid.clearance_many(pts) - 0.5 * grid.resolution - grid.robot_radius
-
-
 def test_a_path_margin_keeps_clear_of_a_corner_and_still_passes_a_narrow_door() -> None:
     res, r = 0.05, 0.18
     obstacle = np.zeros((100, 100), dtype=bool)  # 5 m x 5 m
@@ -123,8 +117,9 @@ def test_a_path_margin_keeps_clear_of_a_corner_and_still_passes_a_narrow_door() 
     a, b = (1.0, 1.2), (4.0, 3.8)
     plain = grid.shortest_path(a, b, smooth=True)
     kept = grid.shortest_path(a, b, smooth=True, margin=0.3)
-    assert _excess(grid, plain).min() < 0.05, "the shortest path grazes the pillar's inflated corner"
-    assert _excess(grid, kept).min() >= 0.3 - 2 * res, "the margin path keeps its margin where there is room"
+    excess = clearance_excess_along
+    assert excess(grid, plain).min() < 0.05, "the shortest path grazes the pillar's inflated corner"
+    assert excess(grid, kept).min() >= 0.3 - 2 * res, "the margin path keeps its margin where there is room"
     assert np.allclose(kept[[0, -1]], [a, b]) and grid.is_free_many(kept).all()
     length = lambda p: float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())  # noqa: E731
     assert length(plain) < length(kept) < 1.2 * length(plain)
@@ -139,6 +134,6 @@ def test_a_path_margin_keeps_clear_of_a_corner_and_still_passes_a_narrow_door() 
     door = OccupancyGrid.from_obstacles(walled, (0.0, 0.0), res, r)
     through = door.shortest_path((1.0, 1.0), (4.0, 4.0), smooth=True, margin=0.3)
     assert len(through) >= 2 and door.is_free_many(through).all()
-    assert _excess(door, through).min() >= -1e-6
+    assert excess(door, through).min() >= -1e-6
     with pytest.raises(Exception, match="margin"):
         grid.shortest_path(a, b, margin=-0.1)

@@ -15,7 +15,7 @@ from pipeline.geometry import matrix_to_pose2d
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
 from pipeline.stages.plan import PlanConfig
-from tests.conftest import show_manifest
+from tests.conftest import clearance_excess_along, show_manifest
 
 P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "explore.frontier.initial_spin=false", "-p", "explore.depth=true",
      "-p", "splat.train.iterations=600", "-p", "splat.train.cap_max=6000", "-p", "trials=2",
@@ -317,11 +317,5 @@ def test_oracle_path_margin_keeps_the_targets_off_the_inflated_obstacles(tmp_pat
         assert main(["run", "targets", *args, "--cache", str(tmp_path)]) == 0
         seqs = read_targets(McapReader(_artefact("targets", tmp_path, args, capsys)))
         assert len(seqs) == 8 and all(s.ok for s in seqs.values())
-        n = 0
-        for s in seqs.values():
-            p = s.poses[:, :2]
-            pts = np.concatenate([p[i] + np.linspace(0.0, 1.0, 40)[:, None] * (p[i + 1] - p[i])
-                                  for i in range(len(p) - 1)])
-            n += (grid.clearance_many(pts) - 0.5 * grid.resolution - grid.robot_radius).min() < 0.05
-        grazing[margin] = n
+        grazing[margin] = sum(clearance_excess_along(grid, s.poses[:, :2]).min() < 0.05 for s in seqs.values())
     assert grazing["0"] >= 1 and grazing["0.25"] == 0, grazing

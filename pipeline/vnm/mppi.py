@@ -122,6 +122,11 @@ class MPPI:
         self.last_rollouts: F64 | None = None
         self.last_plan: F64 | None = None
 
+    def hold(self) -> None:
+        """The robot stands still: clear the warm-start plan and the previous control (the RNG stream goes on)."""
+        self.U = np.zeros((self.cfg.horizon, 2))
+        self.u_prev = np.zeros(2)
+
     def reference(self, waypoints: F64, waypoint_dt: float) -> F64:
         """Waypoints interpolated at the rollout times (t + 1) dt, t = 0 .. T-1 (held at the last waypoint).
 

@@ -67,6 +67,13 @@ class NavigatorConfig:
         subgoal_offset: nodes beyond NoMaD's subgoal (the closest node, or the next one once the closest is
             within ``close_threshold``) that the action head is conditioned on; 0: NoMaD's rule. The distance
             window reaches far enough ahead to encode that node.
+        stop_radius_m: a selected waypoint set that stays within this distance of the robot (m) is a stop. The
+            robot then holds (v = w = 0, the MPPI plan cleared) instead of letting MPPI turn freely against a
+            reference at the origin (turning in place costs it almost nothing, so the warm start's turn rate
+            drifts and the robot spins away from the path). When the stopped subgoal is not the goal, later
+            ticks condition the action head on at least the node after it (never more than ``radius + 1``
+            nodes past the closest node): the head stops where it believes it has reached its subgoal, while
+            the distance head has not moved the closest node on. 0: off (NoMaD).
         seed: seed of the diffusion sampling (tick t uses seed + t).
         mppi: MPPI parameters.
     """
@@ -88,6 +95,7 @@ class NavigatorConfig:
     crop_aspect: float | None = None
     advance_min_m: float = 0.0
     subgoal_offset: int = 0
+    stop_radius_m: float = 0.0
     seed: int = 0
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
 
@@ -113,6 +121,8 @@ class NavigatorConfig:
             raise VnmConfigError(f"NavigatorConfig.advance_min_m must be >= 0, got {self.advance_min_m}")
         if self.subgoal_offset < 0:
             raise VnmConfigError(f"NavigatorConfig.subgoal_offset must be >= 0, got {self.subgoal_offset}")
+        if not self.stop_radius_m >= 0:
+            raise VnmConfigError(f"NavigatorConfig.stop_radius_m must be >= 0, got {self.stop_radius_m}")
         if self.reach_patience < 1 or self.lost_patience < 1:
             raise VnmConfigError("NavigatorConfig.reach_patience and lost_patience must be >= 1")
 
@@ -250,6 +260,7 @@ class Navigator:
         self.relocalize_next = False
         self.travelled = 0.0  # odometry distance since the closest node last moved forward
         self.previous: tuple[NDArray[np.float64], float, float] | None = None  # last waypoints, executed (v, w)
+        self.stop_floor = -1  # lowest subgoal node after the action head stopped (stop_radius_m); -1: none
         self.mppi.reset()
 
     def set_targets(self, targets: NDArray[np.uint8], start_node: int = 0) -> None:
@@ -268,6 +279,7 @@ class Navigator:
         self.lost_count = 0
         self.relocalize_next = False
         self.travelled = 0.0
+        self.stop_floor = -1
 
     def relocalize(self) -> None:
         """Search all targets on the next tick (e.g. after the caller re-planned)."""
@@ -379,12 +391,14 @@ class Navigator:
         else:
             back = cfg.radius if cfg.back_radius is None else cfg.back_radius
             ahead = max(cfg.radius, 1 + cfg.subgoal_offset) if cfg.subgoal_offset else cfg.radius  # holds the subgoal
+            floor = min(self.stop_floor, self.closest + cfg.radius + 1)  # stop_radius_m: holds the floor node
+            ahead = max(ahead, floor - self.closest)
             start, end = max(self.closest - back, 0), min(self.closest + ahead + 1, n)
         conds, dists_t = self._distances(obs, start, end)
         dists = dists_t.double().numpy()
         self.travelled += max(0.0, float(moved))
         allowed = dists
-        if not relocalized and cfg.subgoal_offset:  # the closest node stays within nav radius
+        if not relocalized and end > self.closest + cfg.radius + 1:  # the closest node stays within nav radius
             allowed = np.where(np.arange(start, end) > self.closest + cfg.radius, np.inf, allowed)
         if cfg.advance_min_m > 0 and not relocalized and self.travelled < cfg.advance_min_m:
             allowed = np.where(np.arange(start, end) > self.closest, np.inf, allowed)  # not forward yet
@@ -394,6 +408,8 @@ class Navigator:
             self.travelled = 0.0
         self.closest = start + min_idx
         sg = min(min_idx + int(d_min < cfg.close_threshold) + cfg.subgoal_offset, end - start - 1)
+        if not relocalized and self.stop_floor >= 0:  # not before the node after a stopped subgoal
+            sg = max(sg, min(self.stop_floor, self.closest + cfg.radius + 1, end - 1) - start)
         return PendingTick(cond=conds[sg], seed=cfg.seed + self.tick, start=start, sg=sg, d_min=d_min,
                            distances=dists, relocalized=relocalized)
 
@@ -411,7 +427,12 @@ class Navigator:
         n = self.num_nodes
         start, sg, d_min, dists = tick.start, tick.sg, tick.d_min, tick.distances
         wp = self._select(samples)
-        if cfg.controller == "mppi":
+        if cfg.stop_radius_m > 0 and float(np.linalg.norm(wp, axis=-1).max()) < cfg.stop_radius_m:
+            v, w = 0.0, 0.0  # the action head says stop: hold, do not let MPPI turn against the origin
+            self.mppi.hold()
+            if start + sg < n - 1:
+                self.stop_floor = max(self.stop_floor, start + sg + 1)
+        elif cfg.controller == "mppi":
             v, w = self.mppi.command(wp, cfg.waypoint_dt)
         else:
             k = min(cfg.pd_waypoint, wp.shape[0] - 1)

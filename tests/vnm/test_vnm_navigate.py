@@ -9,6 +9,7 @@ import torch
 from pipeline.vnm.diffusion import DDPMScheduler
 from pipeline.vnm.errors import InputShapeError, VnmConfigError
 from pipeline.vnm.model import NoMaD, build_model_seeded
+from pipeline.vnm.mppi import MPPI
 from pipeline.vnm.navigate import Navigator, NavigatorConfig, pd_control, sample_batch, sample_lanes
 
 
@@ -264,3 +265,38 @@ def test_consistent_selection_keeps_to_the_mode_of_the_last_tick(model: NoMaD, t
     assert np.array_equal(nav._select(samples), straight)
     with pytest.raises(VnmConfigError, match="consistent"):
         NavigatorConfig(selection="best")
+
+
+def test_a_stop_output_holds_the_robot_and_moves_the_subgoal_on(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    """stop_radius_m: waypoints that stay within the radius are a stop. The robot holds (v = w = 0) although
+    MPPI's warm start turns, and later ticks aim at the node after the stopped subgoal, at most radius + 1 past
+    the closest node; the closest node is localised as without the rule. A moving output drives as before."""
+    frames = tiny_trajectories[0].images
+    targets = frames[::3]  # 10 nodes
+    stop = np.zeros((2, 8, 2))
+    k = np.arange(1, 9, dtype=np.float64)[:, None]
+    drive = np.broadcast_to(np.hstack([0.1 * k, 0.02 * k]), (2, 8, 2)).copy()
+
+    def run(radius: float, outputs: list[np.ndarray]) -> list[tuple[int, int, float, float]]:
+        nav = Navigator(model, targets, NavigatorConfig(radius=1, num_samples=2, stop_radius_m=radius),
+                        start_node=2)
+        nav.mppi.U[:, 1] = 0.5  # a warm start that turns
+        out = []
+        for samples in outputs:
+            step = nav.finish(nav.begin(frames[6]), samples)
+            out.append((step.closest_node, step.subgoal_idx, step.v, step.w))
+        return out
+
+    seq = [stop, stop, stop, drive]
+    base, rule = run(0.0, seq), run(0.05, seq)
+    assert [c for c, *_ in rule] == [c for c, *_ in base], "the localisation does not change"
+    assert all(v == 0.0 and w == 0.0 for _, _, v, w in rule[:3]), "a stop holds the robot"
+    assert any(abs(w) > 0.05 for *_, w in base[:3]), "without the rule MPPI turns against the origin"
+    close, sg0 = rule[0][0], rule[0][1]
+    assert rule[1][1] == min(max(sg0 + 1, base[1][1]), close + 2, len(targets) - 1)
+    assert all(s <= c + 2 for c, s, *_ in rule), "never more than radius + 1 past the closest node"
+    # A moving output after the holds: MPPI plans from rest, as a fresh controller does, not from the turn.
+    assert rule[3][2:] == MPPI(NavigatorConfig().mppi).command(drive[0], 0.5) != base[3][2:]
+    assert run(0.05, [drive, drive]) == run(0.0, [drive, drive])
+    with pytest.raises(VnmConfigError, match="stop_radius_m"):
+        NavigatorConfig(stop_radius_m=-0.1)

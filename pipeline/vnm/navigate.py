@@ -96,6 +96,7 @@ class NavigatorConfig:
     advance_min_m: float = 0.0
     subgoal_offset: int = 0
     stop_radius_m: float = 0.0
+    stop_hold: bool = False
     seed: int = 0
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
 
@@ -427,11 +428,12 @@ class Navigator:
         n = self.num_nodes
         start, sg, d_min, dists = tick.start, tick.sg, tick.d_min, tick.distances
         wp = self._select(samples)
-        if cfg.stop_radius_m > 0 and float(np.linalg.norm(wp, axis=-1).max()) < cfg.stop_radius_m:
+        stop = cfg.stop_radius_m > 0 and float(np.linalg.norm(wp, axis=-1).max()) < cfg.stop_radius_m
+        if stop and start + sg < n - 1:
+            self.stop_floor = max(self.stop_floor, start + sg + 1)
+        if stop and cfg.stop_hold:
             v, w = 0.0, 0.0  # the action head says stop: hold, do not let MPPI turn against the origin
             self.mppi.hold()
-            if start + sg < n - 1:
-                self.stop_floor = max(self.stop_floor, start + sg + 1)
         elif cfg.controller == "mppi":
             v, w = self.mppi.command(wp, cfg.waypoint_dt)
         else:

@@ -278,7 +278,7 @@ def test_a_stop_output_holds_the_robot_and_moves_the_subgoal_on(model: NoMaD, ti
     drive = np.broadcast_to(np.hstack([0.1 * k, 0.02 * k]), (2, 8, 2)).copy()
 
     def run(radius: float, outputs: list[np.ndarray]) -> list[tuple[int, int, float, float]]:
-        nav = Navigator(model, targets, NavigatorConfig(radius=1, num_samples=2, stop_radius_m=radius),
+        nav = Navigator(model, targets, NavigatorConfig(radius=1, num_samples=2, stop_radius_m=radius, stop_hold=True),
                         start_node=2)
         nav.mppi.U[:, 1] = 0.5  # a warm start that turns
         out = []

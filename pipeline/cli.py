@@ -40,6 +40,19 @@ def _params(p: argparse.ArgumentParser, target_help: str = "stage to build (see 
                    help="TOML file of parameters (global keys at the top, [stage] and [stage.lib] tables)")
 
 
+def executor_choice(executor: str | None, jobs: int | None) -> tuple[str, int]:
+    """The executor and its worker count from ``--executor`` and ``-j`` (as ``make -j``: ``-j N`` with N > 1 alone
+    runs independent stages in N worker processes; neither: one stage at a time in this process).
+
+    Raises:
+        UsageError: ``-j`` below 1.
+    """
+    if jobs is not None and jobs < 1:
+        raise UsageError(f"-j/--jobs must be >= 1, got {jobs}")
+    kind = executor or ("process" if jobs is not None and jobs > 1 else "local")
+    return kind, 2 if jobs is None else jobs
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="pipeline", description="gsplatvnm: GSplatVNM as a cached MCAP pipeline")
     ap.add_argument("--version", action="version", version=f"gsplatvnm {__version__}")
@@ -51,8 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="append", default=[], metavar="STAGE", help="recompute STAGE even if cached")
     p.add_argument("--keep-going", action="store_true", help="go on with independent stages after a failure")
     p.add_argument("--dry-run", "-n", action="store_true", help="print what would run and why")
-    p.add_argument("--executor", choices=("local", "process", "ray"), default="local")
-    p.add_argument("-j", "--jobs", type=int, default=2, help="workers of the process/ray executor")
+    p.add_argument("--executor", choices=("local", "process", "ray"), default=None,
+                   help="where stages run: local (one at a time, in this process; the default), process (a pool of "
+                        "worker processes; the default with -j N > 1) or ray")
+    p.add_argument("-j", "--jobs", type=int, default=None,
+                   help="stages run at once (as make -j): N > 1 alone selects the process executor; workers of the "
+                        "process/ray executor (default 2)")
     p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
     p.add_argument("--verify", action="store_true",
                    help="hash every cached file used instead of trusting its size+mtime memo")
@@ -175,7 +192,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         if skipped:
             print(f"({skipped} upstream stages not needed: what uses them is cached by recipe)")
         return 0
-    executor = make_executor(args.executor, jobs=args.jobs, address=args.address)
+    kind, jobs = executor_choice(args.executor, args.jobs)
+    executor = make_executor(kind, jobs=jobs, address=args.address)
     t0 = time.time()
     try:
         runner = Runner(cache, executor, force=set(args.force), keep_going=args.keep_going, plugins=plugins,

@@ -63,3 +63,19 @@ def test_ray_executor_on_local_ray(tmp_path: Path) -> None:
     dr = {a.stage: a.digest for a in Cache(tmp_path / "r").iter_artefacts()}
     dl = {a.stage: a.digest for a in Cache(tmp_path / "l").iter_artefacts()}
     assert dr == dl
+
+
+def test_jobs_alone_select_the_process_executor() -> None:
+    """As make -j: -j N > 1 alone runs stages in N worker processes; nothing runs them one at a time here;
+    an explicit --executor wins; -j below 1 is refused."""
+    from pipeline.cli import executor_choice
+    from pipeline.errors import UsageError
+
+    assert executor_choice(None, None) == ("local", 2)
+    assert executor_choice(None, 1) == ("local", 1)
+    assert executor_choice(None, 3) == ("process", 3)
+    assert executor_choice("process", None) == ("process", 2)
+    assert executor_choice("local", 4) == ("local", 4)
+    assert executor_choice("ray", None) == ("ray", 2)
+    with pytest.raises(UsageError, match="-j"):
+        executor_choice(None, 0)

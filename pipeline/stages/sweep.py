@@ -190,6 +190,11 @@ def sweep_stage(ctx: StageContext, cfg: SweepConfig) -> None:
 class DemoConfig(SweepConfig):
     """The demo: the small env, one DB size, a few trials of every method (a cold cache runs in minutes).
 
+    Four episodes at the paper's 500-step limit (they were 2 of 200 steps, where one episode each of oracle and
+    gsplatvnm ran out of steps or stopped 0.52 m out, so "most goals" could not show); set by the cold run's
+    cost, not by its outcome: ``pipeline run demo -j 2`` runs in 6 min 37 s cold on 2 cores
+    (datasets/results/demo-2026-12-18).
+
     Args:
         iterations: splat training steps.
         pairing: SfM pairing.
@@ -197,8 +202,8 @@ class DemoConfig(SweepConfig):
 
     envs: tuple[str, ...] = ("small",)
     db_sizes: tuple[str, ...] = ("small:300",)
-    trials: int = 2
-    max_steps: int = 200
+    trials: int = 4
+    max_steps: int = 500
     iterations: int = 1500
     pairing: str = "sequential+odometry"
 

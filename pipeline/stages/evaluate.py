@@ -3,7 +3,8 @@
 VF-SR is the paper's target-following success ("whether NoMaD successfully reaches the final node in the sequence
 of target point-of-view images"): the robot came within the success radius of the **pose of the last target view**
 (``/targets/plan_world``: where the method's rendered or DB views end, which is not the goal when localisation
-was wrong), by its true trajectory. The navigator's own "arrived" claim does not count. The goal image that
+was wrong), by its true trajectory: every tick's pose and the pose the episode ended at (the move into the success
+radius is the last one). The navigator's own "arrived" claim does not count. The goal image that
 follows the target views is not a node with a pose of the method's: reaching the goal is SR.
 
 The artefact is the whole cell as a report needs it: the rows, and per episode its start and goal
@@ -64,6 +65,13 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
             if m.episode in final and not followed.get(m.episode, False):
                 fx_, fy_ = final[m.episode]
                 followed[m.episode] = math.hypot(m.pose_gt.x - fx_, m.pose_gt.y - fy_) <= radius
+        for o in outcomes:  # where it ended: the steps log each tick's pose before its command, not the last move
+            if o.HasField("final_pose") and o.episode in driven:
+                end = o.final_pose
+                driven[o.episode].append(pb.Pose2D(x=end.x, y=end.y, yaw=end.yaw))
+                if o.episode in final and not followed.get(o.episode, False):
+                    fx_, fy_ = final[o.episode]
+                    followed[o.episode] = math.hypot(end.x - fx_, end.y - fy_) <= radius
     with ctx.open_input("episodes") as r:
         episodes = {int(e.index): e for e in r.read_all("/episodes", pb.Episode)}
     storage = info.storage_bytes

@@ -325,14 +325,14 @@ def run_episodes(
     results: list[EpisodeResult] = []
 
     def record(ep: Any, buf: list[tuple[str, Any, int]], t0: float, success: bool, steps: int, length: float,
-               final: float, closest: float, reason: str, ctl_ms: float) -> None:
+               final: float, closest: float, reason: str, ctl_ms: float, end: tuple[float, float, float]) -> None:
         i = int(ep.index)
         res = EpisodeResult(i, success, steps, length, float(ep.geodesic_m), final, closest,
                             spl(success, float(ep.geodesic_m), length), reason, time.perf_counter() - t0, ctl_ms)
         t = seconds_to_ns(i * block)
         # Foxglove-native: the driven path and the episode (start and goal arrows, the path) for its 3D panel.
-        traj = np.array([[m.pose_gt.x, m.pose_gt.y, m.pose_gt.yaw] for topic, m, _ in buf if topic == "/rollout/steps"],
-                        dtype=np.float64).reshape(-1, 3)
+        traj = np.array([[m.pose_gt.x, m.pose_gt.y, m.pose_gt.yaw] for topic, m, _ in buf if topic == "/rollout/steps"]
+                        + [list(end)], dtype=np.float64).reshape(-1, 3)  # the steps' poses, then where it ended
         goal = (float(ep.goal.x), float(ep.goal.y), float(ep.goal.yaw))
         start = (float(ep.start.x), float(ep.start.y), float(ep.start.yaw))
         buf.append(("/rollout/path", fx.poses_in_frame(traj, t, "world"), t))
@@ -341,7 +341,8 @@ def run_episodes(
         buf.append(("/rollout/outcome", pb.RolloutOutcome(
             timestamp=timestamp(t), episode=i, method=method, success=res.success, steps=res.steps,
             path_length_m=res.path_length_m, geodesic_m=res.geodesic_m, final_distance_m=res.final_distance_m,
-            min_distance_m=res.min_distance_m, spl=res.spl, reason=res.reason, sim_time_s=0.5 * res.steps), t))
+            min_distance_m=res.min_distance_m, spl=res.spl, reason=res.reason, sim_time_s=0.5 * res.steps,
+            final_pose=pb.Pose2D(x=end[0], y=end[1], yaw=end[2])), t))
         finished[i] = (res, buf)
         while len(results) < len(order) and order[len(results)] in finished:  # write in episode order
             done, msgs = finished.pop(order[len(results)])
@@ -352,6 +353,7 @@ def run_episodes(
                 on_done(done)
 
     def retire(lane: _Lane) -> None:
+        x, y, yaw = lane.robot.pose
         success = lane.dist <= radius
         if lane.reached_by_navigator:
             reason = "navigator: goal reached"
@@ -364,7 +366,7 @@ def run_episodes(
         if lane.monitor is not None and lane.monitor.replans:
             reason += f" (after {lane.monitor.replans} re-plans)"
         record(lane.episode, lane.buf, lane.t0, success, lane.ticks, lane.length, lane.dist, lane.closest, reason,
-               1000.0 * lane.ctl / max(1, lane.ticks))
+               1000.0 * lane.ctl / max(1, lane.ticks), (float(x), float(y), float(yaw)))
 
     def log_tick(lane: _Lane, pose: Any, odom: Any, obs: Any, subgoal: int, **step: Any) -> int:
         """Buffer one tick's step record, observation and subgoal image; returns its log time (ns)."""
@@ -404,7 +406,7 @@ def run_episodes(
             tg = targets.get(i)
             if tg is None or not tg.ok:
                 why = "no target sequence" if tg is None else (tg.reason or "empty target sequence")
-                record(ep, [], t0, False, 0, 0.0, start_dist, start_dist, f"targets: {why}", 0.0)
+                record(ep, [], t0, False, 0, 0.0, start_dist, start_dist, f"targets: {why}", 0.0, start)
                 continue
             nav = Navigator(vnm.model, tg.images, navigator_config(cfg, vnm, i))
             robot = RobotSim(grid, cfg.robot, start, np.random.default_rng([cfg.seed, i]))

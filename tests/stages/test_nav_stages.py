@@ -223,10 +223,11 @@ def test_gsplatvnm_replan_relocalises_replans_and_follows_the_new_targets(
     # VF-SR: the true trajectory came within the success radius of the last target view's world pose.
     with McapReader(_artefact("targets", cache, REPLAN, capsys)) as r:
         final = {p.episode: p.poses[-1] for p in r.read_all("/targets/plan_world", pb.Plan) if p.ok}
+    ends = {o.episode: o.final_pose for o in outs}  # each tick's pose, then where the episode ended
     for row in rows:
         f = final.get(row.episode)
-        near = f is not None and any(np.hypot(s.pose_gt.x - f.x, s.pose_gt.y - f.y) <= 0.5
-                                     for s in steps if s.episode == row.episode)
+        near = f is not None and any(np.hypot(p.x - f.x, p.y - f.y) <= 0.5 for p in
+                                     [*(s.pose_gt for s in steps if s.episode == row.episode), ends[row.episode]])
         assert row.vf_success == near
 
 

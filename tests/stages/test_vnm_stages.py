@@ -171,6 +171,14 @@ def test_rollout_on_tiny_follows_ground_truth_targets_to_the_goal(tmp_path: Path
     assert len(outs) == 5 and all(o.method == "oracle" and o.geodesic_m >= 2.0 for o in outs)
     wins = [o for o in outs if o.success]
     assert wins, "no episode reached the goal: " + "; ".join(f"{o.reason}, {o.min_distance_m:.2f} m" for o in outs)
+    with McapReader(Path(_show("episodes", cache, TINY_ORACLE, capsys)["artefact"])) as r:
+        goals = {e.index: e.goal for e in r.read_all("/episodes", pb.Episode)}
+    for o in outs:  # where it ended: the final distance is measured there, after the last step's command
+        g, last = goals[o.episode], [s for s in steps if s.episode == o.episode][-1]
+        assert o.HasField("final_pose")
+        assert math.hypot(o.final_pose.x - g.x, o.final_pose.y - g.y) == pytest.approx(o.final_distance_m)
+        if o.success:  # it moved into the radius after its last logged step
+            assert math.hypot(last.pose_gt.x - g.x, last.pose_gt.y - g.y) > 0.5
     for o in wins:  # the simulator ended the episode on entering the radius
         assert o.reason == "reached: within 0.5 m of the goal" and o.final_distance_m <= 0.5
         assert o.min_distance_m == pytest.approx(o.final_distance_m) and 0.0 < o.spl <= 1.0
@@ -179,6 +187,12 @@ def test_rollout_on_tiny_follows_ground_truth_targets_to_the_goal(tmp_path: Path
         if not o.success:  # never inside the radius
             assert o.spl == 0.0 and o.min_distance_m > 0.5 and o.final_distance_m >= o.min_distance_m
     assert summary["success_rate"] == pytest.approx(len(wins) / 5) and summary["success_radius_m"] == 0.5
+    # VF-SR: the oracle's last target view is at the goal, so every episode that reached it followed the views to
+    # the end, by the move into the radius that no step records.
+    assert main(["run", "evaluate", *TINY_ORACLE, "--cache", str(cache)]) == 0
+    with McapReader(Path(_show("evaluate", cache, TINY_ORACLE, capsys)["artefact"])) as r:
+        rows = {m.episode: m for m in r.read_all("/evaluate/rows", pb.EvaluationRow)}
+    assert all(rows[o.episode].vf_success for o in wins)
 
     # success_rule=stop: the robot must also stop inside the radius; passing through it is not enough.
     stop = [*TINY_ORACLE, "-p", "trials=2", "-p", "rollout.success_rule=stop"]

@@ -269,7 +269,7 @@ class RolloutStep(_message.Message):
     def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., episode: _Optional[int] = ..., step: _Optional[int] = ..., pose_gt: _Optional[_Union[Pose2D, _Mapping]] = ..., odom: _Optional[_Union[Pose2D, _Mapping]] = ..., v: _Optional[float] = ..., w: _Optional[float] = ..., waypoints: _Optional[_Iterable[float]] = ..., closest_node: _Optional[int] = ..., subgoal: _Optional[int] = ..., distances: _Optional[_Iterable[float]] = ..., reached: _Optional[bool] = ..., lost: _Optional[bool] = ...) -> None: ...
 
 class RolloutOutcome(_message.Message):
-    __slots__ = ("timestamp", "episode", "method", "success", "steps", "path_length_m", "geodesic_m", "final_distance_m", "spl", "reason", "sim_time_s", "min_distance_m")
+    __slots__ = ("timestamp", "episode", "method", "success", "steps", "path_length_m", "geodesic_m", "final_distance_m", "spl", "reason", "sim_time_s", "min_distance_m", "final_pose")
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     EPISODE_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
@@ -282,6 +282,7 @@ class RolloutOutcome(_message.Message):
     REASON_FIELD_NUMBER: _ClassVar[int]
     SIM_TIME_S_FIELD_NUMBER: _ClassVar[int]
     MIN_DISTANCE_M_FIELD_NUMBER: _ClassVar[int]
+    FINAL_POSE_FIELD_NUMBER: _ClassVar[int]
     timestamp: _timestamp_pb2.Timestamp
     episode: int
     method: str
@@ -294,7 +295,8 @@ class RolloutOutcome(_message.Message):
     reason: str
     sim_time_s: float
     min_distance_m: float
-    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., episode: _Optional[int] = ..., method: _Optional[str] = ..., success: _Optional[bool] = ..., steps: _Optional[int] = ..., path_length_m: _Optional[float] = ..., geodesic_m: _Optional[float] = ..., final_distance_m: _Optional[float] = ..., spl: _Optional[float] = ..., reason: _Optional[str] = ..., sim_time_s: _Optional[float] = ..., min_distance_m: _Optional[float] = ...) -> None: ...
+    final_pose: Pose2D
+    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., episode: _Optional[int] = ..., method: _Optional[str] = ..., success: _Optional[bool] = ..., steps: _Optional[int] = ..., path_length_m: _Optional[float] = ..., geodesic_m: _Optional[float] = ..., final_distance_m: _Optional[float] = ..., spl: _Optional[float] = ..., reason: _Optional[str] = ..., sim_time_s: _Optional[float] = ..., min_distance_m: _Optional[float] = ..., final_pose: _Optional[_Union[Pose2D, _Mapping]] = ...) -> None: ...
 
 class EvaluationRow(_message.Message):
     __slots__ = ("timestamp", "env", "db_size", "method", "episode", "success", "spl", "pe_success", "vf_success", "path_length_m", "steps", "sim_time_s", "storage_bytes", "final_distance_m", "reason", "min_distance_m")

@@ -254,6 +254,7 @@ def test_plans_paths_and_episodes_are_foxglove_native(cache: Path, capsys: pytes
     assert len(drives) == len(scenes) == len(outs)
     for o, d, sc in zip(outs, drives, scenes, strict=True):
         mine = [(s.pose_gt.x, s.pose_gt.y) for s in steps if s.episode == o.episode]
+        mine.append((o.final_pose.x, o.final_pose.y))  # the path ends where the episode ended
         assert np.allclose(np.reshape([(q.position.x, q.position.y) for q in d.poses], (-1, 2)),
                            np.reshape(mine, (-1, 2)))
         (ent,) = sc.entities

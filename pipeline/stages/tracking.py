@@ -124,6 +124,27 @@ def blocked_steps(pos: NDArray[np.float64], v: NDArray[np.float64], dt: float, f
     return int(np.sum((cmd >= v_min) & (moved < frac * cmd * dt)))
 
 
+STOP_RADIUS_M = 0.05
+"""A selected waypoint set that stays within this distance of the robot (m) is a stop output."""
+
+
+def stop_steps(steps: list[pb.RolloutStep], last_node: int, radius: float = STOP_RADIUS_M) -> int:
+    """Navigator steps on which the action head said stop short of the goal: every selected waypoint within
+    ``radius`` of the robot while the subgoal is not the last node (a "mid-path stop": the head takes an
+    intermediate view for the goal; MPPI then turns the robot on the spot, datasets/results/navloop-stops-2026-12-18).
+
+    Args:
+        steps: the episode's steps (turn-in-place steps, without waypoints, do not count).
+        last_node: index of the goal in the target sequence.
+    """
+    n = 0
+    for s in steps:
+        if len(s.waypoints) and s.subgoal < last_node:
+            wp = np.asarray(s.waypoints, dtype=np.float64).reshape(-1, 2)
+            n += int(float(np.linalg.norm(wp, axis=1).max()) < radius)
+    return n
+
+
 def start_turn_deg(start: tuple[float, float, float], poly: NDArray[np.float64], ahead_m: float = 1.0) -> float:
     """How far the robot must turn at the start to face the target path: the absolute angle (degrees) between
     its heading and the bearing of the first path point at least ``ahead_m`` away (else the last point).
@@ -158,6 +179,7 @@ class EpisodeTracking:
     node_steps: int
     path_distances: NDArray[np.float64]
     blocked_steps: int = 0  # steps pressed against an obstacle (see blocked_steps)
+    stop_steps: int = 0  # mid-path stop outputs of the action head (see stop_steps)
     start_turn_deg: float = float("nan")  # turn needed at the start to face the target path
 
 
@@ -194,6 +216,7 @@ def episode_tracking(env: str, outcome: pb.RolloutOutcome, steps: list[pb.Rollou
         node_within_one=hits / int(nav.sum()) if nav.any() else float("nan"),
         median_path_distance_m=float(np.median(path_d)) if len(path_d) else float("nan"),
         node_hits=hits, node_steps=int(nav.sum()), path_distances=path_d, blocked_steps=blocked,
+        stop_steps=stop_steps(steps, len(nodes) - 1),
         start_turn_deg=start_turn_deg((episode.start.x, episode.start.y, episode.start.yaw), nodes))
 
 
@@ -215,6 +238,7 @@ def summarize(rows: list[EpisodeTracking]) -> dict[str, float]:
         out[c.replace(" ", "_")] = float(sum(r.end == c for r in rows))
     out["false_arrival_rate"] = out["stopped_early"] / max(n, 1)
     out["blocked_share"] = sum(r.blocked_steps for r in rows) / steps if steps else float("nan")
+    out["stop_share"] = sum(r.stop_steps for r in rows) / steps if steps else float("nan")
     away = [r for r in rows if r.start_turn_deg > 90.0]
     out["facing_away"] = float(len(away))
     out["sr_facing_away"] = sum(r.success for r in away) / len(away) if away else float("nan")
@@ -225,8 +249,8 @@ def report_markdown(rows: list[EpisodeTracking], title: str) -> str:
     """The benchmark's tables: one line per env and the total."""
     lines = [f"# {title}", "",
              "| env | n | SR | 95 % CI | SPL | reached | stopped early | max_steps | node +-1 | median path m "
-             "| blocked steps | SR facing away (n) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| blocked steps | mid-path stops | SR facing away (n) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     groups: dict[str, list[EpisodeTracking]] = {}
     for r in rows:
         groups.setdefault(r.env, []).append(r)
@@ -235,11 +259,13 @@ def report_markdown(rows: list[EpisodeTracking], title: str) -> str:
         lines.append(f"| {env} | {int(s['episodes'])} | {s['sr']:.2f} | {s['sr_low']:.2f}-{s['sr_high']:.2f} | "
                      f"{s['spl']:.2f} | {int(s['reached'])} | {int(s['stopped_early'])} | {int(s['max_steps'])} | "
                      f"{s['node_within_one']:.2f} | {s['median_path_distance_m']:.2f} | "
-                     f"{100 * s['blocked_share']:.1f} % | {s['sr_facing_away']:.2f} ({int(s['facing_away'])}) |")
+                     f"{100 * s['blocked_share']:.1f} % | {100 * s['stop_share']:.1f} % | "
+                     f"{s['sr_facing_away']:.2f} ({int(s['facing_away'])}) |")
     lines += ["", "node +-1: share of steps whose closest node is within one node of the true nearest target; "
               "median path m: median distance of the robot to the target path; blocked steps: share of steps "
-              "a forward command was blocked by an obstacle; facing away: episodes that start more than 90 deg "
-              "from the bearing of the target path."]
+              "a forward command was blocked by an obstacle; mid-path stops: share of steps the action head output "
+              f"a stop (every waypoint within {100 * STOP_RADIUS_M:.0f} cm) for a subgoal short of the goal; facing "
+              "away: episodes that start more than 90 deg from the bearing of the target path."]
     return "\n".join(lines) + "\n"
 
 
@@ -267,7 +293,7 @@ def tracking_stage(ctx: StageContext, cfg: TrackingConfig) -> None:
     md_path, csv_path = ctx.path(REPORT), ctx.path(EPISODES_CSV)
     md_path.write_text(md, encoding="utf-8")
     fields = ("env", "episode", "success", "spl", "end", "steps", "geodesic_m", "final_distance_m",
-              "node_within_one", "median_path_distance_m", "blocked_steps", "start_turn_deg")
+              "node_within_one", "median_path_distance_m", "blocked_steps", "start_turn_deg", "stop_steps")
     with csv_path.open("w", newline="", encoding="utf-8") as f:
         wr = csv.writer(f)
         wr.writerow(fields)
@@ -277,7 +303,8 @@ def tracking_stage(ctx: StageContext, cfg: TrackingConfig) -> None:
     per_episode = [{"episode": float(row.episode), "success": float(row.success), "spl": row.spl,
                     "end": float(END_CLASSES.index(row.end)), "steps": float(row.steps),
                     "node_within_one": row.node_within_one, "median_path_distance_m": row.median_path_distance_m,
-                    "blocked_steps": float(row.blocked_steps), "start_turn_deg": row.start_turn_deg}
+                    "blocked_steps": float(row.blocked_steps), "start_turn_deg": row.start_turn_deg,
+                    "stop_steps": float(row.stop_steps)}
                    for row in rows]
     with ctx.writer() as w:
         write_tracking(w, summary, per_episode, md_path, csv_path,

@@ -19,7 +19,7 @@ from pipeline.core.graph import resolve, topo_order
 from pipeline.core.stage import load_stages
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
-from pipeline.stages.tracking import blocked_steps, distance_to_polyline, end_class, start_turn_deg
+from pipeline.stages.tracking import blocked_steps, distance_to_polyline, end_class, start_turn_deg, stop_steps
 from tests.conftest import load_tool, show_manifest
 
 TRACK = ["-p", "vnm.checkpoint=none", "-p", "vnm.data=track", "-p", "vnm.num_scenes=1", "-p", "vnm.traj_len=24",
@@ -127,6 +127,8 @@ def test_tracking_benchmark_reports_sr_ends_and_node_accuracy(tmp_path: Path,
     assert "| val-0 | 2 |" in report and "| all | 2 |" in report and "blocked steps" in report
     assert 0.0 <= s["blocked_share"] <= 1.0 and s["facing_away"] <= 2
     assert all(0.0 <= float(row["start_turn_deg"]) <= 180.0 and int(row["blocked_steps"]) <= 6 for row in rows)
+    assert all(0 <= int(row["stop_steps"]) <= 6 for row in rows) and 0.0 <= s["stop_share"] <= 1.0
+    assert "mid-path stops" in report
     assert {row["end"] for row in rows} <= {"reached", "stopped early", "max_steps", "no targets"}
     # tools/action_error.py labels the visited states of those rollouts with the expert
     capsys.readouterr()
@@ -181,3 +183,19 @@ def test_blocked_steps_and_start_turn() -> None:
     assert start_turn_deg((0.0, 0.0, np.pi), path) == pytest.approx(180.0)
     assert start_turn_deg((1.5, -0.5, 0.0), path[1:]) == pytest.approx(90.0)  # (1.5, 2) is the first 1 m away
     assert start_turn_deg((1.5, -0.5, -np.pi / 2), path[1:]) == pytest.approx(180.0)
+
+
+def test_stop_steps_count_stop_outputs_short_of_the_goal() -> None:
+    """A step counts when every selected waypoint lies within 5 cm and its subgoal is not the goal; a stop at
+    the goal, a moving output and a turn-in-place step (no waypoints) do not."""
+    k = np.arange(1, 9, dtype=np.float64)[:, None]
+    still = np.zeros((8, 2)) + 0.01
+    moving = np.hstack([0.1 * k, 0.0 * k])
+
+    def step(wp: np.ndarray | None, subgoal: int) -> pb.RolloutStep:
+        return pb.RolloutStep(subgoal=subgoal, waypoints=[] if wp is None else wp.reshape(-1).tolist())
+
+    steps = [step(None, 0), step(still, 1), step(moving, 2), step(still, 3), step(still, 4)]
+    assert stop_steps(steps, last_node=4) == 2
+    assert stop_steps(steps, last_node=4, radius=0.01) == 0
+    assert stop_steps(steps, last_node=9) == 3

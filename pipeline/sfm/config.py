@@ -31,9 +31,13 @@ class SfmConfig:
         pair_max_neighbors: most proximity pairs per image (nearest first).
         pair_lookahead_m: look-at distance of the proximity test (0 = positions only).
         mapper: ``"incremental"`` (COLMAP) or ``"global"`` (GLOMAP).
-        num_threads: threads of feature extraction and matching (-1 = all cores). Usually identical for any
-            thread count, but not always: one CI run triangulated one point more with 2 threads than the
-            single-threaded golden copy. 1 (with ``mapper_num_threads`` 1) for bit-identical repeats.
+        num_threads: threads of feature extraction and matching (-1 = all cores). 1 (the default, with
+            ``mapper_num_threads`` 1) repeats bit for bit: same config + seed -> the same map. More threads are
+            not always repeatable: two cold demos with -1 gave maps of 12,515 and 12,508 points under one SfM key
+            (and so different splats and gsplatvnm paths), a CI run's full suite gave a map whose plan failed,
+            and one CI run triangulated one point more than the single-threaded golden copy. The single thread
+            costs nothing where other stages run beside SfM (`-j 2`: 144 s against 143 s for the demo's
+            300 images, datasets/results/demo-2026-12-18); -1 is faster for SfM run alone.
         mapper_num_threads: threads of the mapper (-1 = all cores). 1 guarantees repeatable poses
             (same config + seed -> identical output); 2 threads gave identical output on 60 images too
             (COLMAP multi-threads bundle adjustment only above 50k residuals), unverified on big DBs.
@@ -70,7 +74,7 @@ class SfmConfig:
     pair_max_neighbors: int = 40
     pair_lookahead_m: float = 1.0
     mapper: str = "incremental"
-    num_threads: int = -1
+    num_threads: int = 1
     mapper_num_threads: int = 1
     min_registered_fraction: float = 0.9
     max_odom_rmse_frac: float = 0.1

@@ -93,7 +93,9 @@ class RolloutConfig(CameraFields):
         tracking-drive checkpoint a target out of view (a start facing away) is 12-20 steps away by its
         labels, the old threshold of 15 fired, and the global re-localisation jumped to far nodes in every
         failed episode of val-0 and val-2 (tracking benchmark, datasets/results/tracking-2026-12-17).
-        ``advance_min_m`` 0.25 lowered val SR from 0.70 to 0.42 (datasets/results/dagger-2026-12-17). Set per
+        ``advance_min_m`` 0.25 lowered val SR from 0.70 to 0.42 (datasets/results/dagger-2026-12-17), and with
+        the shipped checkpoint reached 112 of 120 val runs against 115 (datasets/results/navloop-stops-2026-12-18);
+        the stop rules (``stop_radius_m``, ``stop_hold``) measured there stay off too. Set per
         episode by the stage: ``seed`` and ``mppi.seed`` (from ``seed``), ``metres_per_unit`` (the vnm
         input's), ``waypoint_dt`` and ``mppi.dt`` (the 0.5 s control period).
     robot: the simulated robot (:class:`pipeline.sim.robot.RobotConfig`); its radius also inflates the

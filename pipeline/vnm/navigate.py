@@ -67,13 +67,16 @@ class NavigatorConfig:
         subgoal_offset: nodes beyond NoMaD's subgoal (the closest node, or the next one once the closest is
             within ``close_threshold``) that the action head is conditioned on; 0: NoMaD's rule. The distance
             window reaches far enough ahead to encode that node.
-        stop_radius_m: a selected waypoint set that stays within this distance of the robot (m) is a stop. The
-            robot then holds (v = w = 0, the MPPI plan cleared) instead of letting MPPI turn freely against a
-            reference at the origin (turning in place costs it almost nothing, so the warm start's turn rate
-            drifts and the robot spins away from the path). When the stopped subgoal is not the goal, later
-            ticks condition the action head on at least the node after it (never more than ``radius + 1``
-            nodes past the closest node): the head stops where it believes it has reached its subgoal, while
-            the distance head has not moved the closest node on. 0: off (NoMaD).
+        stop_radius_m: a selected waypoint set that stays within this distance of the robot (m) is a stop.
+            When the stopped subgoal is not the goal, later ticks condition the action head on at least the
+            node after it (never more than ``radius + 1`` nodes past the closest node): the head stops where
+            it believes it has reached its subgoal, while the distance head has not moved the closest node on.
+            0: off (NoMaD). Measured on val and not adopted (datasets/results/navloop-stops-2026-12-18):
+            36/40 against 36/40 on one seed.
+        stop_hold: with ``stop_radius_m``, the robot also holds on a stop (v = w = 0, the MPPI plan cleared)
+            instead of letting MPPI turn against a reference at the origin (turning in place costs it almost
+            nothing, so the warm start's turn rate drifts and the robot spins away from the path). On val 34/40
+            against 36/40: in a static scene the head keeps saying stop, and the robot stands still.
         seed: seed of the diffusion sampling (tick t uses seed + t).
         mppi: MPPI parameters.
     """

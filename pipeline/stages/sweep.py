@@ -192,7 +192,7 @@ class DemoConfig(SweepConfig):
 
     Four episodes at the paper's 500-step limit (they were 2 of 200 steps, where one episode each of oracle and
     gsplatvnm ran out of steps or stopped 0.52 m out, so "most goals" could not show); set by the cold run's
-    cost, not by its outcome: ``pipeline run demo -j 2`` runs in 6 min 37 s cold on 2 cores
+    cost, not by its outcome: ``pipeline run demo -j 2`` runs in 6 min 35 s cold on 2 cores
     (datasets/results/demo-2026-12-18).
 
     Args:

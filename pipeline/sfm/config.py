@@ -36,8 +36,8 @@ class SfmConfig:
             not always repeatable: two cold demos with -1 gave maps of 12,515 and 12,508 points under one SfM key
             (and so different splats and gsplatvnm paths), a CI run's full suite gave a map whose plan failed,
             and one CI run triangulated one point more than the single-threaded golden copy. The single thread
-            costs nothing where other stages run beside SfM (`-j 2`: 144 s against 143 s for the demo's
-            300 images, datasets/results/demo-2026-12-18); -1 is faster for SfM run alone.
+            was not slower where measured (datasets/results/demo-2026-12-18): 144 s against 143 s inside the
+            `-j 2` demo (300 images), 263 s / 304 s against 279 s / 355 s on `small`/300 and `medium`/500.
         mapper_num_threads: threads of the mapper (-1 = all cores). 1 guarantees repeatable poses
             (same config + seed -> identical output); 2 threads gave identical output on 60 images too
             (COLMAP multi-threads bundle adjustment only above 50k residuals), unverified on big DBs.

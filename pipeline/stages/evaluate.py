@@ -57,21 +57,15 @@ def evaluate_stage(ctx: StageContext, cfg: EvaluateConfig) -> None:
     with ctx.open_input("rollout") as r:
         outcomes = read_outcomes(r)
         radius = success_radius_of(r)
-        followed: dict[int, bool] = {}
         driven: dict[int, list[pb.Pose2D]] = {}
         steps = r.read_all("/rollout/steps", pb.RolloutStep) if "/rollout/steps" in r.topics else []
         for m in steps:  # absent when no episode had targets to follow
             driven.setdefault(m.episode, []).append(pb.Pose2D(x=m.pose_gt.x, y=m.pose_gt.y, yaw=m.pose_gt.yaw))
-            if m.episode in final and not followed.get(m.episode, False):
-                fx_, fy_ = final[m.episode]
-                followed[m.episode] = math.hypot(m.pose_gt.x - fx_, m.pose_gt.y - fy_) <= radius
         for o in outcomes:  # where it ended: the steps log each tick's pose before its command, not the last move
             if o.HasField("final_pose") and o.episode in driven:
-                end = o.final_pose
-                driven[o.episode].append(pb.Pose2D(x=end.x, y=end.y, yaw=end.yaw))
-                if o.episode in final and not followed.get(o.episode, False):
-                    fx_, fy_ = final[o.episode]
-                    followed[o.episode] = math.hypot(end.x - fx_, end.y - fy_) <= radius
+                driven[o.episode].append(pb.Pose2D(x=o.final_pose.x, y=o.final_pose.y, yaw=o.final_pose.yaw))
+    followed = {e: any(math.hypot(p.x - final[e][0], p.y - final[e][1]) <= radius for p in poses)
+                for e, poses in driven.items() if e in final}
     with ctx.open_input("episodes") as r:
         episodes = {int(e.index): e for e in r.read_all("/episodes", pb.Episode)}
     storage = info.storage_bytes

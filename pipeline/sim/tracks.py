@@ -66,6 +66,11 @@ class TrackConfig:
         label then heads for the target views the goal images show, DART's "correction back towards the path".
     rejoin_ahead_m: with off_path=rejoin, how far along the path beyond its nearest point the fresh path joins.
     lookahead, turn_speed, arc_room_m: the expert's pure pursuit (as the goal drives').
+    label_min_speed: least forward speed (m/s) of the rollout that labels a state, while the drive itself still
+        turns in place near walls. 0: the label turns in place too, and a turn of more than ``len_traj_pred`` x
+        ``w_max`` x dt (2 rad) labels all the waypoints zero, which is the label of "arrived" (NoMaD's waypoints
+        are positions): 6.5 % of the expert drives' states were such mid-path "stops". > 0: the label is a tight
+        arc that says which way to turn.
     """
 
     num_frames: int = 400
@@ -92,6 +97,7 @@ class TrackConfig:
     lookahead: float = 0.45
     turn_speed: float = 0.08
     arc_room_m: float = 0.35
+    label_min_speed: float = 0.0
 
     def __post_init__(self) -> None:
         if self.num_frames < 1 or self.max_episode_frames < 2:
@@ -106,6 +112,8 @@ class TrackConfig:
         if self.off_path not in ("goal", "rejoin") or not self.rejoin_ahead_m >= 0:
             raise ConfigError(f"TrackConfig.off_path: {self.off_path!r} must be 'goal' or 'rejoin' "
                               f"(rejoin_ahead_m >= 0, got {self.rejoin_ahead_m})")
+        if not 0.0 <= self.label_min_speed:
+            raise ConfigError(f"TrackConfig.label_min_speed: {self.label_min_speed!r} must be >= 0")
         if not 1 <= self.burst_steps[0] <= self.burst_steps[1]:
             raise ConfigError(f"TrackConfig.burst_steps: {self.burst_steps} must be 1 <= min <= max")
 
@@ -233,7 +241,7 @@ def expert_labels(grid: OccupancyGrid, robot_cfg: RobotConfig, path: F64, target
         else:
             v, w, _ = expert_command(path, robot.pose, grid, robot_cfg, cfg.lookahead, cfg.turn_speed,
                                      cfg.arc_room_m)
-            v = min(v, remaining / robot_cfg.dt)
+            v = min(max(v, cfg.label_min_speed), remaining / robot_cfg.dt)
         robot.step(v, w)
         traj.append(robot.pose)
     tr = np.array(traj, dtype=np.float64)

@@ -85,6 +85,9 @@ class VnmStageConfig:
     track_off_path: how the expert labels a state far off the path (``trackdata.tracks.off_path``, also for DAgger
         states): ``goal`` (a fresh path to the goal, the shipped checkpoint's data) or ``rejoin`` (back to the
         path just ahead, towards the target views the goal images show).
+    track_label_min_speed: least forward speed of the expert's labelling rollout (``trackdata.tracks.label_min_speed``,
+        also for DAgger states, m/s): 0 labels an in-place turn of the robot's whole horizon as all-zero waypoints,
+        NoMaD's "arrived"; > 0 labels it as a tight arc that says which way to turn.
     rounds: DAgger rounds after the first model (data=track): round r rolls the round r-1 model out in
         dagger_scenes training scenes (``trackdata driver=policy``, dagger_frames frames each), the expert
         labels every visited state, and training goes on from the round r-1 weights on all data so far for
@@ -121,6 +124,7 @@ class VnmStageConfig:
     track_noise_w: float = 0.35
     track_burst_prob: float = 0.05
     track_off_path: Literal["goal", "rejoin"] = "goal"
+    track_label_min_speed: float = 0.0
     rounds: int = 0
     dagger_scenes: int = 32
     dagger_frames: int = 300
@@ -150,6 +154,7 @@ class VnmStageConfig:
         check_range("vnm", "track_start_offset_m", self.track_start_offset_m, 0.0, 10.0)
         check_range("vnm", "track_noise_w", self.track_noise_w, 0.0, 10.0)
         check_range("vnm", "track_burst_prob", self.track_burst_prob, 0.0, 1.0)
+        check_range("vnm", "track_label_min_speed", self.track_label_min_speed, 0.0, 10.0)
         check_range("vnm", "rounds", self.rounds, 0, 100)
         check_range("vnm", "time_budget_s", self.time_budget_s, 0.0, 1e9)
         check_range("vnm", "checkpoint_every", self.checkpoint_every, 1, 10_000_000)
@@ -217,6 +222,11 @@ def _previous(cfg: VnmStageConfig, r: int) -> dict[str, str]:
     return p
 
 
+def _labels(cfg: VnmStageConfig) -> dict[str, str]:
+    """The parameters of the expert's labelling rollout (expert and DAgger drives alike)."""
+    return {"trackdata.tracks.label_min_speed": str(cfg.track_label_min_speed)}
+
+
 def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
     if not cfg.trains:
         return {}
@@ -224,10 +234,10 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
         noise = {"trackdata.tracks.start_offset_m": str(cfg.track_start_offset_m),
                  "trackdata.tracks.noise_w": str(cfg.track_noise_w),
                  "trackdata.tracks.burst_prob": str(cfg.track_burst_prob),
-                 "trackdata.tracks.off_path": cfg.track_off_path}
+                 "trackdata.tracks.off_path": cfg.track_off_path, **_labels(cfg)}
         deps = {f"track{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", **noise) for k in range(cfg.num_scenes)}
         for r in range(1, cfg.rounds + 1):  # DAgger: the states of the round r-1 policy
-            prev = {**_previous(cfg, r), "trackdata.tracks.off_path": cfg.track_off_path}
+            prev = {**_previous(cfg, r), "trackdata.tracks.off_path": cfg.track_off_path, **_labels(cfg)}
             deps.update({f"dagger{r}-{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", **prev)
                          for k in range(cfg.dagger_scenes)})
         if cfg.rounds:

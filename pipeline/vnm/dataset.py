@@ -449,6 +449,11 @@ class TrackDataset:
     With ``degraded_prob`` > 0 a goal is, that often, a splat-like degraded copy of the target view
     (:func:`pipeline.vnm.images.degrade_like_splat`, one fixed copy per target, seeded by ``seed``).
 
+    With ``stuck_stop_m`` > 0 a state whose expert label is a stop (every waypoint within that radius) although the
+    goal is more than a step away gets no action loss: the expert did not arrive there but was blocked (pressed
+    into a corner until the drive is cut as stuck) or turned in place, and NoMaD's waypoints, positions only,
+    would teach "arrived" mid-path. Its distance labels still count.
+
     With ``flip_prob`` > 0 a sample is, that often, shown in the mirrored world: context and goal flipped left to
     right and the waypoints' lateral coordinate negated (the temporal distance is unchanged). A scene and its
     mirror image are different scenes to the encoder, so this doubles the scenes it learns from.
@@ -460,6 +465,7 @@ class TrackDataset:
         degraded_prob: share of goals shown as their degraded copy.
         seed: seed of the degradations.
         flip_prob: share of samples shown mirrored.
+        stuck_stop_m: radius (m) of a stop label that is masked away from the goal; 0: every label counts.
     """
 
     tracks: list[TrackSequence]
@@ -468,6 +474,7 @@ class TrackDataset:
     degraded_prob: float = 0.0
     seed: int = 0
     flip_prob: float = 0.0
+    stuck_stop_m: float = 0.0
 
     def __post_init__(self) -> None:
         """Resize the frames and targets and index the states.
@@ -486,6 +493,9 @@ class TrackDataset:
             self._degraded = [resize_images(degrade_like_splat(t.target_images, rng), c.image_size, c.crop_aspect)
                               for t in self.tracks]
         self.index = [(ti, t) for ti, tr in enumerate(self.tracks) for t in range(tr.frames.shape[0])]
+        # Per drive and state: the label is a stop short of the goal (the last target, > 1 expert step away).
+        self._stuck = [(np.linalg.norm(tr.actions, axis=2).max(axis=1) < self.stuck_stop_m)
+                       & (tr.target_steps[:, -1] > 1.0) for tr in self.tracks]
         self._features = False
         # Mirrored copies (frames, targets, degraded targets flipped along their width), only when flips are drawn.
         self._mirror: _ImageSets | None = None
@@ -532,7 +542,7 @@ class TrackDataset:
         steps = tr.target_steps[t]
         k = draw_target(steps, c.max_dist_cat, rng)
         dist = float(min(steps[k], c.max_dist_cat))
-        mask = 0.0 if tr.target_passed[t, k] else 1.0
+        mask = 0.0 if tr.target_passed[t, k] or self._stuck[ti][t] else 1.0
         degraded = self._degraded and rng.random() < self.degraded_prob
         goal = (all_degraded if degraded else all_targets)[ti][k]
         return obs, goal, actions, dist, mask, False

@@ -51,6 +51,8 @@ class TrainConfig:
         negative_prob: share of negative goals (another drive's target view) when training on tracking drives.
         degraded_prob: share of tracking-drive goals shown as a splat-like degraded copy.
         flip_prob: share of tracking-drive samples shown mirrored (images flipped, lateral waypoints negated).
+        stuck_stop_m: tracking drives: a state labelled with a stop (every waypoint within this radius, m) more
+            than a step from the goal gets no action loss (the expert was blocked or turned in place; 0: off).
         ema_power: EMA warm-up power (published 0.75).
         ema_max_decay: EMA decay cap.
         seed: seed of every RNG.
@@ -69,6 +71,7 @@ class TrainConfig:
     negative_prob: float = 0.1
     degraded_prob: float = 0.0
     flip_prob: float = 0.0
+    stuck_stop_m: float = 0.0
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
     seed: int = 0
@@ -87,6 +90,8 @@ class TrainConfig:
             raise VnmConfigError("TrainConfig.goal_mask_prob must be in [0, 1]")
         if self.warmup_steps < 0:
             raise VnmConfigError("TrainConfig.warmup_steps must be >= 0")
+        if not 0.0 <= self.stuck_stop_m:
+            raise VnmConfigError("TrainConfig.stuck_stop_m must be >= 0")
 
     def dataset_config(self) -> DatasetConfig:
         """The sampling config with the model's context size, horizon and image size."""
@@ -207,7 +212,7 @@ def make_dataset(data: list[Trajectory] | list[TrackSequence], cfg: TrainConfig)
     """
     if data and all(isinstance(d, TrackSequence) for d in data):
         return TrackDataset(list(data), cfg.dataset_config(), cfg.negative_prob,  # type: ignore[arg-type]
-                            cfg.degraded_prob, cfg.seed, cfg.flip_prob)
+                            cfg.degraded_prob, cfg.seed, cfg.flip_prob, cfg.stuck_stop_m)
     if any(isinstance(d, TrackSequence) for d in data):
         raise DatasetError("training data mixes trajectories and tracking drives")
     return NomadDataset(list(data), cfg.dataset_config())  # type: ignore[arg-type]

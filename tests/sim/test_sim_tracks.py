@@ -56,6 +56,20 @@ def test_expert_labels_steer_back_to_the_path(tiny_grid: OccupancyGrid) -> None:
     assert wp[-1, 1] < -0.15, "the expert's waypoints lead back to the path (to the robot's right)"
 
 
+def test_label_min_speed_labels_an_in_place_turn_as_an_arc(tiny_grid: OccupancyGrid) -> None:
+    path, targets = _straight(tiny_grid)
+    back = (float(path[0, 0]), float(path[0, 1]), math.pi)  # facing away from the path
+    tight = TrackConfig(arc_room_m=50.0)  # nowhere roomy: the expert turns in place
+    wp0, _, _ = expert_labels(tiny_grid, RobotConfig(), path, targets, back, tight)
+    assert np.linalg.norm(wp0, axis=1).max() < 0.05, "a turn over the whole horizon: all waypoints zero"
+    wp, _, _ = expert_labels(tiny_grid, RobotConfig(), path, targets, back,
+                             TrackConfig(arc_room_m=50.0, label_min_speed=0.08))
+    assert np.linalg.norm(wp, axis=1).max() > 0.15, "the label is an arc, not a stop"
+    assert abs(wp[-1, 1]) > 0.1, "the arc says which way the robot turns"
+    with pytest.raises(ConfigError, match="label_min_speed"):
+        TrackConfig(label_min_speed=-0.1)
+
+
 def test_tracking_drives_are_labelled_deterministic_and_noisy(tiny: Scene, tiny_grid: OccupancyGrid) -> None:
     r = Renderer(tiny, CAM)
     cfg = TrackConfig(num_frames=80, seed=4, max_geodesic=4.0)

@@ -49,14 +49,16 @@ def test_dagger_on_top_of_a_checkpoint_takes_it_as_round_zero() -> None:
     as the driver of the DAgger drives."""
     load_stages()
     params = {"vnm.checkpoint": "none", "vnm.init": "datasets/checkpoints/nomad.pt", "vnm.data": "track",
-              "vnm.num_scenes": "2", "vnm.rounds": "1", "vnm.dagger_scenes": "1", "vnm.track_off_path": "rejoin"}
+              "vnm.num_scenes": "2", "vnm.rounds": "1", "vnm.dagger_scenes": "1", "vnm.track_off_path": "rejoin",
+              "vnm.track_label_min_speed": "0.08"}
     root = resolve("vnm", params)
     prev = root.inputs["previous"]
     assert prev.config.rounds == 0 and not prev.config.trains and prev.inputs == {}
     assert prev.config.checkpoint == "datasets/checkpoints/nomad.pt"
     drivers = [n.inputs["vnm"] for n in topo_order(root) if n.name == "trackdata" and n.config.driver == "policy"]
     assert drivers == [prev], "the DAgger drives are driven by the same round-0 model"
-    assert all(n.config.tracks.off_path == "rejoin" for n in topo_order(root) if n.name == "trackdata")
+    assert all(n.config.tracks.off_path == "rejoin" and n.config.tracks.label_min_speed == 0.08
+               for n in topo_order(root) if n.name == "trackdata"), "expert and DAgger drives share the labels"
 
 
 def test_the_expert_s_drives_are_keyed_without_the_model_s_code() -> None:

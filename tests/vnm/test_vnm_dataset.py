@@ -202,6 +202,30 @@ def test_track_dataset_labels_from_the_expert() -> None:
 
 
 
+def test_stop_labels_away_from_the_goal_get_no_action_loss() -> None:
+    tr = _track("a", t=6)
+    actions = tr.actions.copy()
+    actions[1:3] = 0.0  # blocked mid-path: the expert's waypoints are a stop
+    actions[5] = 0.0  # at the goal: a real stop
+    steps = tr.target_steps.copy()
+    steps[:, -1] = [20.0, 19.0, 18.0, 10.0, 5.0, 0.5]
+    stuck = TrackSequence(frames=tr.frames, actions=actions, target_steps=steps, target_passed=tr.target_passed,
+                          target_images=tr.target_images, metric_waypoint_spacing=0.125, name="stuck")
+    cfg = DatasetConfig(context_size=3, image_size=(24, 20))
+    rng = np.random.default_rng(0)
+    for stop_m, masked in ((0.0, set()), (0.05, {1, 2})):
+        ds = TrackDataset([stuck], cfg, negative_prob=0.0, stuck_stop_m=stop_m)
+        for t in range(6):
+            for _ in range(10):
+                *_, mask, _ = ds.get(t, rng)
+                if t in masked:
+                    assert mask == 0.0, f"state {t}: a stop label short of the goal is masked"
+                elif mask == 0.0:
+                    assert stuck.target_passed[t].any(), f"state {t}: masked only behind a passed target"
+        # the goal's stop (state 5) keeps its action loss whenever its target is ahead
+        assert any(ds.get(5, rng)[4] == 1.0 for _ in range(20))
+
+
 def test_track_sequence_from_a_recorded_episode() -> None:
     from pipeline.sim.tracks import TrackEpisode
 

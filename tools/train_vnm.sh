@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # Train the shipped NoMaD checkpoint (lite-corr config: frozen ImageNet Lite0 trunk, kinematic action range) with the
-# `vnm` stage: tracking drives with DART noise in train-0..95 (datasets/checkpoints/recipe-kinematic-15k.toml; add
-# -p vnm.rounds=1 for a DAgger round).
-# Copy it, with the training MCAP, to datasets/checkpoints/, then measure it with the tracking benchmark on the
+# `vnm` stage, in two runs: 15,000 steps on tracking drives with DART noise in train-0..95
+# (datasets/checkpoints/recipe-kinematic-15k.toml -> nomad-kinematic-15k.pt), then 3,000 steps from it on the same
+# drives with arc labels for in-place turns and no action loss on stop labels short of the goal
+# (datasets/checkpoints/recipe-arc-mask-ft.toml -> nomad.pt).
+# Copy them, with the training MCAP, to datasets/checkpoints/, then measure it with the tracking benchmark on the
 # validation scenes (val-0..7, 5 episodes each: the numbers every default is chosen on).
-# Usage: tools/train_vnm.sh [CACHE_DIR] [RESUME_DIR]   (about 1 h 50 min on 2 cores; the training state is kept in
-# RESUME_DIR, so an interrupted run goes on where it stopped when started again)
+# Usage: tools/train_vnm.sh [CACHE_DIR] [RESUME_DIR]   (about 2 h 30 min on 2 cores; the first run's training state
+# is kept in RESUME_DIR, so an interrupted run goes on where it stopped when started again)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CACHE="${1:-/tmp/vnm-train}"
@@ -16,6 +18,11 @@ TRAIN=(--config datasets/checkpoints/recipe-kinematic-15k.toml -p "vnm.resume_di
 ART="$(.venv/bin/pipeline show vnm "${TRAIN[@]}" --json --cache "$CACHE" \
        | .venv/bin/python -c 'import json,sys; print(json.load(sys.stdin)["artefact"])')"
 mkdir -p datasets/checkpoints
+cp "$(dirname "$ART")/nomad.pt" datasets/checkpoints/nomad-kinematic-15k.pt
+FT=(--config datasets/checkpoints/recipe-arc-mask-ft.toml)
+.venv/bin/pipeline run vnm "${FT[@]}" --cache "$CACHE" --executor process -j 2
+ART="$(.venv/bin/pipeline show vnm "${FT[@]}" --json --cache "$CACHE" \
+       | .venv/bin/python -c 'import json,sys; print(json.load(sys.stdin)["artefact"])')"
 cp "$(dirname "$ART")/nomad.pt" datasets/checkpoints/nomad.pt
 cp "$ART" datasets/checkpoints/vnm.mcap
 ls -l datasets/checkpoints

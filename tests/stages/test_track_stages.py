@@ -201,3 +201,25 @@ def test_stop_steps_count_stop_outputs_short_of_the_goal() -> None:
     assert stop_steps(steps, last_node=4) == 2
     assert stop_steps(steps, last_node=4, radius=0.01) == 0
     assert stop_steps(steps, last_node=9) == 3
+
+
+def test_every_shipped_recipe_resolves_and_the_shipped_one_names_its_label_fixes() -> None:
+    """The recipes under datasets/checkpoints/ are configs users run with --config: each must resolve (a renamed
+    field or a missing init file fails here), and the shipped checkpoint's recipe fine-tunes the kept 15,000-step
+    checkpoint with arc labels and masked stop labels on every expert drive."""
+    from pipeline.config import load_config_file
+    from pipeline.stages.vnm import REPO_ROOT
+
+    load_stages()
+    recipes = sorted((REPO_ROOT / "datasets" / "checkpoints").glob("recipe-*.toml"))
+    assert len(recipes) >= 2
+    for path in recipes:
+        params = {k: str(v) for k, v in load_config_file(path).items()}
+        root = resolve("vnm", params)
+        assert root.config.trains, f"{path.name}: a recipe trains"
+    shipped = resolve("vnm", {k: str(v) for k, v in load_config_file(
+        REPO_ROOT / "datasets" / "checkpoints" / "recipe-arc-mask-ft.toml").items()})
+    assert shipped.config.init == "datasets/checkpoints/nomad-kinematic-15k.pt"
+    assert shipped.config.train.stuck_stop_m == 0.05
+    drives = [n for n in topo_order(shipped) if n.name == "trackdata"]
+    assert len(drives) == 96 and all(n.config.tracks.label_min_speed == 0.08 for n in drives)

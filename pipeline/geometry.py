@@ -27,6 +27,21 @@ F64 = NDArray[np.float64]
 R_ROBOT_CAM: F64 = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
+def waypoint_reach(waypoints: ArrayLike) -> F64:
+    """How far a waypoint set goes from the robot: the largest norm over its waypoints.
+
+    A set whose reach is under a few centimetres is NoMaD's "stop" (its waypoints are positions, so an in-place turn
+    looks the same); the navigator, the tracking report and the training data's stop mask share this test.
+
+    Args:
+        waypoints: (..., T, 2) waypoints in the robot frame.
+
+    Returns:
+        (...) reach, in the waypoints' unit.
+    """
+    return np.asarray(np.linalg.norm(np.asarray(waypoints, dtype=np.float64), axis=-1).max(axis=-1))
+
+
 def wrap_angle(a: float | F64) -> float | F64:
     """Wrap an angle (or array of angles) to [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi if isinstance(a, np.ndarray) else (

@@ -5,8 +5,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
-from pipeline.geometry import camera_pose, look_at
+from pipeline.geometry import camera_pose, look_at, waypoint_reach
 
 
 def test_look_at_is_the_robot_camera_pose_for_a_level_or_pitched_view() -> None:
@@ -27,3 +28,12 @@ def test_look_at_axes_are_orthonormal_with_up_upwards_in_the_image() -> None:
     np.testing.assert_allclose(T[:3, 2], -np.array([6.0, 0.0, 1.0]) / math.sqrt(37.0))
     side = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], up=(0.0, 1.0, 0.0))  # up need not be world z
     np.testing.assert_allclose(side[:3, 1], [0.0, -1.0, 0.0], atol=1e-12)
+
+
+def test_waypoint_reach_is_the_farthest_waypoint_over_batches() -> None:
+    turn = np.zeros((8, 2))  # an in-place turn or a stop: every waypoint at the robot
+    arc = np.array([[0.04 * k, 0.01 * k * k] for k in range(1, 9)])
+    assert float(waypoint_reach(turn)) == 0.0
+    assert float(waypoint_reach(arc)) == pytest.approx(np.hypot(0.32, 0.64))
+    both = waypoint_reach(np.stack([turn, arc, -arc]))
+    assert both.shape == (3,) and both[0] == 0.0 and both[1] == both[2] == pytest.approx(np.hypot(0.32, 0.64))

@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from pipeline.artefacts.tracking import EPISODES_CSV, REPORT, TOPICS, write_tracking
 from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
+from pipeline.geometry import waypoint_reach
 from pipeline.io.schemas import pb
 from pipeline.nav.astar import facing_turn
 
@@ -140,8 +141,7 @@ def stop_steps(steps: list[pb.RolloutStep], last_node: int, radius: float = STOP
     n = 0
     for s in steps:
         if len(s.waypoints) and s.subgoal < last_node:
-            wp = np.asarray(s.waypoints, dtype=np.float64).reshape(-1, 2)
-            n += int(float(np.linalg.norm(wp, axis=1).max()) < radius)
+            n += int(float(waypoint_reach(np.asarray(s.waypoints, dtype=np.float64).reshape(-1, 2))) < radius)
     return n
 
 

@@ -24,6 +24,7 @@ import torch
 from numpy.typing import NDArray
 from PIL import Image
 
+from pipeline.geometry import waypoint_reach
 from pipeline.vnm.errors import DatasetError, VnmConfigError
 from pipeline.vnm.images import degrade_like_splat, normalize_images, resize_images
 
@@ -494,7 +495,7 @@ class TrackDataset:
                               for t in self.tracks]
         self.index = [(ti, t) for ti, tr in enumerate(self.tracks) for t in range(tr.frames.shape[0])]
         # Per drive and state: the label is a stop short of the goal (the last target, > 1 expert step away).
-        self._stuck = [(np.linalg.norm(tr.actions, axis=2).max(axis=1) < self.stuck_stop_m)
+        self._stuck = [(waypoint_reach(tr.actions) < self.stuck_stop_m)
                        & (tr.target_steps[:, -1] > 1.0) for tr in self.tracks]
         self._features = False
         # Mirrored copies (frames, targets, degraded targets flipped along their width), only when flips are drawn.

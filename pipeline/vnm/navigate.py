@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from pipeline.geometry import waypoint_reach
 from pipeline.vnm.diffusion import DDPMScheduler, naction_to_waypoints
 from pipeline.vnm.errors import InputShapeError, VnmConfigError
 from pipeline.vnm.images import preprocess
@@ -431,7 +432,7 @@ class Navigator:
         n = self.num_nodes
         start, sg, d_min, dists = tick.start, tick.sg, tick.d_min, tick.distances
         wp = self._select(samples)
-        stop = cfg.stop_radius_m > 0 and float(np.linalg.norm(wp, axis=-1).max()) < cfg.stop_radius_m
+        stop = cfg.stop_radius_m > 0 and float(waypoint_reach(wp)) < cfg.stop_radius_m
         if stop and start + sg < n - 1:
             self.stop_floor = max(self.stop_floor, start + sg + 1)
         if stop and cfg.stop_hold:

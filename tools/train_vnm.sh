@@ -9,20 +9,21 @@
 # Usage: tools/train_vnm.sh [CACHE_DIR] [RESUME_DIR]   (about 2 h 30 min on 2 cores; the first run's training state
 # is kept in RESUME_DIR, so an interrupted run goes on where it stopped when started again)
 set -euo pipefail
+shopt -s inherit_errexit  # a failed run inside $(train ...) stops the script there
 cd "$(dirname "$0")/.."
 CACHE="${1:-/tmp/vnm-train}"
 RESUME="${2:-$CACHE/resume}"
 export OMP_WAIT_POLICY=PASSIVE
-TRAIN=(--config datasets/checkpoints/recipe-kinematic-15k.toml -p "vnm.resume_dir=$RESUME")
-.venv/bin/pipeline run vnm "${TRAIN[@]}" --cache "$CACHE" --executor process -j 2
-ART="$(.venv/bin/pipeline show vnm "${TRAIN[@]}" --json --cache "$CACHE" \
-       | .venv/bin/python -c 'import json,sys; print(json.load(sys.stdin)["artefact"])')"
+# Train one recipe (or find it cached) and print its vnm artefact's path.
+train() {
+  .venv/bin/pipeline run vnm "$@" --cache "$CACHE" --executor process -j 2 >&2
+  .venv/bin/pipeline show vnm "$@" --json --cache "$CACHE" \
+    | .venv/bin/python -c 'import json,sys; print(json.load(sys.stdin)["artefact"])'
+}
 mkdir -p datasets/checkpoints
+ART="$(train --config datasets/checkpoints/recipe-kinematic-15k.toml -p "vnm.resume_dir=$RESUME")"
 cp "$(dirname "$ART")/nomad.pt" datasets/checkpoints/nomad-kinematic-15k.pt
-FT=(--config datasets/checkpoints/recipe-arc-mask-ft.toml)
-.venv/bin/pipeline run vnm "${FT[@]}" --cache "$CACHE" --executor process -j 2
-ART="$(.venv/bin/pipeline show vnm "${FT[@]}" --json --cache "$CACHE" \
-       | .venv/bin/python -c 'import json,sys; print(json.load(sys.stdin)["artefact"])')"
+ART="$(train --config datasets/checkpoints/recipe-arc-mask-ft.toml)"
 cp "$(dirname "$ART")/nomad.pt" datasets/checkpoints/nomad.pt
 cp "$ART" datasets/checkpoints/vnm.mcap
 ls -l datasets/checkpoints

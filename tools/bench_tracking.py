@@ -85,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", action="append", default=[], help="vnm.checkpoint value (default: shipped)")
     ap.add_argument("--scenes", type=int, default=8)
     ap.add_argument("--first-scene", type=int, default=0)
+    ap.add_argument("--family", default="val", help="validation family: val, or val-<variant> (e.g. val-wide)")
     ap.add_argument("--trials", type=int, default=5)
     ap.add_argument("--max-steps", type=int, default=500)
     ap.add_argument("--envs", default="", help="comma-separated envs instead of the val scenes (reporting only)")
@@ -112,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
 
     load_stages()
     base = {"tracking.scenes": str(args.scenes), "tracking.first_scene": str(args.first_scene),
+            "tracking.family": args.family,
             "trials": str(args.trials), "tracking.max_steps": str(args.max_steps), **parse_assignments(args.param)}
     if args.envs:
         base["tracking.envs"] = args.envs
@@ -148,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {Path(ck).name} | {int(s['episodes'])} | {s['sr']:.2f} | {s['sr_low']:.2f}-{s['sr_high']:.2f} "
                      f"| {s['spl']:.2f} | {int(s['reached'])} | {int(s['stopped_early'])} | {int(s['max_steps'])} "
                      f"| {s['node_within_one']:.2f} | {s['median_path_distance_m']:.2f} | {cmp} |")
-    where = args.envs or f"val-{args.first_scene}..val-{args.first_scene + args.scenes - 1}"
+    where = args.envs or f"{args.family}-{args.first_scene}..{args.family}-{args.first_scene + args.scenes - 1}"
     text = (f"Tracking benchmark: {where}, {args.trials} episodes each, max {args.max_steps} steps, oracle targets\n\n"
             + "\n".join(lines) + "\n")
     print(text)

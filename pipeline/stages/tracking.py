@@ -40,8 +40,11 @@ END_CLASSES = ("reached", "stopped early", "max_steps", "no targets")
 @dataclass(frozen=True)
 class TrackingConfig:
     """Args:
-    scenes: validation scenes val-<first_scene> .. val-<first_scene + scenes - 1> (ignored when envs is set).
+    scenes: validation scenes <family>-<first_scene> .. <family>-<first_scene + scenes - 1> (ignored when envs is
+        set).
     first_scene: first validation scene index.
+    family: the validation family: ``val`` (the training generator's scale) or ``val-<variant>`` (a variant of
+        ``datasets/scenes/train.toml``, e.g. ``val-wide``: floors at the evaluation envs' scale).
     envs: explicit envs instead of the val scenes (e.g. small,medium,large to report on the test envs).
     trials: episodes per scene.
     max_steps: control steps per episode (paper: 500).
@@ -50,6 +53,7 @@ class TrackingConfig:
 
     scenes: int = 8
     first_scene: int = 0
+    family: str = "val"
     envs: tuple[str, ...] = ()
     trials: int = 5
     max_steps: int = 500
@@ -60,12 +64,14 @@ class TrackingConfig:
             raise ConfigError(f"tracking.scenes: {self.scenes} must be in [1, 1000]")
         if self.first_scene < 0:
             raise ConfigError(f"tracking.first_scene: {self.first_scene} must be >= 0")
+        if not (self.family == "val" or self.family.startswith("val-") and self.family[4:].isidentifier()):
+            raise ConfigError(f"tracking.family: {self.family!r} is not a validation family (val or val-<variant>)")
 
     def env_names(self) -> list[str]:
         """The envs of the benchmark, in report order."""
         if self.envs:
             return list(self.envs)
-        return [f"val-{k}" for k in range(self.first_scene, self.first_scene + self.scenes)]
+        return [f"{self.family}-{k}" for k in range(self.first_scene, self.first_scene + self.scenes)]
 
 
 def _deps(cfg: TrackingConfig) -> dict[str, Dep]:

@@ -57,6 +57,32 @@ def test_training_family_is_seeded_and_disjoint() -> None:
     assert build_scene("train-0").metadata()["family"] == "train"
 
 
+def test_wide_variant_is_its_own_seeded_family_at_the_eval_scale() -> None:
+    base = [load_definition(f"{f}-{k}") for f in ("train", "val") for k in range(3)]
+    wide = [load_definition(f"{f}-wide-{k}") for f in ("train", "val") for k in range(3)]
+    assert [d.name for d in wide[:2]] == ["train-wide-0", "train-wide-1"]
+    assert {d.seed for d in wide}.isdisjoint({d.seed for d in base})
+    assert load_definition("val-wide-0").seed != load_definition("train-wide-0").seed
+    assert load_definition("val-wide-1") == wide[4]
+    areas = [sum(r.area for r in d.rooms) for d in wide]
+    assert min(areas) >= 70 and max(areas) <= 240  # [10, 20] x [7, 12] m
+    assert all(4 <= len(d.rooms) <= 8 for d in wide)
+    assert build_scene("val-wide-0").metadata()["family"] == "val"
+
+
+def test_bad_variants_name_the_variant_or_the_overlapping_seeds(tmp_path: Path) -> None:
+    gen = 'seed_base = 100\nval_seed_base = 200\nfamily_span = 50\nwidth_range = [5.0, 6.0]\n' \
+          'depth_range = [5.0, 6.0]\nrooms_range = [2, 2]\n'
+    write_toml(tmp_path, "train", gen + '[variants.big]\nseed_base = 220\nval_seed_base = 300\n')
+    with pytest.raises(SceneDefinitionError, match="no variant 'huge'.*known: big"):
+        load_definition("train-huge-0", definitions_dir=tmp_path)
+    with pytest.raises(SceneDefinitionError, match=r"val-<k> \(200\.\.249\) and train-big-<k> \(220"):
+        load_definition("train-big-0", definitions_dir=tmp_path)
+    write_toml(tmp_path, "train", gen + '[variants.big]\nseed_base = 250\nval_seed_base = 300\n')
+    assert load_definition("train-big-3", definitions_dir=tmp_path).seed == 253
+    assert load_definition("val-3", definitions_dir=tmp_path).seed == 203
+
+
 def test_bad_definitions_raise_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(SceneDefinitionError, match="unknown env"):
         build_scene("nowhere", definitions_dir=tmp_path)

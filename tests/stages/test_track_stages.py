@@ -17,9 +17,17 @@ from pipeline.artefacts.vnm import TOPICS as VNM_TOPICS
 from pipeline.cli import main
 from pipeline.core.graph import resolve, topo_order
 from pipeline.core.stage import load_stages
+from pipeline.errors import ConfigError
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
-from pipeline.stages.tracking import blocked_steps, distance_to_polyline, end_class, start_turn_deg, stop_steps
+from pipeline.stages.tracking import (
+    TrackingConfig,
+    blocked_steps,
+    distance_to_polyline,
+    end_class,
+    start_turn_deg,
+    stop_steps,
+)
 from tests.conftest import load_tool, show_manifest
 
 TRACK = ["-p", "vnm.checkpoint=none", "-p", "vnm.data=track", "-p", "vnm.num_scenes=1", "-p", "vnm.traj_len=24",
@@ -223,3 +231,12 @@ def test_every_shipped_recipe_resolves_and_the_shipped_one_names_its_label_fixes
     assert shipped.config.train.stuck_stop_m == 0.05
     drives = [n for n in topo_order(shipped) if n.name == "trackdata"]
     assert len(drives) == 96 and all(n.config.tracks.label_min_speed == 0.08 for n in drives)
+
+
+def test_tracking_family_names_the_validation_scenes() -> None:
+    assert TrackingConfig(scenes=2).env_names() == ["val-0", "val-1"]
+    assert TrackingConfig(scenes=2, first_scene=3, family="val-wide").env_names() == ["val-wide-3", "val-wide-4"]
+    assert TrackingConfig(family="val-wide", envs=("small",)).env_names() == ["small"]
+    for bad in ("train", "train-wide", "val-", "val-wide-2"):
+        with pytest.raises(ConfigError, match="tracking.family"):
+            TrackingConfig(family=bad)

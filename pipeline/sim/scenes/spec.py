@@ -3,6 +3,8 @@
 ``datasets/scenes/<env>.toml`` lists the rooms (rectangles), the doors between them and the build parameters of
 one evaluation env; the families ``train-<k>`` (training) and ``val-<k>`` (validation: the same generator,
 disjoint seeds) are drawn from ``datasets/scenes/train.toml`` by :func:`pipeline.sim.layout.random_layout`.
+A ``[variants.<name>]`` table of that file defines ``train-<name>-<k>`` / ``val-<name>-<k>``: the same generator
+with its own size ranges and seed bases (every family's seed range is checked disjoint from the others').
 """
 
 from __future__ import annotations
@@ -74,10 +76,12 @@ def load_definition(env: str, definitions_dir: Path | None = None) -> SceneDefin
     ddir = definitions_dir or DEFAULT_DEFINITIONS_DIR
     family = generated_family(env)
     if family is not None:
-        k_str = env[len(family) + 1 :]
+        rest = env[len(family) + 1 :]
+        variant, _, k_str = rest.rpartition("-")
         if not k_str.isdigit():
-            raise SceneDefinitionError(f"env {env!r}: {family} scenes are named {family}-<k> with k = 0, 1, ...")
-        return _train_definition(int(k_str), ddir / "train.toml", family)
+            raise SceneDefinitionError(f"env {env!r}: {family} scenes are named {family}-<k> or "
+                                       f"{family}-<variant>-<k> with k = 0, 1, ...")
+        return _train_definition(int(k_str), ddir / "train.toml", family, variant)
     path = ddir / f"{env}.toml"
     if not path.is_file():
         avail = sorted(p.stem for p in ddir.glob("*.toml") if p.stem != "train")
@@ -131,35 +135,65 @@ def load_definition(env: str, definitions_dir: Path | None = None) -> SceneDefin
     )
 
 
-def _train_definition(k: int, path: Path, family: str = "train") -> SceneDefinition:
-    """Member ``k`` of a generated family: ``train`` (seed ``seed_base + k``) or ``val`` (``val_seed_base + k``)."""
+def _family_table(doc: dict[str, Any], variant: str, path: Path) -> dict[str, Any]:
+    """The generator fields of ``variant`` ("" for the base families): the file's top level, overridden by its
+    ``[variants.<variant>]`` table.
+
+    Raises:
+        SceneDefinitionError: unknown variant, or two families whose seed ranges overlap.
+    """
+    variants = doc.get("variants", {})
+    if not isinstance(variants, dict):
+        raise SceneDefinitionError(f"{path}: field 'variants' must be a table of tables")
+    if variant and variant not in variants:
+        raise SceneDefinitionError(f"{path}: no variant {variant!r} (known: {', '.join(sorted(variants)) or 'none'})")
+    span = int(doc.get("family_span", 10_000))
+    bases: list[tuple[int, str]] = []
+    for name, table in [("", doc)] + sorted(variants.items()):
+        for family in GENERATED_FAMILIES:
+            key = "seed_base" if family == "train" else f"{family}_seed_base"
+            if key in table:
+                bases.append((int(table[key]), f"{family}-{name}-<k>" if name else f"{family}-<k>"))
+    bases.sort()
+    for (a, na), (b, nb) in zip(bases, bases[1:], strict=False):
+        if b < a + span:
+            raise SceneDefinitionError(f"{path}: the seeds of {na} ({a}..{a + span - 1}) and {nb} ({b}..) overlap "
+                                       f"(family_span {span})")
+    return {k: v for k, v in doc.items() if k != "variants"} | (variants[variant] if variant else {})
+
+
+def _train_definition(k: int, path: Path, family: str = "train", variant: str = "") -> SceneDefinition:
+    """Member ``k`` of a generated family: ``train`` (seed ``seed_base + k``) or ``val`` (``val_seed_base + k``),
+    of the base generator or of one of its variants."""
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise SceneDefinitionError(f"{path}: {e}") from e
+    where = f"{path}: variants.{variant}" if variant else str(path)
+    doc = _family_table(doc, variant, path)
     base_key = "seed_base" if family == "train" else f"{family}_seed_base"
-    base = int(_req(doc, base_key, int, str(path)))
+    base = int(_req(doc, base_key, int, where))
     span = int(doc.get("family_span", 10_000))
+    name = f"{family}-{variant}-{k}" if variant else f"{family}-{k}"
     if k >= span:
-        raise SceneDefinitionError(f"env {family}-{k}: k must be < {span} ({path}: family_span), "
+        raise SceneDefinitionError(f"env {name}: k must be < {span} ({path}: family_span), "
                                    "so that the families' seeds stay disjoint")
     seed = base + k
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x1A40]))
     rooms, doors = random_layout(
         rng,
-        tuple(_req(doc, "width_range", list, str(path))),
-        tuple(_req(doc, "depth_range", list, str(path))),
-        tuple(_req(doc, "rooms_range", list, str(path))),
+        tuple(_req(doc, "width_range", list, where)),
+        tuple(_req(doc, "depth_range", list, where)),
+        tuple(_req(doc, "rooms_range", list, where)),
         furniture_range=tuple(doc.get("furniture_range", [1, 4])),
     )  # type: ignore[arg-type]
+    member = f"{variant}-{k}" if variant else str(k)
     return SceneDefinition(
-        name=f"{family}-{k}",
+        name=name,
         seed=seed,
         rooms=tuple(rooms),
         doors=tuple((a, b, at, 0.9) for a, b, at in doors),
         wall_height=float(doc.get("wall_height", 2.5)),
         texel_m=float(doc.get("texel_m", 0.02)),
-        source=f"{path.name}#{family}-{k}" if family != "train" else f"{path.name}#{k}",
+        source=f"{path.name}#{family}-{member}" if family != "train" else f"{path.name}#{member}",
     )
-
-

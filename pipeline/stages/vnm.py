@@ -67,6 +67,9 @@ class VnmStageConfig:
         ``trackdata`` stage: target sequences 0.5 m apart along shortest paths, the expert driving them with
         DART noise, every state labelled by the expert).
     num_scenes: training scenes train-0 .. train-(num_scenes-1), one recording each.
+    wide_scenes: with data=track, also train-wide-0 .. train-wide-(wide_scenes-1), one expert drive of traj_len
+        frames each (floors at the evaluation envs' scale, ``[variants.wide]`` of ``datasets/scenes/train.toml``;
+        DAgger rounds still drive in train-<k> only).
     traj_len: images per recording (0.5 s apart).
     data_width, data_height: resolution of the training images (same 120 deg FOV as the robot's camera).
     train: the training hyper-parameters (:class:`pipeline.vnm.train.TrainConfig`): ``steps`` (optimiser steps),
@@ -114,6 +117,7 @@ class VnmStageConfig:
     action_range: Literal["nomad", "kinematic"] = "nomad"
     data: Literal["goals", "explore", "track"] = "goals"
     num_scenes: int = 6
+    wide_scenes: int = 0
     traj_len: int = 300
     data_width: int = 128
     data_height: int = 72
@@ -139,6 +143,9 @@ class VnmStageConfig:
 
     def __post_init__(self) -> None:
         check_range("vnm", "num_scenes", self.num_scenes, 1, 10_000)
+        check_range("vnm", "wide_scenes", self.wide_scenes, 0, 10_000)
+        if self.wide_scenes and self.data != "track":
+            raise ConfigError("vnm.wide_scenes: train-wide drives need vnm.data=track")
         check_range("vnm", "traj_len", self.traj_len, 16, 100_000)
         check_range("vnm", "data_width", self.data_width, 16, 4096)
         check_range("vnm", "data_height", self.data_height, 9, 4096)
@@ -208,8 +215,9 @@ def _external(cfg: VnmStageConfig) -> dict[str, str]:
     return {"init": sha256_file(resolve_checkpoint(cfg.init, "vnm.init"))} if cfg.init.strip() else {}
 
 
-def _track_dep(cfg: VnmStageConfig, k: int, seed: int, frames: int, driver: str, **extra: str) -> Dep:
-    return Dep("trackdata", {"env": f"train-{k}", "trackdata.seed": str(seed),
+def _track_dep(cfg: VnmStageConfig, k: int, seed: int, frames: int, driver: str, family: str = "train",
+               **extra: str) -> Dep:
+    return Dep("trackdata", {"env": f"{family}-{k}", "trackdata.seed": str(seed),
                              "trackdata.tracks.num_frames": str(frames), "trackdata.width": str(cfg.data_width),
                              "trackdata.height": str(cfg.data_height), "trackdata.driver": driver, **extra})
 
@@ -236,6 +244,8 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
                  "trackdata.tracks.burst_prob": str(cfg.track_burst_prob),
                  "trackdata.tracks.off_path": cfg.track_off_path, **_labels(cfg)}
         deps = {f"track{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", **noise) for k in range(cfg.num_scenes)}
+        deps.update({f"trackwide{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", "train-wide", **noise)
+                     for k in range(cfg.wide_scenes)})
         for r in range(1, cfg.rounds + 1):  # DAgger: the states of the round r-1 policy
             prev = {**_previous(cfg, r), "trackdata.tracks.off_path": cfg.track_off_path, **_labels(cfg)}
             deps.update({f"dagger{r}-{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", **prev)
@@ -389,6 +399,7 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
         mpu = cfg.metres_per_unit or SIM_METRIC_WAYPOINT_SPACING * ws
         if cfg.data == "track":
             names = [f"train-{k}" for k in range(max(cfg.num_scenes, cfg.dagger_scenes if cfg.rounds else 0))]
+            names += [f"train-wide-{k}" for k in range(cfg.wide_scenes)]
         else:
             names = sorted({t.name.split("/")[0] for t in trajs}, key=lambda n: int(n.split("-")[1]))
         prov: dict[str, Any] = {"source": "trained", "train_scenes": names, "data": cfg.data,

@@ -78,6 +78,15 @@ class NavigatorConfig:
             instead of letting MPPI turn against a reference at the origin (turning in place costs it almost
             nothing, so the warm start's turn rate drifts and the robot spins away from the path). On val 34/40
             against 36/40: in a static scene the head keeps saying stop, and the robot stands still.
+        search_threshold: look around when lost: once the smallest predicted distance in the window has stayed
+            above this for ``search_patience`` ticks (no target in view: the robot overshot a corner or left the
+            path), the robot turns in place at its top turn rate, in the direction of its last turn command, until
+            a target comes back below the threshold or ``search_ticks`` ticks have passed (a full turn at
+            w_max = 0.5 rad/s, 0.5 s ticks: 25); the action head's waypoints are not executed meanwhile. It then
+            drives at least ``search_cooldown`` ticks before it looks around again. 0: off (NoMaD).
+        search_patience: ticks above ``search_threshold`` before the robot looks around.
+        search_ticks: longest look-around (ticks).
+        search_cooldown: ticks of driving after a look-around that found nothing before the next one.
         seed: seed of the diffusion sampling (tick t uses seed + t).
         mppi: MPPI parameters.
     """
@@ -101,6 +110,10 @@ class NavigatorConfig:
     subgoal_offset: int = 0
     stop_radius_m: float = 0.0
     stop_hold: bool = False
+    search_threshold: float = 0.0
+    search_patience: int = 5
+    search_ticks: int = 25
+    search_cooldown: int = 20
     seed: int = 0
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
 
@@ -130,6 +143,11 @@ class NavigatorConfig:
             raise VnmConfigError(f"NavigatorConfig.stop_radius_m must be >= 0, got {self.stop_radius_m}")
         if self.reach_patience < 1 or self.lost_patience < 1:
             raise VnmConfigError("NavigatorConfig.reach_patience and lost_patience must be >= 1")
+        if not self.search_threshold >= 0:
+            raise VnmConfigError(f"NavigatorConfig.search_threshold must be >= 0, got {self.search_threshold}")
+        if self.search_patience < 1 or self.search_ticks < 1 or self.search_cooldown < 0:
+            raise VnmConfigError("NavigatorConfig.search_patience and search_ticks >= 1, search_cooldown >= 0 "
+                                 "required")
 
 
 SIM_STEP_S = 0.5
@@ -266,7 +284,14 @@ class Navigator:
         self.travelled = 0.0  # odometry distance since the closest node last moved forward
         self.previous: tuple[NDArray[np.float64], float, float] | None = None  # last waypoints, executed (v, w)
         self.stop_floor = -1  # lowest subgoal node after the action head stopped (stop_radius_m); -1: none
+        self._reset_search()
         self.mppi.reset()
+
+    def _reset_search(self) -> None:
+        self.far_count = 0  # consecutive ticks with no target in view (search_threshold)
+        self.search_left = 0  # look-around ticks left; 0: not looking around
+        self.search_dir = 1.0
+        self.search_wait = 0  # driving ticks before the next look-around may start
 
     def set_targets(self, targets: NDArray[np.uint8], start_node: int = 0) -> None:
         """Follow a new target sequence (after a re-plan) from ``start_node``.
@@ -285,6 +310,7 @@ class Navigator:
         self.relocalize_next = False
         self.travelled = 0.0
         self.stop_floor = -1
+        self._reset_search()
 
     def relocalize(self) -> None:
         """Search all targets on the next tick (e.g. after the caller re-planned)."""
@@ -418,6 +444,29 @@ class Navigator:
         return PendingTick(cond=conds[sg], seed=cfg.seed + self.tick, start=start, sg=sg, d_min=d_min,
                            distances=dists, relocalized=relocalized)
 
+    def _search(self, d_min: float) -> bool:
+        """The look-around rule (``search_threshold``): True while this tick turns in place to find a target."""
+        cfg = self.cfg
+        if cfg.search_threshold <= 0:
+            return False
+        far = d_min > cfg.search_threshold
+        if self.search_left > 0:
+            if not far:  # a target is back in view: drive on
+                self.search_left, self.far_count = 0, 0
+                return False
+            self.search_left -= 1
+            if self.search_left == 0:  # a whole turn without one: drive a while before looking again
+                self.search_wait, self.far_count = cfg.search_cooldown, 0
+            return True
+        self.search_wait = max(0, self.search_wait - 1)
+        self.far_count = self.far_count + 1 if far else 0
+        if self.far_count >= cfg.search_patience and self.search_wait == 0:
+            last_w = self.previous[2] if self.previous is not None else 0.0
+            self.search_dir = -1.0 if last_w < 0 else 1.0
+            self.search_left = cfg.search_ticks - 1
+            return True
+        return False
+
     def finish(self, tick: PendingTick, samples: NDArray[np.float64]) -> NavStep:
         """Second half of a tick: select a waypoint set, control, goal-reached and lost rules.
 
@@ -435,7 +484,11 @@ class Navigator:
         stop = cfg.stop_radius_m > 0 and float(waypoint_reach(wp)) < cfg.stop_radius_m
         if stop and start + sg < n - 1:
             self.stop_floor = max(self.stop_floor, start + sg + 1)
-        if stop and cfg.stop_hold:
+        searching = self._search(d_min)
+        if searching:
+            v, w = 0.0, self.search_dir * cfg.mppi.w_max  # look around for a target in view
+            self.mppi.hold()
+        elif stop and cfg.stop_hold:
             v, w = 0.0, 0.0  # the action head says stop: hold, do not let MPPI turn against the origin
             self.mppi.hold()
         elif cfg.controller == "mppi":

@@ -300,3 +300,36 @@ def test_a_stop_output_holds_the_robot_and_moves_the_subgoal_on(model: NoMaD, ti
     assert run(0.05, [drive, drive]) == run(0.0, [drive, drive])
     with pytest.raises(VnmConfigError, match="stop_radius_m"):
         NavigatorConfig(stop_radius_m=-0.1)
+
+
+def test_look_around_turns_in_place_while_no_target_is_in_view(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    """search_threshold: after search_patience ticks with every target predicted far, the robot turns in place
+    (v = 0, w = +-w_max in the direction of its last turn) for at most search_ticks ticks, then drives for the
+    cooldown; a target back in view ends the turn at once. Off, the same ticks drive."""
+    frames = tiny_trajectories[0].images
+    targets = frames[::3]
+    k = np.arange(1, 9, dtype=np.float64)[:, None]
+    right = np.broadcast_to(np.hstack([0.1 * k, -0.03 * k]), (2, 8, 2)).copy()  # a drive that turns right
+
+    def run(threshold: float, far: list[bool]) -> list[tuple[float, float]]:
+        cfg = NavigatorConfig(radius=1, num_samples=2, search_threshold=threshold, search_patience=3,
+                              search_ticks=4, search_cooldown=2)
+        nav = Navigator(model, targets, cfg, start_node=2)
+        out = []
+        for f in far:
+            constant_distance(model, 19.0 if f else 2.0)
+            step = nav.finish(nav.begin(frames[6]), right)
+            out.append((step.v, step.w))
+        return out
+
+    w_max = NavigatorConfig().mppi.w_max
+    rule = run(12.0, [True] * 10)
+    turning = [v == 0.0 and w == -w_max for v, w in rule]
+    assert turning == [False, False, True, True, True, True, False, False, True, True], rule
+    assert rule[1][1] < 0, "the last command before the look-around turned right"
+    assert all(v > 0 for (v, _), t in zip(rule, turning, strict=True) if not t), "the other ticks drive"
+    found = run(12.0, [True, True, True, True, False, True])
+    assert [v == 0.0 for v, _ in found] == [False, False, True, True, False, False], "a target in view ends it"
+    assert run(0.0, [True] * 6) == run(0.0, [False] * 6), "off: the rule changes nothing"
+    with pytest.raises(VnmConfigError, match="search"):
+        NavigatorConfig(search_patience=0)

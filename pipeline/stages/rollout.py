@@ -113,6 +113,9 @@ class RolloutConfig(CameraFields):
         it reaches 116 of 120 val runs against 110 of 120 with 0 (6 runs only it reaches, none only 0; 8 of the
         10 failures without it started facing away; datasets/results/long-training-2026-12-18). Set 0 for the
         paper's loop.
+    align_ahead_m: the point the start turn faces: the first target at least this far (m) from the start (the
+        last target when none is); 0: the first target. The first target can lie beside the start (0.5 m
+        spacing, the path bending away behind it), so that facing it does not face the path.
     max_steps: control steps (0.5 s each) before an episode is abandoned (paper: 500).
     success_radius: success radius around the goal (m); None: 1.0 m on env `large`, else 0.5 m.
     success_rule: reach (success as soon as the robot is within the radius; the episode ends there) or stop
@@ -132,6 +135,7 @@ class RolloutConfig(CameraFields):
     replan: ReplanConfig = field(default_factory=_replan)
     localization: Literal["vnm", "truth"] = "vnm"
     align_start_deg: float = 90.0
+    align_ahead_m: float = 0.0
     max_steps: int = 500
     success_radius: float | None = None
     success_rule: Literal["reach", "stop"] = "reach"
@@ -149,6 +153,7 @@ class RolloutConfig(CameraFields):
         check_range("rollout", "navigator.subgoal_offset", nav.subgoal_offset, 0, 100)
         check_range("rollout", "max_steps", self.max_steps, 1, 1_000_000)
         check_range("rollout", "align_start_deg", self.align_start_deg, 0.0, 180.0)
+        check_range("rollout", "align_ahead_m", self.align_ahead_m, 0.0, 100.0)
         if self.success_radius is not None:
             check_range("rollout", "success_radius", self.success_radius, 0.01, 100.0)
         check_range("rollout", "robot.radius", self.robot.radius, 0.01, 1.0)
@@ -482,14 +487,17 @@ def run_episodes(
 
 
 def start_turns(episodes: Sequence[Any], targets: Mapping[int, TargetSequence | None],
-                starts: Mapping[int, tuple[float, float, float]], min_deg: float) -> dict[int, float]:
-    """The in-place turn (rad, left positive) that faces each episode's first target from its start pose.
+                starts: Mapping[int, tuple[float, float, float]], min_deg: float,
+                ahead_m: float = 0.0) -> dict[int, float]:
+    """The in-place turn (rad, left positive) that faces each episode's first target at least ``ahead_m`` from
+    its start pose (the last target when none is that far; 0: the first target).
 
     Args:
         episodes: ``gsplatvnm.Episode`` messages.
         targets: target sequences by episode index (poses in the frame of ``starts``).
         starts: the start pose per episode index, in the targets' frame (the truth, or the localised estimate).
         min_deg: only turns larger than this many degrees are made (<= 0: none).
+        ahead_m: the least distance of the faced target from the start (m).
 
     Returns:
         ``{episode index: turn}`` for the episodes that turn first.
@@ -502,7 +510,9 @@ def start_turns(episodes: Sequence[Any], targets: Mapping[int, TargetSequence | 
         tg, st = targets.get(i), starts.get(i)
         if min_deg <= 0.0 or tg is None or not tg.ok or not len(tg.poses) or st is None:
             continue
-        turn = facing_turn(st, (tg.poses[0, 0], tg.poses[0, 1]))
+        far = np.flatnonzero(np.hypot(tg.poses[:, 0] - st[0], tg.poses[:, 1] - st[1]) >= ahead_m)
+        q = tg.poses[far[0]] if len(far) else tg.poses[-1]
+        turn = facing_turn(st, (q[0], q[1]))
         if abs(math.degrees(turn)) > min_deg:
             out[i] = turn
     return out
@@ -598,7 +608,7 @@ def rollout_stage(ctx: StageContext, cfg: RolloutConfig) -> None:
         else:  # the localised start, where the method knows one
             starts = {e: (m.estimate.x, m.estimate.y, m.estimate.yaw) for (e, role), m in localised.items()
                       if role == "start"}
-        turns = start_turns(episodes, targets, starts, cfg.align_start_deg)
+        turns = start_turns(episodes, targets, starts, cfg.align_start_deg, cfg.align_ahead_m)
     with single_thread(), ctx.writer() as w, ctx.progress(len(episodes), f"rollout ({method or 'targets'})") as advance:
         write_calibration(w, renderer.K, cfg.width, cfg.height)
         results = run_episodes(w, episodes, {int(ep.index): targets.get(int(ep.index)) for ep in episodes}, vnm,

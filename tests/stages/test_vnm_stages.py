@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -21,7 +22,7 @@ from pipeline.core.graph import resolve, topo_order
 from pipeline.core.stage import load_stages
 from pipeline.io.mcap_io import McapReader, McapWriter
 from pipeline.io.schemas import pb
-from pipeline.stages.rollout import RolloutConfig, run_episodes, spl
+from pipeline.stages.rollout import RolloutConfig, run_episodes, spl, start_turns
 from pipeline.stages.vnm import DEFAULT_CHECKPOINT, REPO_ROOT
 from pipeline.vnm.model import load_checkpoint
 from tests.conftest import show_manifest
@@ -301,3 +302,15 @@ def test_rollout_turns_in_place_to_face_the_first_target_before_navigating(
         outs = read_outcomes(r)
         steps = r.read_all("/rollout/steps", pb.RolloutStep)
     assert all(o.steps <= 3 for o in outs) and len(steps) == sum(o.steps for o in outs)
+
+
+def test_start_turn_faces_the_first_target_far_enough_ahead() -> None:
+    """rollout.align_ahead_m: the first target lies beside the start and the path bends away behind it; facing it
+    turns 90 deg left, facing the first target 1 m out turns right. With none that far, the last target."""
+    poses = np.array([[0.0, 0.5, 0.0], [0.5, 0.5, 0.0], [1.0, 0.0, 0.0], [1.5, -0.5, 0.0]])
+    tg = {0: TargetSequence(images=np.zeros((4, 2, 2, 3), np.uint8), poses=poses, ok=True, reason="")}
+    eps, start = [SimpleNamespace(index=0)], {0: (0.0, 0.0, 0.0)}
+    assert start_turns(eps, tg, start, 30.0)[0] == pytest.approx(np.pi / 2)
+    assert start_turns(eps, tg, start, 30.0, ahead_m=1.0) == {}  # (1, 0) lies straight ahead: no turn
+    assert start_turns(eps, tg, start, 10.0, ahead_m=1.2)[0] == pytest.approx(np.arctan2(-0.5, 1.5))
+    assert start_turns(eps, tg, start, 10.0, ahead_m=9.0)[0] == pytest.approx(np.arctan2(-0.5, 1.5))  # last one

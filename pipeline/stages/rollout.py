@@ -104,15 +104,16 @@ class RolloutConfig(CameraFields):
     localization: vnm (the distance head picks the closest node, as deployed) | truth (a diagnostic for the
         world-frame targets of oracle / splat-oracle: the closest node is the target nearest the robot's true
         position and the subgoal the one after it, so that the action head is measured alone).
-    align_start_deg: when the first target lies more than this many degrees off the start heading, the robot
-        first turns in place to face it (at the robot's top turn rate; these steps count towards ``max_steps``),
-        as a planner's rotation shim does before handing over to its path follower; 0: off. The
-        heading comes from the start pose the targets were made from: the true start (oracle, splat-oracle) or
-        the localised one against the plan (gsplatvnm, gsplatvnm-replan); itg / no-itg have no metric start and
-        never turn first. 90 (the default) was chosen on val: with the shipped checkpoint and oracle targets
-        it reaches 116 of 120 val runs against 110 of 120 with 0 (6 runs only it reaches, none only 0; 8 of the
-        10 failures without it started facing away; datasets/results/long-training-2026-12-18). Set 0 for the
-        paper's loop.
+    align_start_deg: when the faced target (``align_ahead_m``) lies more than this many degrees off the start
+        heading, the robot first turns in place to face it (at the robot's top turn rate; these steps count
+        towards ``max_steps``), as a planner's rotation shim does before handing over to its path follower;
+        0: off (the paper's loop). The heading comes from the start pose the targets were made from: the true
+        start (oracle, splat-oracle) or the localised one against the plan (gsplatvnm, gsplatvnm-replan); itg /
+        no-itg have no metric start and never turn first. 90 against 0 was chosen on val with the 15k
+        checkpoint: 116 of 120 val runs against 110 (datasets/results/long-training-2026-12-18). The default
+        45 with ``align_ahead_m`` 1.0 was chosen on val and val-wide with the shipped checkpoint, against 90 and
+        0: 234 of 240 runs against 231 (6 / 3 discordant, p = 0.51: noise), node +-1 0.94-0.99 against
+        0.79-0.95 on val and 0.82-0.91 against 0.78-0.85 on val-wide (datasets/results/val-wide-2026-12-18).
     align_ahead_m: the point the start turn faces: the first target at least this far (m) from the start (the
         last target when none is); 0: the first target. The first target can lie beside the start (0.5 m
         spacing, the path bending away behind it), so that facing it does not face the path.
@@ -134,8 +135,8 @@ class RolloutConfig(CameraFields):
     robot: RobotConfig = field(default_factory=_robot)
     replan: ReplanConfig = field(default_factory=_replan)
     localization: Literal["vnm", "truth"] = "vnm"
-    align_start_deg: float = 90.0
-    align_ahead_m: float = 0.0
+    align_start_deg: float = 45.0
+    align_ahead_m: float = 1.0
     max_steps: int = 500
     success_radius: float | None = None
     success_rule: Literal["reach", "stop"] = "reach"

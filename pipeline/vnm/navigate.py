@@ -83,7 +83,11 @@ class NavigatorConfig:
             path), the robot turns in place at its top turn rate, in the direction of its last turn command, until
             a target comes back below the threshold or ``search_ticks`` ticks have passed (a full turn at
             w_max = 0.5 rad/s, 0.5 s ticks: 25); the action head's waypoints are not executed meanwhile. It then
-            drives at least ``search_cooldown`` ticks before it looks around again. 0: off (NoMaD).
+            drives at least ``search_cooldown`` ticks before it looks around again. 0: off (NoMaD). Measured
+            on val-wide-0..7 (seed 0, threshold 12) and not adopted: 37/40 against 38/40. It brought back a robot
+            that had overshot a corner by a metre, but beyond ~1.5 m from the path no target reads below 12 from
+            any heading (the labels stop at 20 steps, 2.5 m), and while it turns the window slides on the noise
+            of far distances, so the closest node ran 8 nodes ahead of the robot (datasets/results/val-wide-2026-12-18).
         search_patience: ticks above ``search_threshold`` before the robot looks around.
         search_ticks: longest look-around (ticks).
         search_cooldown: ticks of driving after a look-around that found nothing before the next one.

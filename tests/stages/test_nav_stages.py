@@ -277,11 +277,12 @@ def test_rollout_method_must_match_the_targets(cache: Path, capsys: pytest.Captu
 
 def test_gsplatvnm_turns_from_its_localised_start_towards_its_plan(cache: Path,
                                                                   capsys: pytest.CaptureFixture[str]) -> None:
-    """rollout.align_start_deg for gsplatvnm: the turn is the bearing of the first target in the splat frame from
-    the localised start estimate, minus its heading (the truth is not used); the robot turns by that much."""
+    """rollout.align_start_deg for gsplatvnm: the turn is the bearing, in the splat frame from the localised start
+    estimate, of the first target at least align_ahead_m out, minus the estimate's heading (the truth is not
+    used); the robot turns by that much."""
     from pipeline.artefacts.localize import read_estimates
 
-    args = [*P, "-p", "rollout.max_steps=8", "-p", "rollout.align_start_deg=20"]
+    args = [*P, "-p", "rollout.max_steps=8", "-p", "rollout.align_start_deg=20", "-p", "rollout.align_ahead_m=1.0"]
     assert main(["run", "rollout", *args, "--cache", str(cache)]) == 0
     with McapReader(_artefact("rollout", cache, args, capsys)) as r:
         steps = r.read_all("/rollout/steps", pb.RolloutStep)
@@ -293,7 +294,9 @@ def test_gsplatvnm_turns_from_its_localised_start_towards_its_plan(cache: Path,
         if not s.ok:
             continue
         st = est[(e, "start")].estimate
-        turn = math.remainder(math.atan2(s.poses[0, 1] - st.y, s.poses[0, 0] - st.x) - st.yaw, 2 * math.pi)
+        far = [q for q in s.poses if math.hypot(q[0] - st.x, q[1] - st.y) >= 1.0]
+        q = far[0] if far else s.poses[-1]
+        turn = math.remainder(math.atan2(q[1] - st.y, q[0] - st.x) - st.yaw, 2 * math.pi)
         n = math.ceil(abs(turn) / 0.25 - 1e-9) if abs(math.degrees(turn)) > 20 else 0
         mine = [m for m in steps if m.episode == e]
         lead = next((k for k, m in enumerate(mine) if m.distances), len(mine))

@@ -91,6 +91,14 @@ class NavigatorConfig:
         search_patience: ticks above ``search_threshold`` before the robot looks around.
         search_ticks: longest look-around (ticks).
         search_cooldown: ticks of driving after a look-around that found nothing before the next one.
+        unstick_ticks: free a pinned robot: after this many consecutive blocked ticks (its own forward command of
+            at least 0.05 m/s moved it, by the odometry passed to :meth:`begin`, less than a quarter of the way:
+            pressed against a wall or a door frame), it turns in place by ``unstick_turn_deg``, left first; each
+            further attempt before it has driven ``unstick_reset`` unblocked ticks turns twice as far the other way
+            (60 left, then 120 right, to 60 right of where it started, ...). The robot cannot reverse, and NoMaD's
+            head keeps pointing at the subgoal behind the obstacle. 0: off (NoMaD).
+        unstick_turn_deg: the turn of the first attempt (deg).
+        unstick_reset: unblocked ticks after which the attempts start over.
         seed: seed of the diffusion sampling (tick t uses seed + t).
         mppi: MPPI parameters.
     """
@@ -118,6 +126,9 @@ class NavigatorConfig:
     search_patience: int = 5
     search_ticks: int = 25
     search_cooldown: int = 20
+    unstick_ticks: int = 0
+    unstick_turn_deg: float = 60.0
+    unstick_reset: int = 10
     seed: int = 0
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
 
@@ -149,6 +160,9 @@ class NavigatorConfig:
             raise VnmConfigError("NavigatorConfig.reach_patience and lost_patience must be >= 1")
         if not self.search_threshold >= 0:
             raise VnmConfigError(f"NavigatorConfig.search_threshold must be >= 0, got {self.search_threshold}")
+        if self.unstick_ticks < 0 or self.unstick_reset < 1 or not 0 < self.unstick_turn_deg <= 180:
+            raise VnmConfigError("NavigatorConfig.unstick_ticks >= 0, unstick_reset >= 1 and unstick_turn_deg in "
+                                 "(0, 180] required")
         if self.search_patience < 1 or self.search_ticks < 1 or self.search_cooldown < 0:
             raise VnmConfigError("NavigatorConfig.search_patience and search_ticks >= 1, search_cooldown >= 0 "
                                  "required")
@@ -292,6 +306,10 @@ class Navigator:
         self.mppi.reset()
 
     def _reset_search(self) -> None:
+        self.blocked_count = 0  # consecutive ticks the robot's forward command did not move it (unstick_ticks)
+        self.free_count = 0  # consecutive unblocked ticks
+        self.unstick_left = 0  # in-place turn ticks left; 0: not freeing itself
+        self.unstick_attempt = 0
         self.far_count = 0  # consecutive ticks with no target in view (search_threshold)
         self.search_left = 0  # look-around ticks left; 0: not looking around
         self.search_dir = 1.0
@@ -401,6 +419,13 @@ class Navigator:
         if o.ndim != 3 or o.shape[-1] != 3 or o.dtype != np.uint8:
             raise InputShapeError(f"obs_rgb: expected uint8 (H, W, 3), got {o.dtype} {o.shape}")
         cfg = self.cfg
+        if cfg.unstick_ticks and self.previous is not None and self.unstick_left == 0:
+            v_prev = self.previous[1]
+            blocked = v_prev >= 0.05 and moved < 0.25 * v_prev * cfg.mppi.dt
+            self.blocked_count = self.blocked_count + 1 if blocked else 0
+            self.free_count = 0 if blocked else self.free_count + 1
+            if self.free_count >= cfg.unstick_reset:
+                self.unstick_attempt = 0
         with torch.inference_mode():
             ve = self.model.vision_encoder
             frame = ve.features(preprocess(o, self.mcfg.image_size, cfg.crop_aspect))[0]
@@ -448,6 +473,23 @@ class Navigator:
         return PendingTick(cond=conds[sg], seed=cfg.seed + self.tick, start=start, sg=sg, d_min=d_min,
                            distances=dists, relocalized=relocalized)
 
+    def _unstick(self) -> bool:
+        """The pinned-robot rule (``unstick_ticks``): True while this tick turns in place to free the robot."""
+        cfg = self.cfg
+        if not cfg.unstick_ticks:
+            return False
+        if self.unstick_left == 0 and self.blocked_count >= cfg.unstick_ticks:
+            self.unstick_attempt += 1
+            k = self.unstick_attempt
+            self.unstick_dir = 1.0 if k % 2 else -1.0  # left, right, left, ...
+            turn = math.radians(cfg.unstick_turn_deg) * (1 if k == 1 else 2)  # then across to the other side
+            self.unstick_left = max(1, math.ceil(turn / (cfg.mppi.w_max * cfg.mppi.dt) - 1e-9))
+            self.blocked_count = 0
+        if self.unstick_left > 0:
+            self.unstick_left -= 1
+            return True
+        return False
+
     def _search(self, d_min: float) -> bool:
         """The look-around rule (``search_threshold``): True while this tick turns in place to find a target."""
         cfg = self.cfg
@@ -488,8 +530,12 @@ class Navigator:
         stop = cfg.stop_radius_m > 0 and float(waypoint_reach(wp)) < cfg.stop_radius_m
         if stop and start + sg < n - 1:
             self.stop_floor = max(self.stop_floor, start + sg + 1)
-        searching = self._search(d_min)
-        if searching:
+        unsticking = self._unstick()
+        searching = not unsticking and self._search(d_min)
+        if unsticking:
+            v, w = 0.0, self.unstick_dir * cfg.mppi.w_max  # pinned: turn away from the obstacle in place
+            self.mppi.hold()
+        elif searching:
             v, w = 0.0, self.search_dir * cfg.mppi.w_max  # look around for a target in view
             self.mppi.hold()
         elif stop and cfg.stop_hold:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -333,3 +335,34 @@ def test_look_around_turns_in_place_while_no_target_is_in_view(model: NoMaD, tin
     assert run(0.0, [True] * 6) == run(0.0, [False] * 6), "off: the rule changes nothing"
     with pytest.raises(VnmConfigError, match="search"):
         NavigatorConfig(search_patience=0)
+
+
+def test_a_pinned_robot_turns_in_place_left_then_twice_as_far_right(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    """unstick_ticks: forward commands that the odometry says did not move the robot for unstick_ticks ticks start
+    an in-place turn of unstick_turn_deg to the left (ceil(turn / (w_max dt)) ticks); pinned again, it turns twice
+    as far to the right. Moving freely, it never turns; off, the same ticks drive."""
+    frames = tiny_trajectories[0].images
+    targets = frames[::3]
+    k = np.arange(1, 9, dtype=np.float64)[:, None]
+    ahead = np.broadcast_to(np.hstack([0.12 * k, 0.0 * k]), (2, 8, 2)).copy()
+    w_max = NavigatorConfig().mppi.w_max
+
+    def run(ticks: int, moved: float, n: int) -> list[tuple[float, float]]:
+        nav = Navigator(model, targets, NavigatorConfig(radius=1, num_samples=2, unstick_ticks=ticks,
+                                                        unstick_turn_deg=30.0), start_node=2)
+        out = []
+        for _ in range(n):
+            step = nav.finish(nav.begin(frames[6], moved=moved), ahead)
+            out.append((step.v, step.w))
+        return out
+
+    pinned = run(2, 0.0, 18)
+    turns = "".join("L" if (v, w) == (0.0, w_max) else "R" if (v, w) == (0.0, -w_max) else "-" for v, w in pinned)
+    runs = [m.group() for m in re.finditer(r"L+|R+|-+", turns)]
+    # 30 deg = 3 ticks at 0.25 rad a tick, then 60 deg = 5 ticks; each after >= 2 ticks of blocked driving
+    assert runs[1:4] == ["LLL", runs[2], "RRRRR"] and set(runs[2]) == {"-"}, turns
+    assert len(runs[0]) >= 2 and len(runs[2]) >= 2
+    assert all(v > 0 for (v, _), c in zip(pinned, turns, strict=True) if c == "-")
+    free = run(2, 0.2, 12)
+    assert all(v > 0 for v, _ in free), "moving freely it never turns"
+    assert run(0, 0.0, 6) == run(0, 0.2, 6), "off: the rule changes nothing"

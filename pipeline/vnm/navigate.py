@@ -96,7 +96,9 @@ class NavigatorConfig:
             pressed against a wall or a door frame), it turns in place by ``unstick_turn_deg``, left first; each
             further attempt before it has driven ``unstick_reset`` unblocked ticks turns twice as far the other way
             (60 left, then 120 right, to 60 right of where it started, ...). The robot cannot reverse, and NoMaD's
-            head keeps pointing at the subgoal behind the obstacle. 0: off (NoMaD).
+            head keeps pointing at the subgoal behind the obstacle. 0: off (NoMaD). Measured on val-wide-0..7 (seed
+            0, 3 ticks) and not adopted: 36/40 against 38/40; it fired where the robot slid along a wall and the
+            turns took it off its targets (datasets/results/val-wide-2026-12-18).
         unstick_turn_deg: the turn of the first attempt (deg).
         unstick_reset: unblocked ticks after which the attempts start over.
         seed: seed of the diffusion sampling (tick t uses seed + t).

@@ -91,14 +91,16 @@ class NavigatorConfig:
         search_patience: ticks above ``search_threshold`` before the robot looks around.
         search_ticks: longest look-around (ticks).
         search_cooldown: ticks of driving after a look-around that found nothing before the next one.
-        unstick_ticks: free a pinned robot: after this many consecutive blocked ticks (its own forward command of
-            at least 0.05 m/s moved it, by the odometry passed to :meth:`begin`, less than a quarter of the way:
-            pressed against a wall or a door frame), it turns in place by ``unstick_turn_deg``, left first; each
-            further attempt before it has driven ``unstick_reset`` unblocked ticks turns twice as far the other way
-            (60 left, then 120 right, to 60 right of where it started, ...). The robot cannot reverse, and NoMaD's
-            head keeps pointing at the subgoal behind the obstacle. 0: off (NoMaD). Measured on val-wide-0..7 (seed
-            0, 3 ticks) and not adopted: 36/40 against 38/40; it fired where the robot slid along a wall and the
-            turns took it off its targets (datasets/results/val-wide-2026-12-18).
+        unstick_ticks: free a pinned robot: after this many consecutive pinned ticks (its own forward command of
+            at least 0.05 m/s moved it, by the odometry passed to :meth:`begin`, less than ``unstick_moved_m``:
+            pressed against a wall or a door frame, not sliding along one), it turns in place by
+            ``unstick_turn_deg``, left first; each further attempt before it has driven ``unstick_reset`` free
+            ticks turns twice as far the other way (60 left, then 120 right, to 60 right of where it started, ...).
+            The robot cannot reverse, and NoMaD's head keeps pointing at the subgoal behind the obstacle. 0: off
+            (NoMaD). Measured on val-wide-0..7 (seed 0) and not adopted: with 3 ticks and "pinned" as "moved less
+            than a quarter of the command", 36/40 against 38/40, because it fired where the robot slid along a wall
+            and the turns took it off its targets (datasets/results/val-wide-2026-12-18).
+        unstick_moved_m: odometry distance (m) under which a forward tick counts as pinned.
         unstick_turn_deg: the turn of the first attempt (deg).
         unstick_reset: unblocked ticks after which the attempts start over.
         seed: seed of the diffusion sampling (tick t uses seed + t).
@@ -129,6 +131,7 @@ class NavigatorConfig:
     search_ticks: int = 25
     search_cooldown: int = 20
     unstick_ticks: int = 0
+    unstick_moved_m: float = 0.01
     unstick_turn_deg: float = 60.0
     unstick_reset: int = 10
     seed: int = 0
@@ -162,9 +165,10 @@ class NavigatorConfig:
             raise VnmConfigError("NavigatorConfig.reach_patience and lost_patience must be >= 1")
         if not self.search_threshold >= 0:
             raise VnmConfigError(f"NavigatorConfig.search_threshold must be >= 0, got {self.search_threshold}")
-        if self.unstick_ticks < 0 or self.unstick_reset < 1 or not 0 < self.unstick_turn_deg <= 180:
-            raise VnmConfigError("NavigatorConfig.unstick_ticks >= 0, unstick_reset >= 1 and unstick_turn_deg in "
-                                 "(0, 180] required")
+        if (self.unstick_ticks < 0 or self.unstick_reset < 1 or not 0 < self.unstick_turn_deg <= 180
+                or not self.unstick_moved_m >= 0):
+            raise VnmConfigError("NavigatorConfig.unstick_ticks >= 0, unstick_reset >= 1, unstick_moved_m >= 0 and "
+                                 "unstick_turn_deg in (0, 180] required")
         if self.search_patience < 1 or self.search_ticks < 1 or self.search_cooldown < 0:
             raise VnmConfigError("NavigatorConfig.search_patience and search_ticks >= 1, search_cooldown >= 0 "
                                  "required")
@@ -423,7 +427,7 @@ class Navigator:
         cfg = self.cfg
         if cfg.unstick_ticks and self.previous is not None and self.unstick_left == 0:
             v_prev = self.previous[1]
-            blocked = v_prev >= 0.05 and moved < 0.25 * v_prev * cfg.mppi.dt
+            blocked = v_prev >= 0.05 and moved < cfg.unstick_moved_m
             self.blocked_count = self.blocked_count + 1 if blocked else 0
             self.free_count = 0 if blocked else self.free_count + 1
             if self.free_count >= cfg.unstick_reset:

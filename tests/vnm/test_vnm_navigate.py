@@ -365,4 +365,6 @@ def test_a_pinned_robot_turns_in_place_left_then_twice_as_far_right(model: NoMaD
     assert all(v > 0 for (v, _), c in zip(pinned, turns, strict=True) if c == "-")
     free = run(2, 0.2, 12)
     assert all(v > 0 for v, _ in free), "moving freely it never turns"
+    sliding = run(2, 0.02, 12)  # along a wall: slowed down, not pinned
+    assert all(v > 0 for v, _ in sliding), "sliding it never turns"
     assert run(0, 0.0, 6) == run(0, 0.2, 6), "off: the rule changes nothing"

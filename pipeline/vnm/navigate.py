@@ -100,7 +100,7 @@ class NavigatorConfig:
             (NoMaD). Measured on val-wide-0..7 (seed 0) and not adopted: with 3 ticks and "pinned" as "moved less
             than a quarter of the command", 36/40 against 38/40, because it fired where the robot slid along a wall
             and the turns took it off its targets; with 6 ticks under 1 cm (the rule as it is now), 115/120 against
-            114/120 (3 / 2, p = 1.0) on seeds 0-2: it freed the door-frame runs, but node +-1 fell (0.69-0.90
+            114/120 (3 / 2, p = 1.0) on seeds 0-2: it freed the pinned runs, but node +-1 fell (0.69-0.90
             against 0.82-0.91; datasets/results/val-wide-2026-12-18).
         unstick_moved_m: odometry distance (m) under which a forward tick counts as pinned.
         unstick_turn_deg: the turn of the first attempt (deg).

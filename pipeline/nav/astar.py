@@ -194,6 +194,21 @@ def facing_turn(start: tuple[float, float, float], toward: tuple[float, float]) 
     return math.remainder(bearing - float(start[2]), 2.0 * math.pi)
 
 
+def aim_point(start: tuple[float, float, float], points: F64, ahead_m: float) -> tuple[float, float]:
+    """The point a robot at ``start`` turns to face before following ``points``: the first one at least ``ahead_m``
+    from its position (the first one when ``ahead_m`` <= 0), or the last one when none is that far.
+
+    Args:
+        start: (x, y, yaw) start pose.
+        points: (K, >= 2) path points in order, K >= 1 (x, y first).
+        ahead_m: the least distance of the faced point (m).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    far = np.flatnonzero(np.hypot(p[:, 0] - float(start[0]), p[:, 1] - float(start[1])) >= ahead_m)
+    q = p[far[0]] if len(far) else p[-1]
+    return float(q[0]), float(q[1])
+
+
 def turn_poses(start: tuple[float, float, float], toward: tuple[float, float], step_deg: float) -> F64:
     """Poses at the start position that turn the robot from its heading to the bearing of ``toward``.
 

@@ -503,7 +503,7 @@ def start_turns(episodes: Sequence[Any], targets: Mapping[int, TargetSequence | 
     Returns:
         ``{episode index: turn}`` for the episodes that turn first.
     """
-    from pipeline.nav.astar import facing_turn
+    from pipeline.nav.astar import aim_point, facing_turn
 
     out = {}
     for ep in episodes:
@@ -511,9 +511,7 @@ def start_turns(episodes: Sequence[Any], targets: Mapping[int, TargetSequence | 
         tg, st = targets.get(i), starts.get(i)
         if min_deg <= 0.0 or tg is None or not tg.ok or not len(tg.poses) or st is None:
             continue
-        far = np.flatnonzero(np.hypot(tg.poses[:, 0] - st[0], tg.poses[:, 1] - st[1]) >= ahead_m)
-        q = tg.poses[far[0]] if len(far) else tg.poses[-1]
-        turn = facing_turn(st, (q[0], q[1]))
+        turn = facing_turn(st, aim_point(st, tg.poses, ahead_m))
         if abs(math.degrees(turn)) > min_deg:
             out[i] = turn
     return out

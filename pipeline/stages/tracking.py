@@ -32,7 +32,7 @@ from pipeline.core.stage import Dep, StageContext, stage
 from pipeline.errors import ConfigError
 from pipeline.geometry import waypoint_reach
 from pipeline.io.schemas import pb
-from pipeline.nav.astar import facing_turn
+from pipeline.nav.astar import aim_point, facing_turn
 
 END_CLASSES = ("reached", "stopped early", "max_steps", "no targets")
 
@@ -161,10 +161,7 @@ def start_turn_deg(start: tuple[float, float, float], poly: NDArray[np.float64],
     """
     if not len(poly):
         return float("nan")
-    d = np.hypot(poly[:, 0] - start[0], poly[:, 1] - start[1])
-    far = np.flatnonzero(d >= ahead_m)
-    q = poly[far[0]] if len(far) else poly[-1]
-    return abs(math.degrees(facing_turn(start, (q[0], q[1]))))
+    return abs(math.degrees(facing_turn(start, aim_point(start, poly, ahead_m))))
 
 
 @dataclass(frozen=True)

@@ -310,14 +310,16 @@ class Navigator:
         self.travelled = 0.0  # odometry distance since the closest node last moved forward
         self.previous: tuple[NDArray[np.float64], float, float] | None = None  # last waypoints, executed (v, w)
         self.stop_floor = -1  # lowest subgoal node after the action head stopped (stop_radius_m); -1: none
-        self._reset_search()
+        self._reset_recovery()
         self.mppi.reset()
 
-    def _reset_search(self) -> None:
+    def _reset_recovery(self) -> None:
+        """Clear the state of the two in-place-turn rules (unstick_ticks, search_threshold)."""
         self.blocked_count = 0  # consecutive ticks the robot's forward command did not move it (unstick_ticks)
         self.free_count = 0  # consecutive unblocked ticks
         self.unstick_left = 0  # in-place turn ticks left; 0: not freeing itself
         self.unstick_attempt = 0
+        self.unstick_dir = 1.0
         self.far_count = 0  # consecutive ticks with no target in view (search_threshold)
         self.search_left = 0  # look-around ticks left; 0: not looking around
         self.search_dir = 1.0
@@ -340,7 +342,7 @@ class Navigator:
         self.relocalize_next = False
         self.travelled = 0.0
         self.stop_floor = -1
-        self._reset_search()
+        self._reset_recovery()
 
     def relocalize(self) -> None:
         """Search all targets on the next tick (e.g. after the caller re-planned)."""
@@ -538,13 +540,10 @@ class Navigator:
         stop = cfg.stop_radius_m > 0 and float(waypoint_reach(wp)) < cfg.stop_radius_m
         if stop and start + sg < n - 1:
             self.stop_floor = max(self.stop_floor, start + sg + 1)
-        unsticking = self._unstick()
-        searching = not unsticking and self._search(d_min)
-        if unsticking:
-            v, w = 0.0, self.unstick_dir * cfg.mppi.w_max  # pinned: turn away from the obstacle in place
-            self.mppi.hold()
-        elif searching:
-            v, w = 0.0, self.search_dir * cfg.mppi.w_max  # look around for a target in view
+        # In-place turns at w_max: free a pinned robot first, else look around for a target in view.
+        turn_dir = self.unstick_dir if self._unstick() else self.search_dir if self._search(d_min) else 0.0
+        if turn_dir:
+            v, w = 0.0, turn_dir * cfg.mppi.w_max
             self.mppi.hold()
         elif stop and cfg.stop_hold:
             v, w = 0.0, 0.0  # the action head says stop: hold, do not let MPPI turn against the origin

@@ -335,7 +335,7 @@ class ProjectCPU(torch.autograd.Function):
         """Gradients for means, quats, scales and coeffs from the numba backward kernel."""
         means, quats, scales, coeffs, viewmats, Ks = ctx.saved_tensors
         sh_degree, width, height, near_plane, far_plane, eps2d = ctx.opts
-        dtype = np.float64 if means.dtype == torch.float64 else np.float32
+        dtype: type[np.floating[Any]] = np.float64 if means.dtype == torch.float64 else np.float32
         g_means = np.empty(tuple(means.shape), dtype=dtype)
         g_quats = np.empty(tuple(quats.shape), dtype=dtype)
         g_scales = np.empty(tuple(scales.shape), dtype=dtype)

@@ -353,3 +353,59 @@ def random_layout(
             parent[find(i)] = find(j)
             doors.append((rooms[i].name, rooms[j].name, float(rng.uniform(0.2, 0.8))))
     return rooms, doors
+
+
+def _split(rng: np.random.Generator, lo: float, hi: float, n: int, min_side: float) -> list[float]:
+    """``n - 1`` sorted cut positions splitting ``[lo, hi]`` into ``n`` pieces of at least ``min_side``."""
+    slack = (hi - lo) - n * min_side
+    w = rng.dirichlet(np.ones(n)) * slack + min_side
+    return [round(float(lo + c), 2) for c in np.cumsum(w)[:-1]]
+
+
+def corridor_layout(
+    rng: np.random.Generator,
+    width_range: tuple[float, float],
+    depth_range: tuple[float, float],
+    corridor_range: tuple[float, float] = (1.4, 2.0),
+    side_range: tuple[float, float] = (2.4, 5.0),
+    furniture_range: tuple[int, int] = (1, 4),
+) -> tuple[list[Room], list[tuple[str, str, float]]]:
+    """A random floor plan of rooms on both sides of a corridor that runs the floor's length (like ``medium``).
+
+    The corridor (room ``corridor``, ``corridor_range`` m wide, 0-1 furniture items) splits the floor along x;
+    each side is cut across into rooms at least ``side_range[0]`` long, as many as make the mean length along the
+    corridor at most ``side_range[1]`` (single rooms can be longer). Every room has a door to the corridor, and a
+    neighbour on the same side gets an extra door now and then.
+
+    Args:
+        rng: seeded generator.
+        width_range, depth_range: outer size ranges (m); depth is clamped up to fit two rooms and the corridor.
+        corridor_range: corridor width range (m).
+        side_range: minimum room side (m, both ways) and the largest mean room length along the corridor (m).
+        furniture_range: inclusive range of furniture items per room (the corridor's: 0-1).
+
+    Returns:
+        (rooms, doors) as :func:`random_layout`'s.
+    """
+    lo_side, hi_side = side_range
+    W = round(float(rng.uniform(*width_range)), 2)
+    # in whole centimetres, so that both sides keep lo_side exactly
+    lo, c = round(lo_side * 100), round(float(rng.uniform(*corridor_range)) * 100)
+    d_cm = max(round(float(rng.uniform(*depth_range)) * 100), 2 * lo + c)
+    y0c = int(rng.integers(lo, d_cm - lo - c + 1))
+    y0, y1, D = y0c / 100, (y0c + c) / 100, d_cm / 100
+    rooms = [Room("corridor", (0.0, y0, W, y1), int(rng.integers(0, 2)))]
+    doors: list[tuple[str, str, float]] = []
+    n_lo, n_hi = max(1, int(np.ceil(W / hi_side))), max(1, int(W // lo_side))
+    for side, (a, b) in (("s", (0.0, y0)), ("n", (y1, D))):
+        n = int(rng.integers(min(n_lo, n_hi), n_hi + 1))
+        xs = [0.0, *_split(rng, 0.0, W, n, lo_side), W]
+        names = [f"{side}{i}" for i in range(n)]
+        for i, name in enumerate(names):
+            rooms.append(Room(name, (xs[i], a, xs[i + 1], b),
+                              int(rng.integers(furniture_range[0], furniture_range[1] + 1))))
+            doors.append(("corridor", name, float(rng.uniform(0.2, 0.8))))
+        for p, q in zip(names, names[1:], strict=False):
+            if rng.uniform() < 0.15:
+                doors.append((p, q, float(rng.uniform(0.2, 0.8))))
+    return rooms, doors

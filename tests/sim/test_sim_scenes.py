@@ -70,6 +70,36 @@ def test_wide_variant_is_its_own_seeded_family_at_the_eval_scale() -> None:
     assert build_scene("val-wide-0").metadata()["family"] == "val"
 
 
+def test_corridor_variant_puts_every_room_on_one_corridor() -> None:
+    defs = [load_definition(f"{f}-corridor-{k}") for f in ("train", "val") for k in range(4)]
+    others = [load_definition(f"{f}-{k}") for f in ("train", "val", "train-wide", "val-wide") for k in range(4)]
+    assert {d.seed for d in defs}.isdisjoint({d.seed for d in others})
+    assert load_definition("val-corridor-2") == defs[6]  # the same member twice: deterministic
+    for d in defs:
+        corridor, *rooms = d.rooms
+        x0, y0, x1, y1 = corridor.rect
+        assert corridor.name == "corridor" and 1.4 <= y1 - y0 <= 2.0 and x0 == 0.0
+        assert 8.0 <= x1 <= 16.0 and corridor.furniture <= 1
+        assert all(min(r.rect[2] - r.rect[0], r.rect[3] - r.rect[1]) >= 2.5 - 1e-6 for r in rooms)
+        assert all(r.rect[3] <= y0 + 1e-6 or r.rect[1] >= y1 - 1e-6 for r in rooms)  # none crosses the corridor
+        # both sides tile the floor's length, and each room opens onto the corridor
+        for side in ([r for r in rooms if r.rect[3] <= y0 + 1e-6], [r for r in rooms if r.rect[1] >= y1 - 1e-6]):
+            assert side and abs(sum(r.rect[2] - r.rect[0] for r in side) - x1) < 1e-6
+        assert {b for a, b, *_ in d.doors if a == "corridor"} == {r.name for r in rooms}
+    assert build_scene("val-corridor-0").metadata()["family"] == "val"
+
+
+def test_unknown_layout_names_the_field(tmp_path: Path) -> None:
+    gen = 'seed_base = 100\nval_seed_base = 200\nfamily_span = 50\nwidth_range = [5.0, 6.0]\n' \
+          'depth_range = [5.0, 6.0]\nrooms_range = [2, 2]\n'
+    write_toml(tmp_path, "train", gen + '[variants.hall]\nlayout = "hall"\nseed_base = 300\nval_seed_base = 400\n')
+    with pytest.raises(SceneDefinitionError, match=r"variants\.hall: field 'layout' must be 'bsp' or 'corridor'"):
+        load_definition("train-hall-0", definitions_dir=tmp_path)
+    write_toml(tmp_path, "train", gen + '[variants.hall]\nlayout = "corridor"\nseed_base = 300\nval_seed_base = 400\n')
+    with pytest.raises(SceneDefinitionError, match="corridor_range"):
+        load_definition("val-hall-0", definitions_dir=tmp_path)
+
+
 def test_bad_variants_name_the_variant_or_the_overlapping_seeds(tmp_path: Path) -> None:
     gen = 'seed_base = 100\nval_seed_base = 200\nfamily_span = 50\nwidth_range = [5.0, 6.0]\n' \
           'depth_range = [5.0, 6.0]\nrooms_range = [2, 2]\n'

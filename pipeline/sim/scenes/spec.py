@@ -4,7 +4,8 @@
 one evaluation env; the families ``train-<k>`` (training) and ``val-<k>`` (validation: the same generator,
 disjoint seeds) are drawn from ``datasets/scenes/train.toml`` by :func:`pipeline.sim.layout.random_layout`.
 A ``[variants.<name>]`` table of that file defines ``train-<name>-<k>`` / ``val-<name>-<k>``: the same generator
-with its own size ranges and seed bases (every family's seed range is checked disjoint from the others').
+with its own size ranges and seed bases (every family's seed range is checked disjoint from the others'), or,
+with ``layout = "corridor"``, rooms on both sides of a corridor (:func:`pipeline.sim.layout.corridor_layout`).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.sim.errors import SceneDefinitionError
-from pipeline.sim.layout import Room, random_layout
+from pipeline.sim.layout import Room, corridor_layout, random_layout
 
 DEFAULT_DEFINITIONS_DIR = Path(__file__).resolve().parents[3] / "datasets" / "scenes"
 # Generated scene families (``<family>-<k>``): train for training, val for choosing defaults and recipes.
@@ -180,13 +181,18 @@ def _train_definition(k: int, path: Path, family: str = "train", variant: str = 
                                    "so that the families' seeds stay disjoint")
     seed = base + k
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x1A40]))
-    rooms, doors = random_layout(
-        rng,
-        tuple(_req(doc, "width_range", list, where)),
-        tuple(_req(doc, "depth_range", list, where)),
-        tuple(_req(doc, "rooms_range", list, where)),
-        furniture_range=tuple(doc.get("furniture_range", [1, 4])),
-    )  # type: ignore[arg-type]
+    layout = doc.get("layout", "bsp")
+    size = (tuple(_req(doc, "width_range", list, where)), tuple(_req(doc, "depth_range", list, where)))
+    furniture = tuple(doc.get("furniture_range", [1, 4]))
+    if layout == "bsp":
+        rooms, doors = random_layout(rng, *size, tuple(_req(doc, "rooms_range", list, where)),  # type: ignore[arg-type]
+                                     furniture_range=furniture)
+    elif layout == "corridor":
+        rooms, doors = corridor_layout(rng, *size, corridor_range=tuple(_req(doc, "corridor_range", list, where)),
+                                       side_range=tuple(doc.get("side_range", [2.4, 5.0])),
+                                       furniture_range=furniture)  # type: ignore[arg-type]
+    else:
+        raise SceneDefinitionError(f"{where}: field 'layout' must be 'bsp' or 'corridor', got {layout!r}")
     member = f"{variant}-{k}" if variant else str(k)
     return SceneDefinition(
         name=name,

@@ -70,6 +70,8 @@ class VnmStageConfig:
     wide_scenes: with data=track, also train-wide-0 .. train-wide-(wide_scenes-1), one expert drive of traj_len
         frames each (floors at the evaluation envs' scale, ``[variants.wide]`` of ``datasets/scenes/train.toml``;
         DAgger rounds still drive in train-<k> only).
+    corridor_scenes: the same with train-corridor-0 .. train-corridor-(corridor_scenes-1) (rooms along a corridor,
+        ``[variants.corridor]``).
     traj_len: images per recording (0.5 s apart).
     data_width, data_height: resolution of the training images (same 120 deg FOV as the robot's camera).
     train: the training hyper-parameters (:class:`pipeline.vnm.train.TrainConfig`): ``steps`` (optimiser steps),
@@ -118,6 +120,7 @@ class VnmStageConfig:
     data: Literal["goals", "explore", "track"] = "goals"
     num_scenes: int = 6
     wide_scenes: int = 0
+    corridor_scenes: int = 0
     traj_len: int = 300
     data_width: int = 128
     data_height: int = 72
@@ -143,9 +146,10 @@ class VnmStageConfig:
 
     def __post_init__(self) -> None:
         check_range("vnm", "num_scenes", self.num_scenes, 1, 10_000)
-        check_range("vnm", "wide_scenes", self.wide_scenes, 0, 10_000)
-        if self.wide_scenes and self.data != "track":
-            raise ConfigError("vnm.wide_scenes: train-wide drives need vnm.data=track")
+        for variant, n in self.variant_scenes():
+            check_range("vnm", f"{variant}_scenes", n, 0, 10_000)
+            if n and self.data != "track":
+                raise ConfigError(f"vnm.{variant}_scenes: train-{variant} drives need vnm.data=track")
         check_range("vnm", "traj_len", self.traj_len, 16, 100_000)
         check_range("vnm", "data_width", self.data_width, 16, 4096)
         check_range("vnm", "data_height", self.data_height, 9, 4096)
@@ -184,6 +188,10 @@ class VnmStageConfig:
             object.__setattr__(self, "train", replace(t, model=model))
         if self.metres_per_unit is not None and not self.metres_per_unit > 0:
             raise ConfigError(f"vnm.metres_per_unit: {self.metres_per_unit!r} must be > 0")
+
+    def variant_scenes(self) -> tuple[tuple[str, int], ...]:
+        """(variant, scene count) of the scene-family variants whose expert drives join the training data."""
+        return (("wide", self.wide_scenes), ("corridor", self.corridor_scenes))
 
     @property
     def trains(self) -> bool:
@@ -244,8 +252,9 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
                  "trackdata.tracks.burst_prob": str(cfg.track_burst_prob),
                  "trackdata.tracks.off_path": cfg.track_off_path, **_labels(cfg)}
         deps = {f"track{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", **noise) for k in range(cfg.num_scenes)}
-        deps.update({f"trackwide{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", "train-wide", **noise)
-                     for k in range(cfg.wide_scenes)})
+        for variant, n in cfg.variant_scenes():
+            deps.update({f"track{variant}{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", f"train-{variant}",
+                                                           **noise) for k in range(n)})
         for r in range(1, cfg.rounds + 1):  # DAgger: the states of the round r-1 policy
             prev = {**_previous(cfg, r), "trackdata.tracks.off_path": cfg.track_off_path, **_labels(cfg)}
             deps.update({f"dagger{r}-{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", **prev)
@@ -399,7 +408,7 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
         mpu = cfg.metres_per_unit or SIM_METRIC_WAYPOINT_SPACING * ws
         if cfg.data == "track":
             names = [f"train-{k}" for k in range(max(cfg.num_scenes, cfg.dagger_scenes if cfg.rounds else 0))]
-            names += [f"train-wide-{k}" for k in range(cfg.wide_scenes)]
+            names += [f"train-{variant}-{k}" for variant, n in cfg.variant_scenes() for k in range(n)]
         else:
             names = sorted({t.name.split("/")[0] for t in trajs}, key=lambda n: int(n.split("-")[1]))
         prov: dict[str, Any] = {"source": "trained", "train_scenes": names, "data": cfg.data,

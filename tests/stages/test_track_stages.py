@@ -242,13 +242,15 @@ def test_tracking_family_names_the_validation_scenes() -> None:
             TrackingConfig(family=bad)
 
 
-def test_wide_scenes_add_expert_drives_in_train_wide_only() -> None:
+def test_variant_scenes_add_expert_drives_in_their_train_family_only() -> None:
     load_stages()
     root = resolve("vnm", {"vnm.checkpoint": "none", "vnm.data": "track", "vnm.num_scenes": "2",
-                           "vnm.wide_scenes": "3", "vnm.track_label_min_speed": "0.08"})
+                           "vnm.wide_scenes": "3", "vnm.corridor_scenes": "1", "vnm.track_label_min_speed": "0.08"})
     envs = sorted(n.config.env for n in topo_order(root) if n.name == "trackdata")
-    assert envs == ["train-0", "train-1", "train-wide-0", "train-wide-1", "train-wide-2"]
+    assert envs == ["train-0", "train-1", "train-corridor-0", "train-wide-0", "train-wide-1", "train-wide-2"]
     assert all(n.config.driver == "expert" and n.config.tracks.label_min_speed == 0.08
                for n in topo_order(root) if n.name == "trackdata")
     with pytest.raises(ConfigError, match="vnm.wide_scenes"):
         resolve("vnm", {"vnm.checkpoint": "none", "vnm.data": "goals", "vnm.wide_scenes": "1"})
+    with pytest.raises(ConfigError, match="vnm.corridor_scenes"):
+        resolve("vnm", {"vnm.checkpoint": "none", "vnm.data": "goals", "vnm.corridor_scenes": "1"})

@@ -10,6 +10,8 @@ from typing import Any
 
 import pytest
 
+import pipeline  # noqa: F401  (first: pins the CPU instruction set before numpy and torch load)
+
 ROOT = Path(__file__).resolve().parents[1]
 PLUGIN = "tests.core.fixture_stages"
 

@@ -22,6 +22,8 @@ import json
 import sys
 from pathlib import Path
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numpy as np
 
 

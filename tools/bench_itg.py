@@ -18,6 +18,8 @@ from __future__ import annotations
 import argparse
 import time
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numpy as np
 import torch
 from numpy.typing import NDArray

@@ -21,6 +21,8 @@ import statistics
 import time
 from collections.abc import Callable
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numpy as np
 import torch
 

@@ -15,6 +15,8 @@ import math
 import statistics
 import time
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numba
 import torch
 

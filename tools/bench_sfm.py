@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numpy as np
 
 from pipeline.sfm import SfmConfig, SfmError, evaluate_poses, gravity_error_deg, run_sfm, scale_error

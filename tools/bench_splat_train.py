@@ -17,6 +17,8 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numpy as np
 import torch
 

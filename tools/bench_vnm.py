@@ -26,6 +26,8 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numpy as np
 import torch
 

@@ -51,6 +51,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,6 +20,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numpy as np
 from numpy.typing import NDArray
 

@@ -30,6 +30,8 @@ import sys
 import time
 from dataclasses import dataclass, replace
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numpy as np
 import torch
 from numpy.typing import NDArray

@@ -21,6 +21,8 @@ import argparse
 import os
 import sys
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numpy as np
 import torch
 

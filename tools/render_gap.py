@@ -18,6 +18,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
+
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]

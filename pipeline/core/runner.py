@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.core.isa import effective_isa
+
 from pipeline import __version__
 from pipeline.config import canonical_json, config_from_dict, config_to_dict
 from pipeline.core.cache import Cache
@@ -193,7 +195,8 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
                     "digest": digest_of_files(files),
                     "bytes": sum(int(f["bytes"]) for f in files.values()),
                     "timings": {"started": t0, "finished": t1, "seconds": round(t1 - t0, 3), "stage": ctx.timings},
-                    "host": {"hostname": socket.gethostname(), "pid": os.getpid(), "python": platform.python_version()},
+                    "host": {"hostname": socket.gethostname(), "pid": os.getpid(), "python": platform.python_version(),
+                             "cpu": effective_isa()},
                     "pipeline_version": __version__,
                     "git": git_state(),
                 }

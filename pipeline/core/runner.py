@@ -20,10 +20,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.core.isa import effective_isa
-
 from pipeline import __version__
 from pipeline.config import canonical_json, config_from_dict, config_to_dict
+from pipeline.core import isa
 from pipeline.core.cache import Cache
 from pipeline.core.graph import Node, downstream, topo_order
 from pipeline.core.hashing import changed_since, code_closure, digest_of_files, library_version, tree_files
@@ -196,7 +195,7 @@ def execute_job(job: Mapping[str, Any]) -> dict[str, Any]:
                     "bytes": sum(int(f["bytes"]) for f in files.values()),
                     "timings": {"started": t0, "finished": t1, "seconds": round(t1 - t0, 3), "stage": ctx.timings},
                     "host": {"hostname": socket.gethostname(), "pid": os.getpid(), "python": platform.python_version(),
-                             "cpu": effective_isa()},
+                             "cpu": isa.effective_isa()},
                     "pipeline_version": __version__,
                     "git": git_state(),
                 }

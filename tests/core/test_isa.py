@@ -9,9 +9,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pipeline.core.isa import NATIVE_ENV, PINS, pin_cpu_isa
-
 import pytest
+
+from pipeline.core import isa
 
 ROOT = Path(__file__).resolve().parents[2]
 X86 = platform.machine().lower() in ("x86_64", "amd64")
@@ -19,18 +19,18 @@ X86 = platform.machine().lower() in ("x86_64", "amd64")
 
 def test_pins_set_only_what_is_unset_on_x86_and_nothing_elsewhere() -> None:
     env: dict[str, str] = {"ONEDNN_MAX_CPU_ISA": "AVX512_CORE"}
-    done = pin_cpu_isa(env, machine="x86_64")
+    done = isa.pin_cpu_isa(env, machine="x86_64")
     assert env["ONEDNN_MAX_CPU_ISA"] == "AVX512_CORE"  # the user's choice stands
-    assert done == {k: v for k, v in PINS.items() if k != "ONEDNN_MAX_CPU_ISA"}
+    assert done == {k: v for k, v in isa.PINS.items() if k != "ONEDNN_MAX_CPU_ISA"}
     assert env["ATEN_CPU_CAPABILITY"] == "avx2"
-    native: dict[str, str] = {NATIVE_ENV: "1"}
-    assert pin_cpu_isa(native, machine="x86_64") == {} and native == {NATIVE_ENV: "1"}
+    native: dict[str, str] = {isa.NATIVE_ENV: "1"}
+    assert isa.pin_cpu_isa(native, machine="x86_64") == {} and native == {isa.NATIVE_ENV: "1"}
     arm: dict[str, str] = {}
-    assert pin_cpu_isa(arm, machine="aarch64") == {} and arm == {}
+    assert isa.pin_cpu_isa(arm, machine="aarch64") == {} and arm == {}
 
 
 def _isa_of_fresh_process(**extra: str) -> dict[str, object]:
-    env = {k: v for k, v in os.environ.items() if k not in PINS and k != NATIVE_ENV}
+    env = {k: v for k, v in os.environ.items() if k not in isa.PINS and k != isa.NATIVE_ENV}
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
     env.update(extra)
     code = ("import json, pipeline, numpy, torch; from pipeline.core.isa import effective_isa; "
@@ -48,10 +48,11 @@ def test_import_pipeline_first_runs_torch_and_numpy_at_avx2() -> None:
     assert pinned["torch"] in ("AVX2", "DEFAULT"), pinned
     assert isinstance(pinned["numpy"], list)
     assert not [f for f in pinned["numpy"] if "AVX512" in f or f == "X86_V4"], pinned
-    native = _isa_of_fresh_process(**{NATIVE_ENV: "1"})
-    from numpy._core import _multiarray_umath as mu
-
-    if mu.__cpu_features__.get("AVX512_SKX") or mu.__cpu_features__.get("X86_V4"):  # this CPU has AVX-512
+    native = _isa_of_fresh_process(**{isa.NATIVE_ENV: "1"})
+    # what the CPU has, from the kernel: numpy's own feature table reads the pinned-off features as absent
+    cpuinfo = Path("/proc/cpuinfo")
+    flags = set(cpuinfo.read_text().split()) if cpuinfo.exists() else set()
+    if {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"} <= flags:  # this CPU has AVX-512 (X86_V4)
         assert native["torch"] == "AVX512" and "X86_V4" in native["numpy"], native  # type: ignore[operator]
 
 

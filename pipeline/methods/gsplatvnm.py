@@ -26,7 +26,7 @@ def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_
     from pipeline.artefacts.sfm import world_from_splat
     from pipeline.artefacts.splat import load_splat, read_info, splat_camera
     from pipeline.geometry import matrix_to_pose2d, to_metric
-    from pipeline.nav.astar import turn_poses
+    from pipeline.nav.astar import corner_poses, turn_poses
 
     with ctx.open_input("plan") as r:
         plans = read_plans(r)
@@ -47,7 +47,7 @@ def build(ctx: StageContext, cfg: Any, w: McapWriter, episodes: list[Any], goal_
             out.write_plan(w, ep.index, np.zeros((0, 3)), False, plan.reason if plan else "no plan", cfg.method)
             advance()
             continue
-        poses = plan.poses[1:]
+        poses = corner_poses(plan.poses[1:], cfg.corner_step_deg)
         s = est[(ep.index, "start")].estimate if (ep.index, "start") in est else None
         if s is not None and len(poses):  # turn from the estimated start heading towards the path first
             turn = turn_poses((plan.poses[0, 0], plan.poses[0, 1], s.yaw), (poses[0, 0], poses[0, 1]),

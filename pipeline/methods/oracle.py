@@ -41,7 +41,7 @@ def shortest_path_targets(cfg: Any, w: McapWriter, episodes: list[Any], goal_ima
     ``cfg.path_margin``, one that keeps that clearance from the inflated obstacles where there is room), rendered
     by ``render_poses``, then the goal image; with ``cfg.turn_step_deg``, views that turn the robot at the start
     towards the first of them come first."""
-    from pipeline.nav.astar import resample_path, turn_poses
+    from pipeline.nav.astar import corner_poses, resample_path, turn_poses
 
     grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
     for ep in episodes:
@@ -52,6 +52,7 @@ def shortest_path_targets(cfg: Any, w: McapWriter, episodes: list[Any], goal_ima
             advance()
             continue
         poses = resample_path(path, cfg.spacing)[1:]  # the start view is the robot's own observation
+        poses = corner_poses(poses, cfg.corner_step_deg)
         if len(poses):
             turn = turn_poses((ep.start.x, ep.start.y, ep.start.yaw), (poses[0, 0], poses[0, 1]),
                               cfg.turn_step_deg)

@@ -233,6 +233,38 @@ def turn_poses(start: tuple[float, float, float], toward: tuple[float, float], s
     return np.array([[x, y, a] for a in yaws], dtype=np.float64)
 
 
+def corner_poses(poses: F64, step_deg: float) -> F64:
+    """Insert views where consecutive poses turn by more than ``step_deg``, so that no two consecutive views of the
+    sequence differ by more than that in heading.
+
+    A path resampled by arc length turns a corner between two of its samples: at a door off a corridor the view
+    before faces down the corridor and the one after faces into the room, 60-90 degrees apart, and the two share
+    little of what they see. Between such a pair this inserts ``ceil(|turn| / step_deg) - 1`` poses whose position
+    and heading are interpolated evenly from the first to the second (the heading the shorter way round), as a
+    robot driving an arc round the corner would see them.
+
+    Args:
+        poses: (M, 3) ``(x, y, yaw)`` in order.
+        step_deg: the largest heading change between consecutive output poses (degrees); <= 0: ``poses`` unchanged.
+
+    Returns:
+        (M', 3) poses, M' >= M: every input pose, in order, with the inserted ones between.
+    """
+    p = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    if step_deg <= 0.0 or len(p) < 2:
+        return p.copy()
+    out = [p[0]]
+    for a, b in zip(p[:-1], p[1:], strict=True):
+        turn = math.remainder(float(b[2] - a[2]), 2.0 * math.pi)
+        n = math.ceil(abs(math.degrees(turn)) / step_deg - 1e-9)
+        for k in range(1, n):
+            f = k / n
+            out.append(np.array([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]),
+                                 math.remainder(float(a[2]) + f * turn, 2.0 * math.pi)]))
+        out.append(b)
+    return np.array(out, dtype=np.float64)
+
+
 # ---------------------------------------------------------------------- internals
 def _endpoint_cell(
     cmap: ClearanceMap, p: tuple[float, ...], name: str, snap_radius: float

@@ -95,7 +95,8 @@ class RolloutConfig(CameraFields):
         failed episode of val-0 and val-2 (tracking benchmark, datasets/results/tracking-2026-12-17).
         ``advance_min_m`` 0.25 lowered val SR from 0.70 to 0.42 (datasets/results/dagger-2026-12-17), and with
         the shipped checkpoint reached 112 of 120 val runs against 115 (datasets/results/navloop-stops-2026-12-18);
-        the stop rules (``stop_radius_m``, ``stop_hold``) measured there stay off too. Set per
+        the stop rules (``stop_radius_m``, ``stop_hold``) measured there stay off too, and so does the odometry
+        progress filter (``localizer`` odometry: 32/40 against 36/40 on val-corridor, seed 0). Set per
         episode by the stage: ``seed`` and ``mppi.seed`` (from ``seed``), ``metres_per_unit`` (the vnm
         input's), ``waypoint_dt`` and ``mppi.dt`` (the 0.5 s control period).
     robot: the simulated robot (:class:`pipeline.sim.robot.RobotConfig`); its radius also inflates the
@@ -162,6 +163,11 @@ class RolloutConfig(CameraFields):
         check_range("rollout", "navigator.radius", nav.radius, 0, 10_000)
         if nav.back_radius is not None:
             check_range("rollout", "navigator.back_radius", nav.back_radius, 0, 10_000)
+        check_range("rollout", "navigator.filter_spacing_m", nav.filter_spacing_m, 0.01, 100.0)
+        check_range("rollout", "navigator.filter_cells", nav.filter_cells, 1, 64)
+        check_range("rollout", "navigator.filter_cap", nav.filter_cap, 0.1, 1000.0)
+        check_range("rollout", "navigator.filter_tau", nav.filter_tau, 0.01, 1000.0)
+        check_range("rollout", "navigator.filter_motion_var", nav.filter_motion_var, 0.0, 100.0)
         check_range("rollout", "navigator.reach_patience", nav.reach_patience, 1, 10_000)
         check_range("rollout", "navigator.lost_patience", nav.lost_patience, 1, 10_000)
         check_range("rollout", "navigator.mppi.num_samples", mppi.num_samples, 2, 1_000_000)

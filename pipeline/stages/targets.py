@@ -44,6 +44,10 @@ class TargetsConfig(CameraFields):
     turn_step_deg: rendering methods (gsplatvnm, oracle, splat-oracle) start the sequence with views at the start
         position that turn from the start heading towards the path, at most this many degrees apart, when the path
         starts more than that far off the heading (:func:`pipeline.nav.astar.turn_poses`); 0: none (the paper).
+    corner_step_deg: rendering methods (gsplatvnm, gsplatvnm-replan, oracle, splat-oracle) insert views where two
+        consecutive targets turn by more than this many degrees, their position and heading interpolated, so that
+        consecutive views differ by at most this much in heading (:func:`pipeline.nav.astar.corner_poses`); 0:
+        none (the paper: views ``spacing`` apart only).
     path_margin: oracle / splat-oracle: the ground-truth path keeps this much clearance (m) beyond the robot radius
         where there is room (:meth:`pipeline.sim.occupancy.OccupancyGrid.shortest_path`); 0: the shortest path,
         which grazes the inflated obstacles at corners. 0.2 was chosen on val (datasets/results/path-margin-2026-12-18).
@@ -60,6 +64,7 @@ class TargetsConfig(CameraFields):
     method: str = "gsplatvnm"
     spacing: float = 0.5
     turn_step_deg: float = 0.0
+    corner_step_deg: float = 0.0
     path_margin: float = 0.2
     robot_radius: float = ROBOT_RADIUS
     grid_resolution: float = GRID_RESOLUTION
@@ -70,6 +75,7 @@ class TargetsConfig(CameraFields):
     def __post_init__(self) -> None:
         check_range("targets", "spacing", self.spacing, 0.05, 5.0)
         check_range("targets", "turn_step_deg", self.turn_step_deg, 0.0, 180.0)
+        check_range("targets", "corner_step_deg", self.corner_step_deg, 0.0, 180.0)
         check_range("targets", "path_margin", self.path_margin, 0.0, 2.0)
         get_method(self.method)  # raises, naming the known methods
 

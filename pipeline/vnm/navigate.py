@@ -5,7 +5,8 @@ Each :meth:`Navigator.step` (one control tick):
 1. push the observation into the context queue (the first frame fills the whole queue);
 2. localise: predicted temporal distance from the observation to every target in a window around the last
    closest node (``radius`` nodes ahead and ``back_radius`` behind, ``radius`` by default as in NoMaD; all
-   nodes after tracking was lost); closest = argmin;
+   nodes after tracking was lost); closest = argmin (NoMaD), or the most likely node of an odometry-driven
+   progress filter that takes the distances as its measurement (``localizer="odometry"``);
 3. subgoal = closest node, or the next node once the closest is within ``close_threshold`` (VNT rule; set
    it to ``inf`` to always aim at the next node);
 4. sample ``num_samples`` waypoint sets for the subgoal by DDPM, decode to metres in the robot frame and
@@ -33,6 +34,7 @@ from pipeline.vnm.errors import InputShapeError, VnmConfigError
 from pipeline.vnm.images import preprocess
 from pipeline.vnm.model import NoMaD
 from pipeline.vnm.mppi import MPPI, MPPIConfig
+from pipeline.vnm.progress import ProgressFilter, distance_weights
 
 
 @dataclass(frozen=True)
@@ -105,6 +107,30 @@ class NavigatorConfig:
         unstick_moved_m: odometry distance (m) under which a forward tick counts as pinned.
         unstick_turn_deg: the turn of the first attempt (deg).
         unstick_reset: unblocked ticks after which the attempts start over.
+        localizer: how the closest node is chosen. "argmin" (NoMaD): the window's smallest predicted distance.
+            "odometry": a progress filter along the sequence: a belief over the robot's position along the target
+            path in cells of ``filter_cells`` per node, moved each tick by the odometry distance driven (the
+            ``moved`` of :meth:`begin`, in nodes of ``filter_spacing_m``) and blurred in proportion to it
+            (variance ``filter_motion_var`` nodes^2 per node driven); the window's predicted distances are its
+            measurement, each target a weight ``exp((cap - min(d, cap)) / filter_tau)`` with cap
+            ``filter_cap`` (a distance at or above the cap carries no information, as do targets outside the
+            window), and the closest node is the most likely one. The window is centred on the node the moved
+            belief holds most likely. Why: at a turn the next targets face away from where the robot looks, every
+            distance reads 12-18, and the argmin jumps between the nodes before the turn while the robot drives
+            past it (val-corridor); the filter carries the robot's progress through such stretches by
+            odometry, as a temporal prior, and the distance head corrects it wherever it sees a target.
+            Measured on val-corridor-0..7 (rollout seed 0) and not adopted: 32/40 against 36/40 (5 / 1
+            discordant, p = 0.22), node +-1 0.43 against 0.56; with ``close_threshold`` 1000 (always aim at the
+            node after the filter's) 27/40 (11 / 2, p = 0.02). At a door the action head, given the right
+            subgoal, still turns the wrong way or not at all, and while it does the odometry carries the belief
+            on down the corridor (datasets/results/progress-filter-2026-12-24). The window's nav-radius rule and
+            the ``advance_min_m`` gate apply to both.
+        filter_spacing_m: the targets' spacing along the path (m; the ``targets`` stage's ``spacing``).
+        filter_cells: cells per node of the progress filter.
+        filter_cap: predicted distance (steps) at and above which a target's measurement is uninformative.
+        filter_tau: measurement temperature (steps): a target predicted ``filter_tau`` steps nearer than another
+            is e times more likely.
+        filter_motion_var: progress variance added per node driven (nodes^2).
         seed: seed of the diffusion sampling (tick t uses seed + t).
         mppi: MPPI parameters.
     """
@@ -136,6 +162,12 @@ class NavigatorConfig:
     unstick_moved_m: float = 0.01
     unstick_turn_deg: float = 60.0
     unstick_reset: int = 10
+    localizer: str = "argmin"
+    filter_spacing_m: float = 0.5
+    filter_cells: int = 4
+    filter_cap: float = 10.0
+    filter_tau: float = 3.0
+    filter_motion_var: float = 0.25
     seed: int = 0
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
 
@@ -171,6 +203,12 @@ class NavigatorConfig:
                 or not self.unstick_moved_m >= 0):
             raise VnmConfigError("NavigatorConfig.unstick_ticks >= 0, unstick_reset >= 1, unstick_moved_m >= 0 and "
                                  "unstick_turn_deg in (0, 180] required")
+        if self.localizer not in ("argmin", "odometry"):
+            raise VnmConfigError(f"NavigatorConfig.localizer must be 'argmin' or 'odometry', got {self.localizer!r}")
+        if (not self.filter_spacing_m > 0 or self.filter_cells < 1 or not self.filter_tau > 0
+                or not self.filter_cap > 0 or not self.filter_motion_var >= 0):
+            raise VnmConfigError("NavigatorConfig.filter_spacing_m, filter_tau and filter_cap > 0, filter_cells >= 1 "
+                                 "and filter_motion_var >= 0 required")
         if self.search_patience < 1 or self.search_ticks < 1 or self.search_cooldown < 0:
             raise VnmConfigError("NavigatorConfig.search_patience and search_ticks >= 1, search_cooldown >= 0 "
                                  "required")
@@ -301,6 +339,7 @@ class Navigator:
     def reset(self, start_node: int | None = None) -> None:
         """Start a new episode (clears the context queue, counters and the MPPI warm start)."""
         self.closest = self.start_node if start_node is None else start_node
+        self.progress = ProgressFilter(self.num_nodes, self.cfg.filter_cells, self.closest)
         self.queue: deque[torch.Tensor] = deque(maxlen=self.mcfg.context_size + 1)
         self.tokens: deque[torch.Tensor] = deque(maxlen=self.mcfg.context_size + 1)
         self.tick = 0
@@ -337,6 +376,7 @@ class Navigator:
         """
         self.targets = self._encode_targets(targets, start_node)
         self.closest = start_node
+        self.progress = ProgressFilter(self.num_nodes, self.cfg.filter_cells, start_node)
         self.reach_count = 0
         self.lost_count = 0
         self.relocalize_next = False
@@ -455,6 +495,13 @@ class Navigator:
             return PendingTick(cond=conds[end - start - 1], seed=cfg.seed + self.tick, start=start,
                                sg=end - start - 1, d_min=float(dists[0]), distances=dists, relocalized=False)
         relocalized = self.relocalize_next
+        filtered = cfg.localizer == "odometry"
+        if filtered:
+            if relocalized:
+                self.progress.reset(None)
+            else:
+                self.progress.predict(max(0.0, float(moved)) / cfg.filter_spacing_m, cfg.filter_motion_var)
+                self.closest = self.progress.most_likely()  # the window's centre: the moved belief's node
         if relocalized:
             start, end = 0, n
             self.relocalize_next = False
@@ -468,10 +515,16 @@ class Navigator:
         dists = dists_t.double().numpy()
         self.travelled += max(0.0, float(moved))
         allowed = dists
+        if filtered:
+            self.progress.update(start, distance_weights(dists, cfg.filter_cap, cfg.filter_tau))
+            best = int(np.clip(self.progress.most_likely(), start, end - 1))
+            allowed = np.where(np.arange(start, end) == best, 0.0, np.inf)
         if not relocalized and end > self.closest + cfg.radius + 1:  # the closest node stays within nav radius
             allowed = np.where(np.arange(start, end) > self.closest + cfg.radius, np.inf, allowed)
         if cfg.advance_min_m > 0 and not relocalized and self.travelled < cfg.advance_min_m:
             allowed = np.where(np.arange(start, end) > self.closest, np.inf, allowed)  # not forward yet
+        if not np.isfinite(allowed).any():  # the filter's node lies beyond the radius or the odometry gate
+            allowed = np.where(np.arange(start, end) == self.closest, 0.0, np.inf)
         min_idx = int(np.argmin(allowed))
         d_min = float(dists[min_idx])
         if start + min_idx > self.closest:

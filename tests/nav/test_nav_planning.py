@@ -129,6 +129,28 @@ def test_resample_path_spacing_and_yaw() -> None:
     assert poses[0, 2] == 0.0 and poses[-1, 2] == pytest.approx(np.pi / 2)
 
 
+def test_corner_poses_bound_the_heading_change_between_views() -> None:
+    from pipeline.nav.astar import corner_poses
+
+    deg = math.radians
+    # a door off a corridor: 20 -> 78 -> 120 deg; at 30 deg one view goes into each turn, halfway in pose and heading
+    p = np.array([[3.6, 4.0, deg(20)], [4.1, 4.2, deg(78)], [4.2, 4.6, deg(120)], [3.9, 5.0, deg(138)]])
+    q = corner_poses(p, 30.0)
+    assert q.shape == (6, 3)
+    np.testing.assert_array_equal(q[[0, 2, 4, 5]], p)  # every input pose kept, in order
+    np.testing.assert_allclose(q[1], [3.85, 4.1, deg(49)])
+    np.testing.assert_allclose(q[3], [4.15, 4.4, deg(99)])
+    steps = np.degrees(np.abs(np.remainder(np.diff(q[:, 2]) + math.pi, 2 * math.pi) - math.pi))
+    assert steps.max() <= 30.0 + 1e-9
+    # the shorter way round across the +-180 deg seam: 170 -> -170 is a 20 deg left turn, in 5 deg views
+    seam = corner_poses(np.array([[0.0, 0.0, deg(170)], [0.0, 1.0, deg(-170)]]), 5.0)
+    assert np.degrees(seam[:, 2]) == pytest.approx([170.0, 175.0, 180.0, -175.0, -170.0])
+    # straight paths, step 0 and single poses: unchanged
+    np.testing.assert_array_equal(corner_poses(p, 90.0), p)
+    np.testing.assert_array_equal(corner_poses(p, 0.0), p)
+    assert corner_poses(p[:1], 10.0).shape == (1, 3)
+
+
 def test_turn_poses_lead_the_robot_round_to_the_path() -> None:
     from pipeline.nav.astar import turn_poses
 

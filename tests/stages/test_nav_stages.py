@@ -136,6 +136,30 @@ def test_turn_views_lead_the_sequence_from_the_start_heading(cache: Path,
     assert added > 0, "some start faces away from its path"
 
 
+def test_corner_views_bound_the_turn_between_consecutive_targets(cache: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """targets.corner_step_deg: the rendering methods insert views at corners; the others stay, with their images."""
+    corner = ["-p", "targets.corner_step_deg=20"]
+    inserted = 0
+    for method in ("oracle", "gsplatvnm"):
+        base = read_targets(McapReader(_artefact("targets", cache, [*P, "-p", f"method={method}"], capsys)))
+        assert main(["run", "targets", *P, *corner, "-p", f"method={method}", "--cache", str(cache)]) == 0
+        seqs = read_targets(McapReader(_artefact("targets", cache, [*P, *corner, "-p", f"method={method}"], capsys)))
+        for e, s in seqs.items():
+            if not s.ok:
+                continue
+            b = base[e]
+            assert len(s.images) == len(s.poses) + 1
+            # every original view is still there, in order, with the same image
+            idx = [int(np.flatnonzero(np.all(np.isclose(s.poses, q), axis=1))[0]) for q in b.poses]
+            assert idx == sorted(idx)
+            assert np.array_equal(s.images[idx], b.images[:-1]) and np.array_equal(s.images[-1], b.images[-1])
+            turns = np.degrees(np.abs(np.remainder(np.diff(s.poses[:, 2]) + math.pi, 2 * math.pi) - math.pi))
+            assert np.all(turns <= 20 + 1e-6)
+            inserted += len(s.poses) - len(b.poses)
+    assert inserted > 0, "some path turns by more than 20 degrees between two targets"
+
+
 def test_pose_search_recovers_a_heldout_view(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """DB views the splat was not trained on are found within 0.3 m and 15 degrees (splat frame).
 

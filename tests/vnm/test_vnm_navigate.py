@@ -368,3 +368,31 @@ def test_a_pinned_robot_turns_in_place_left_then_twice_as_far_right(model: NoMaD
     sliding = run(2, 0.02, 12)  # along a wall: slowed down, not pinned
     assert all(v > 0 for v, _ in sliding), "sliding it never turns"
     assert run(0, 0.0, 6) == run(0, 0.2, 6), "off: the rule changes nothing"
+
+
+def test_odometry_localizer_carries_progress_while_no_target_is_in_view(model: NoMaD, tiny_trajectories) -> None:  # type: ignore[no-untyped-def]
+    """localizer="odometry": with every predicted distance above the cap (no target in view) the closest node
+    follows the odometry (0.25 m a tick at 0.5 m spacing: a node every 2 ticks), and stays put without it; the
+    argmin localiser with the same flat distances never advances past one node a tick and keeps no memory."""
+    frames = tiny_trajectories[0].images
+    targets = frames[:10]
+    flat = constant_distance(model, 15.0)
+
+    def closest_nodes(localizer: str, moved: float) -> list[int]:
+        cfg = NavigatorConfig(radius=1, num_samples=2, localizer=localizer, filter_spacing_m=0.5)
+        nav = Navigator(flat, targets, cfg, start_node=1)
+        out = []
+        for k in range(8):
+            nav.finish(tick := nav.begin(frames[k], moved=moved), nav.sample_waypoints(tick.cond, tick.seed))
+            out.append(nav.closest)
+        return out
+
+    driven = closest_nodes("odometry", 0.25)
+    assert driven == sorted(driven), "progress never runs backwards on flat readings"
+    assert driven[-1] == 1 + 4, "8 ticks x 0.25 m = 2 m = 4 nodes"
+    assert closest_nodes("odometry", 0.0) == [1] * 8
+    assert closest_nodes("argmin", 0.25)[0] == 0, "argmin on equal distances: the window's first node"
+    with pytest.raises(VnmConfigError, match="localizer"):
+        NavigatorConfig(localizer="kalman")
+    with pytest.raises(VnmConfigError, match="filter_"):
+        NavigatorConfig(filter_tau=0.0)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
 
@@ -31,8 +32,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cache", required=True)
     ap.add_argument("-p", dest="params", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--images", default="", metavar="DIR",
+                    help="also write DIR/<episode>-<role>.png per query: the query, the render at the truth and the "
+                         "render at the estimate, side by side")
     args = ap.parse_args(argv)
 
+
+    from PIL import Image
 
     from pipeline.artefacts import episodes as episodes_art
     from pipeline.artefacts.sfm import world_from_splat
@@ -55,11 +61,12 @@ def main(argv: list[str] | None = None) -> int:
         params = parse_assignments(args.params)
         root = resolve("localize", params)
         cache = Cache(args.cache)
-        keys = {id(item.node): item.key for item in Runner(cache, None).plan(root)}
         nodes = {"localize": root, **{n: root.inputs[n] for n in ("splat", "episodes", "sfm")}}
         arts = {}
+        runner = Runner(cache, None)
         for name, node in nodes.items():
-            key = keys.get(id(node))
+            # plan each node as its own root: below a target cached by recipe the plan skips its inputs (no key)
+            key = next((item.key for item in runner.plan(node) if item.node is node), None)
             art = cache.lookup(key) if key else None
             if art is None:
                 raise PipelineError(f"{name} is not cached in {args.cache} for these parameters")
@@ -99,7 +106,13 @@ def main(argv: list[str] | None = None) -> int:
         truth = to_splat(e.truth.x, e.truth.y, e.truth.yaw)
         est = np.array([e.estimate.x, e.estimate.y, e.estimate.yaw])
         target = resize_rgb(images[e.role][e.episode], cam.width, cam.height)
-        loss_est, loss_truth = metric.distance(target, cam.render(act, np.stack([est, truth])))
+        renders = cam.render(act, np.stack([est, truth]))
+        loss_est, loss_truth = metric.distance(target, renders)
+        if args.images:
+            out_dir = Path(args.images)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            strip = np.concatenate([target, np.asarray(renders[1]), np.asarray(renders[0])], axis=1)
+            Image.fromarray(np.ascontiguousarray(strip, dtype=np.uint8)).save(out_dir / f"{e.episode}-{e.role}.png")
         verdict = "ok" if e.pe_success else ("search" if loss_truth < loss_est else "map")
         counts[verdict] += 1
         print(f"| {e.episode} | {e.role} | {'yes' if e.pe_success else 'no'} | {loss_est:.3f} | {loss_truth:.3f} | "

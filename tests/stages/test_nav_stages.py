@@ -348,3 +348,33 @@ def test_oracle_path_margin_keeps_the_targets_off_the_inflated_obstacles(tmp_pat
         assert len(seqs) == 8 and all(s.ok for s in seqs.values())
         grazing[margin] = sum(clearance_excess_along(grid, s.poses[:, :2]).min() < 0.05 for s in seqs.values())
     assert grazing["0"] >= 1 and grazing["0.25"] == 0, grazing
+
+
+def test_localize_diagnose_and_db_coverage_tools(cache: Path, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """tools/localize_diagnose.py reads the cached chain below a target cached by recipe (its inputs are skipped
+    by the plan) and writes one query | truth | estimate strip per query; tools/db_coverage.py counts the DB
+    cameras near each query from the explore and episodes artefacts alone."""
+    from PIL import Image
+
+    from tests.conftest import load_tool
+
+    params = [a for a in P if a != "-p"]
+    diag = load_tool("localize_diagnose")
+    args = ["--cache", str(cache), *[x for kv in params for x in ("-p", kv)]]
+    assert diag.main([*args, "--images", str(tmp_path / "strips")]) == 0
+    out = capsys.readouterr().out
+    assert out.count("| start |") == 2 and out.count("| goal |") == 2
+    strips = sorted((tmp_path / "strips").glob("*.png"))
+    assert [p.name for p in strips] == ["0-goal.png", "0-start.png", "1-goal.png", "1-start.png"]
+    with McapReader(_artefact("splat", cache, P, capsys)) as r:
+        from pipeline.artefacts.splat import splat_camera
+
+        w = splat_camera(r).width
+    assert all(Image.open(p).size[0] == 3 * w for p in strips)
+
+    cov = load_tool("db_coverage")
+    assert cov.main([*args, "--radius", "100", "--yaw", "180"]) == 0
+    assert "4 of 4 queries covered" in capsys.readouterr().out, "every DB camera is near enough"
+    assert cov.main([*args, "--radius", "0.0001", "--yaw", "0.01"]) == 0
+    assert "0 of 4 queries covered" in capsys.readouterr().out

@@ -55,6 +55,10 @@ class LocalizeConfig:
     robot_radius: collision sphere radius (m) at the camera height.
     confidence_scale: ellipsoid semi-axes = confidence_scale x Gaussian scales.
     opacity_min: Gaussians below this opacity are ignored by the collision term (as in ``plan``).
+    min_confidence: an estimate whose confidence (the search's, :mod:`pipeline.nav.posesearch`) is below this is
+        flagged ``ambiguous`` and counted in the stage's log; the estimate itself is still the best trial, and the
+        methods use it as before. 0.65 was chosen on val-wide-0/300 (20 queries, three splats): all 13 estimates
+        at or above it were right, 46 of the 47 below it wrong (datasets/results/sparse-db-2026-12-24).
     success_radius: PE-SR position radius (m); None = 1.0 on large, else 0.5.
     yaw_threshold_deg: PE-SR heading tolerance (deg).
     backend: rasterizer of the renders: auto (gsplat on CUDA, else our CPU kernels) | cpu | torch | gsplat.
@@ -73,6 +77,7 @@ class LocalizeConfig:
     robot_radius: float = ROBOT_RADIUS
     confidence_scale: float = 1.0
     opacity_min: float = 0.5
+    min_confidence: float = 0.65
     success_radius: float | None = None
     yaw_threshold_deg: float = 30.0
     backend: Literal["auto", "cpu", "torch", "gsplat"] = "auto"
@@ -86,6 +91,7 @@ class LocalizeConfig:
         check_range("localize", "search.grid_spacing", self.search.grid_spacing, 0.0, 100.0)
         check_range("localize", "search.grid_yaws", self.search.grid_yaws, 1, 360)
         check_range("localize", "search.grid_keep", self.search.grid_keep, 1, 1000)
+        check_range("localize", "min_confidence", self.min_confidence, 0.0, 1.0)
         check_range("localize", "coarse_height", self.coarse_height, 32, 4096)
         check_range("localize", "coarse_width", self.coarse_width, 32, 4096)
         if self.metric == "lpips" and not (self.lpips_trunk and self.lpips_lin):
@@ -136,6 +142,7 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
                 f"features, {searcher.bank_seconds:.1f} s")
     cam, act = searcher.cam, searcher.act
     t_total = 0.0
+    ambiguous: list[str] = []
     with ctx.writer() as w, ctx.progress(len(queries), "localize") as advance:
         for k, (ep, role) in enumerate(queries):
             t0 = time.perf_counter()
@@ -148,7 +155,13 @@ def localize_stage(ctx: StageContext, cfg: LocalizeConfig) -> None:
             msg = pb.PoseEstimate(
                 episode=ep.index, role=role, estimate=pb.Pose2D(x=est.x, y=est.y, yaw=est.yaw), truth=truth,
                 loss=est.loss, confidence=est.confidence, position_error_m=pos_err, yaw_error_deg=yaw_err,
-                trials=est.trials, pe_success=bool(pos_err <= radius and yaw_err <= cfg.yaw_threshold_deg))
+                trials=est.trials, pe_success=bool(pos_err <= radius and yaw_err <= cfg.yaw_threshold_deg),
+                ambiguous=bool(est.confidence < cfg.min_confidence))
+            if msg.ambiguous:
+                ambiguous.append(f"{ep.index}/{role} {est.confidence:.2f}")
             write_estimate(w, k, msg, cam.render(act, np.array([[est.x, est.y, est.yaw]]))[0])
             advance()
     ctx.record_timing("search_s_per_query", t_total / max(1, len(queries)))
+    if queries:
+        ctx.log(f"{len(ambiguous)} of {len(queries)} queries ambiguous (confidence < {cfg.min_confidence:g})"
+                + (f": {', '.join(ambiguous)}" if ambiguous else ""))

@@ -42,6 +42,7 @@ def test_localize_plan_targets_artefacts(cache: Path, capsys: pytest.CaptureFixt
         est = r.read_all("/localize/estimates", pb.PoseEstimate)
         assert sorted((m.episode, m.role) for m in est) == [(0, "goal"), (0, "start"), (1, "goal"), (1, "start")]
         assert all(m.trials == 48 and 0.0 <= m.confidence <= 1.0 and m.position_error_m >= 0 for m in est)
+        assert all(m.ambiguous == (m.confidence < 0.65) for m in est), "localize.min_confidence 0.65 flags them"
     with McapReader(_artefact("plan", cache, P, capsys)) as r:
         plans = r.read_all("/plan/paths", pb.Plan)
         assert [p.episode for p in plans] == [0, 1]

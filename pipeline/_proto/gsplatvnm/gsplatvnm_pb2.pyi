@@ -179,7 +179,7 @@ class SplatInfo(_message.Message):
     def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., num_gaussians: _Optional[int] = ..., sh_degree: _Optional[int] = ..., ply_sha256: _Optional[str] = ..., ply_bytes: _Optional[int] = ..., compact_bytes: _Optional[int] = ..., iterations: _Optional[int] = ..., heldout_psnr: _Optional[float] = ..., heldout_ssim: _Optional[float] = ..., heldout_perceptual: _Optional[float] = ..., backend: _Optional[str] = ...) -> None: ...
 
 class PoseEstimate(_message.Message):
-    __slots__ = ("timestamp", "episode", "role", "estimate", "truth", "loss", "confidence", "position_error_m", "yaw_error_deg", "trials", "pe_success")
+    __slots__ = ("timestamp", "episode", "role", "estimate", "truth", "loss", "confidence", "position_error_m", "yaw_error_deg", "trials", "pe_success", "ambiguous")
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     EPISODE_FIELD_NUMBER: _ClassVar[int]
     ROLE_FIELD_NUMBER: _ClassVar[int]
@@ -191,6 +191,7 @@ class PoseEstimate(_message.Message):
     YAW_ERROR_DEG_FIELD_NUMBER: _ClassVar[int]
     TRIALS_FIELD_NUMBER: _ClassVar[int]
     PE_SUCCESS_FIELD_NUMBER: _ClassVar[int]
+    AMBIGUOUS_FIELD_NUMBER: _ClassVar[int]
     timestamp: _timestamp_pb2.Timestamp
     episode: int
     role: str
@@ -202,7 +203,8 @@ class PoseEstimate(_message.Message):
     yaw_error_deg: float
     trials: int
     pe_success: bool
-    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., episode: _Optional[int] = ..., role: _Optional[str] = ..., estimate: _Optional[_Union[Pose2D, _Mapping]] = ..., truth: _Optional[_Union[Pose2D, _Mapping]] = ..., loss: _Optional[float] = ..., confidence: _Optional[float] = ..., position_error_m: _Optional[float] = ..., yaw_error_deg: _Optional[float] = ..., trials: _Optional[int] = ..., pe_success: _Optional[bool] = ...) -> None: ...
+    ambiguous: bool
+    def __init__(self, timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., episode: _Optional[int] = ..., role: _Optional[str] = ..., estimate: _Optional[_Union[Pose2D, _Mapping]] = ..., truth: _Optional[_Union[Pose2D, _Mapping]] = ..., loss: _Optional[float] = ..., confidence: _Optional[float] = ..., position_error_m: _Optional[float] = ..., yaw_error_deg: _Optional[float] = ..., trials: _Optional[int] = ..., pe_success: _Optional[bool] = ..., ambiguous: _Optional[bool] = ...) -> None: ...
 
 class Plan(_message.Message):
     __slots__ = ("timestamp", "episode", "poses", "length_m", "ok", "reason", "method")

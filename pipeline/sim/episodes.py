@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from pipeline.sim.errors import ConfigError, NoFreeSpaceError
 from pipeline.sim.occupancy import OccupancyGrid
@@ -38,6 +39,7 @@ def sample_episodes(
     max_geodesic: float = math.inf,
     min_clearance: float = 0.1,
     max_tries_per_episode: int = 200,
+    within: NDArray[np.bool_] | None = None,
 ) -> list[EpisodeSpec]:
     """Sample ``trials`` episodes uniformly over the reachable free space.
 
@@ -51,6 +53,8 @@ def sample_episodes(
         max_geodesic: maximum geodesic distance (m).
         min_clearance: extra clearance (m) beyond the robot radius for starts and goals.
         max_tries_per_episode: sampling attempts per episode before giving up.
+        within: grid-shaped mask that starts and goals must both lie in (e.g. near the image DB's cameras,
+            :meth:`OccupancyGrid.near`); None: anywhere reachable.
 
     Returns:
         The episodes, in order.
@@ -67,7 +71,7 @@ def sample_episodes(
     out: list[EpisodeSpec] = []
     for k in range(trials):
         for _ in range(max_tries_per_episode):
-            a = grid.sample_free(rng, min_clearance=min_clearance)
+            a = grid.sample_free(rng, min_clearance=min_clearance, within=within)
             field = grid.distance_field((float(a[0]), float(a[1])))
             ok = (
                 np.isfinite(field)
@@ -76,6 +80,8 @@ def sample_episodes(
                 & grid.free
                 & (grid.clearance - 0.5 * grid.resolution >= grid.robot_radius + min_clearance)
             )
+            if within is not None:
+                ok &= within
             cells = np.flatnonzero(ok.ravel())
             if len(cells) == 0:
                 continue

@@ -260,6 +260,21 @@ class OccupancyGrid:
         del xs, ys
         return gi.ravel(), gj.ravel()
 
+    def near(self, points: F64, radius: float) -> NDArray[np.bool_]:
+        """Grid-shaped mask of the cells whose centres lie within ``radius`` (m) of any of ``points`` ((K, >= 2)
+        world x, y first; K = 0: no cell)."""
+        from scipy.spatial import cKDTree
+
+        pts = np.asarray(points, dtype=np.float64)
+        H, W = self.shape
+        if pts.size == 0:
+            return np.zeros((H, W), dtype=bool)
+        pts = pts.reshape(len(pts), -1)
+        ii, jj = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+        cx, cy = self.cell_center(ii.ravel(), jj.ravel())
+        d, _ = cKDTree(pts[:, :2]).query(np.column_stack([cx, cy]), distance_upper_bound=radius)
+        return np.asarray(np.isfinite(d) & (d <= radius)).reshape(H, W)
+
     def is_free(self, x: float, y: float) -> bool:
         """Whether the robot's centre may be at (x, y)."""
         return bool(self.is_free_many(np.array([[x, y]]))[0])
@@ -444,6 +459,7 @@ class OccupancyGrid:
         n: int | None = None,
         largest_component: bool = True,
         min_clearance: float = 0.0,
+        within: NDArray[np.bool_] | None = None,
     ) -> F64:
         """Uniformly random free positions (cell chosen uniformly, jittered inside it).
 
@@ -452,6 +468,7 @@ class OccupancyGrid:
             n: number of points (None: one point, returned as shape (2,)).
             largest_component: restrict to the largest connected component.
             min_clearance: extra minimum clearance (m) beyond the robot radius.
+            within: grid-shaped mask the cells must also lie in (None: every cell).
 
         Returns:
             (2,) or (n, 2) float64 world xy.
@@ -460,6 +477,8 @@ class OccupancyGrid:
             NoFreeSpaceError: no cell satisfies the constraints.
         """
         mask = self.free & (self.clearance - 0.5 * self.resolution >= self.robot_radius + min_clearance)
+        if within is not None:
+            mask &= within
         if largest_component and self.labels.max() > 0:
             counts = np.bincount(self.labels[mask].ravel(), minlength=int(self.labels.max()) + 1)
             counts[0] = 0

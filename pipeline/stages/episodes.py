@@ -33,6 +33,12 @@ class EpisodesConfig(CameraFields):
     max_geodesic: maximum geodesic distance (m).
     robot_radius: robot radius (m).
     grid_resolution: cell size (m) of the traversability grid the episodes are sampled on.
+    near_db_m: starts and goals only where a camera of the image DB (the ``explore`` stage of the same
+        ``db_size``) stood within this many metres; 0: anywhere reachable (the default). The episodes then
+        depend on the DB. Why: with a DB of 300 frames at 0.5 s on a floor like ``large`` the robot drove 27 m,
+        most of the floor was never seen, and no map built from that DB can localise a start or goal there
+        (datasets/results/sparse-db-2026-12-24). A protocol choice for PE-SR on sparse DBs, not the paper's
+        (which does not say how it sampled its episodes).
     start_image, goal_image: image files of the start and goal views (one episode, no scene; see the module).
     """
 
@@ -42,12 +48,16 @@ class EpisodesConfig(CameraFields):
     max_geodesic: float = 1e9
     robot_radius: float = ROBOT_RADIUS
     grid_resolution: float = GRID_RESOLUTION
+    near_db_m: float = 0.0
     start_image: str = ""
     goal_image: str = ""
 
     def __post_init__(self) -> None:
         check_range("episodes", "trials", self.trials, 1, 10_000)
         check_range("episodes", "min_geodesic", self.min_geodesic, 0.0, self.max_geodesic)
+        check_range("episodes", "near_db_m", self.near_db_m, 0.0, 1000.0)
+        if self.near_db_m > 0 and self.start_image:
+            raise ConfigError("episodes: near_db_m samples simulated episodes; the user's images have no pose")
         if bool(self.start_image) != bool(self.goal_image):
             raise ConfigError("episodes: start_image and goal_image go together (set both, or neither)")
 
@@ -70,7 +80,13 @@ def _image_digests(cfg: EpisodesConfig) -> dict[str, str]:
     return out
 
 
-@stage("episodes", config=EpisodesConfig, deps=lambda cfg: {} if cfg.from_images else {"scene": Dep("scene")},
+def _deps(cfg: EpisodesConfig) -> dict[str, Dep]:
+    if cfg.from_images:
+        return {}
+    return {"scene": Dep("scene"), **({"explore": Dep("explore")} if cfg.near_db_m > 0 else {})}
+
+
+@stage("episodes", config=EpisodesConfig, deps=_deps,
        topics=TOPICS, code=("pipeline.sim",), libs=("numpy", "open3d", "pillow"), external=_image_digests,
        description="start/goal poses and images (goal images rendered at the goal pose), or the user's two images")
 def episodes_stage(ctx: StageContext, cfg: EpisodesConfig) -> None:
@@ -82,7 +98,17 @@ def episodes_stage(ctx: StageContext, cfg: EpisodesConfig) -> None:
 
     scene = load_scene(ctx.input("scene"))
     grid = scene_grid(scene, cfg.robot_radius, cfg.grid_resolution)
-    eps = sample_episodes(grid, cfg.trials, cfg.min_geodesic, cfg.seed, max_geodesic=cfg.max_geodesic)
+    within = None
+    if cfg.near_db_m > 0:
+        from pipeline.artefacts.explore import read_explore
+
+        with ctx.open_input("explore") as r:
+            db = np.asarray(read_explore(r, with_images=False).pose_gt, dtype=np.float64).reshape(-1, 3)
+        within = grid.near(db, cfg.near_db_m)
+        ctx.log(f"starts and goals within {cfg.near_db_m:g} m of the DB's {len(db)} cameras: "
+                f"{int((within & grid.free).sum()) * grid.resolution ** 2:.1f} m2 of free space")
+    eps = sample_episodes(grid, cfg.trials, cfg.min_geodesic, cfg.seed, max_geodesic=cfg.max_geodesic,
+                          within=within)
     cam = cfg.camera()
     renderer = Renderer(scene, cam)
     with ctx.writer() as w:

@@ -36,6 +36,22 @@ def test_episodes_respect_min_geodesic_and_are_seeded(medium: tuple[OccupancyGri
     assert points_in_polygon(goals, store).any()  # the seen-but-not-visited room can hold goals
 
 
+def test_episodes_within_a_region(medium: tuple[OccupancyGrid, np.ndarray]) -> None:
+    """within: starts and goals only in the mask (here: within 1.5 m of three points); None keeps the old draws."""
+    grid, _ = medium
+    anchors = np.array([[2.0, 2.0], [5.0, 2.5], [6.5, 5.0]])
+    region = grid.near(anchors, 1.5)
+    assert region.shape == grid.shape and 0 < region.sum() < region.size
+    eps = sample_episodes(grid, trials=12, min_geodesic=1.0, seed=3, within=region)
+    half_cell = grid.resolution / math.sqrt(2)
+    for e in eps:
+        for p in (e.start, e.goal):
+            assert np.min(np.hypot(*(anchors - np.array(p[:2])).T)) <= 1.5 + half_cell
+    assert sample_episodes(grid, trials=5, min_geodesic=3.0, seed=7, within=None) == \
+        sample_episodes(grid, trials=5, min_geodesic=3.0, seed=7)
+    assert not grid.near(np.zeros((0, 3)), 1.0).any()
+
+
 def test_episode_errors(medium: tuple[OccupancyGrid, np.ndarray]) -> None:
     grid, _ = medium
     with pytest.raises(ConfigError):

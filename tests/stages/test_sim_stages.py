@@ -78,6 +78,26 @@ def test_episodes_respect_min_geodesic(tmp_path: Path, capsys: pytest.CaptureFix
         assert r.counts["/episodes/goal_image"] == 3
 
 
+def test_episodes_near_the_db(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """episodes.near_db_m: every start and goal lies that close to a camera of the DB of the same db_size."""
+    from pipeline.artefacts.explore import read_explore
+
+    cache = tmp_path / "c"
+    p = ["-p", "env=tiny", "-p", "trials=4", "-p", "db_size=12", "-p", "explore.frontier.initial_spin=false",
+         "-p", "episodes.min_geodesic=0.5", "-p", "episodes.near_db_m=0.6", "-p", "width=48", "-p", "height=27"]
+    assert main(["run", "episodes", *p, "--cache", str(cache)]) == 0
+    with McapReader(Path(_show("explore", cache, *p, capsys=capsys)["artefact"])) as r:
+        db = np.asarray(read_explore(r, with_images=False).pose_gt)[:, :2]
+    with McapReader(Path(_show("episodes", cache, *p, capsys=capsys)["artefact"])) as r:
+        eps = r.read_all("/episodes", pb.Episode)
+    assert len(eps) == 4
+    for e in eps:
+        for q in (e.start, e.goal):
+            assert np.min(np.hypot(*(db - np.array([q.x, q.y])).T)) <= 0.6 + 0.05
+    assert main(["run", "episodes", "-p", "env=tiny", "-p", "episodes.near_db_m=-1", "--cache", str(cache)]) == 2
+    assert "episodes.near_db_m" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("args, expect", [
     (["-p", "env=nowhere"], "unknown env 'nowhere'"),
     (["-p", "env=/no/such/mesh.glb"], "mesh file /no/such/mesh.glb not found"),

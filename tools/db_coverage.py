@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.core.runner import Runner
     from pipeline.core.stage import load_stages
     from pipeline.errors import PipelineError
+    from pipeline.geometry import wrap_angle
     from pipeline.io.mcap_io import McapReader
 
     try:
@@ -75,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     for ep in episodes:
         for role, q in (("start", ep.start), ("goal", ep.goal)):
             d = np.hypot(db[:, 0] - q.x, db[:, 1] - q.y)
-            dyaw = np.degrees(np.abs(np.remainder(db[:, 2] - q.yaw + np.pi, 2 * np.pi) - np.pi))
+            dyaw = np.degrees(np.abs(wrap_angle(db[:, 2] - q.yaw)))
             n = int(np.sum((d <= args.radius) & (dyaw <= args.yaw)))
             covered += n > 0
             total += 1

@@ -100,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
 
     metric = EfficientNetPerceptual()
     counts = {"ok": 0, "search": 0, "map": 0}
+    out_dir = Path(args.images) if args.images else None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
     print("| episode | role | PE ok | loss at estimate | loss at truth | verdict |")
     print("|---|---|---|---|---|---|")
     for e in estimates:
@@ -108,9 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         target = resize_rgb(images[e.role][e.episode], cam.width, cam.height)
         renders = cam.render(act, np.stack([est, truth]))
         loss_est, loss_truth = metric.distance(target, renders)
-        if args.images:
-            out_dir = Path(args.images)
-            out_dir.mkdir(parents=True, exist_ok=True)
+        if out_dir is not None:
             strip = np.concatenate([target, np.asarray(renders[1]), np.asarray(renders[0])], axis=1)
             Image.fromarray(np.ascontiguousarray(strip, dtype=np.uint8)).save(out_dir / f"{e.episode}-{e.role}.png")
         verdict = "ok" if e.pe_success else ("search" if loss_truth < loss_est else "map")

@@ -62,7 +62,7 @@ class ProgressFilter:
         self.num_cells = (num_nodes - 1) * cells_per_node + 1
         self.node_of_cell = np.minimum((np.arange(self.num_cells) + cells_per_node // 2) // cells_per_node,
                                        num_nodes - 1)
-        self.belief = np.zeros(self.num_cells)
+        self.belief: NDArray[np.float64]
         self.reset(start_node)
 
     def reset(self, node: int | None = None) -> None:
@@ -87,13 +87,14 @@ class ProgressFilter:
             moved_nodes: distance driven since the last update, in nodes.
             var_per_node: progress variance per node driven (nodes^2).
         """
-        mu = max(0.0, float(moved_nodes)) * self.m  # cells
+        moved = max(0.0, float(moved_nodes))
+        mu = moved * self.m  # cells
         if mu <= 0.0:
             return
         k = int(math.floor(mu))
         f = mu - k
         b = (1.0 - f) * self._shift(self.belief, k) + f * self._shift(self.belief, k + 1)
-        sigma = math.sqrt(max(0.0, var_per_node) * max(0.0, float(moved_nodes))) * self.m  # cells
+        sigma = math.sqrt(max(0.0, var_per_node) * moved) * self.m  # cells
         if sigma > 0.3:
             half = int(math.ceil(4.0 * sigma))
             o = np.arange(-half, half + 1, dtype=np.float64)

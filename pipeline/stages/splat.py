@@ -36,6 +36,32 @@ BACKENDS = ("auto", "cpu", "torch", "gsplat")
 
 
 @dataclass(frozen=True)
+class CapacityConfig:
+    """The Gaussian budget from the mapped area (the rule: :mod:`pipeline.splat.capacity`).
+
+    Args:
+    per_m2: Gaussians per m² of mapped area (floor cells holding SfM points); 0 switches the rule off and
+        the budget is ``train.cap_max``.
+    min_cap: the smallest budget the rule gives (a tiny floor still gets a usable map).
+    cell_m: side of the floor grid's cells (m).
+    min_points: SfM points a cell needs to count as mapped (one stray point does not map a cell).
+
+    ``train.cap_max`` stays the ceiling: the budget is ``min(max(per_m2 * area, min_cap), train.cap_max)``.
+    """
+
+    per_m2: float = 0.0
+    min_cap: int = 5_000
+    cell_m: float = 0.5
+    min_points: int = 3
+
+    def __post_init__(self) -> None:
+        check_range("splat", "capacity.per_m2", self.per_m2, 0.0, 1e6)
+        check_range("splat", "capacity.min_cap", self.min_cap, 100, 10_000_000)
+        check_range("splat", "capacity.cell_m", self.cell_m, 0.05, 10.0)
+        check_range("splat", "capacity.min_points", self.min_points, 1, 1_000_000)
+
+
+@dataclass(frozen=True)
 class SplatStageConfig:
     """Args:
     train_scale: images are resized by this factor for training (and the intrinsics with them).
@@ -45,6 +71,9 @@ class SplatStageConfig:
         ``holdout_every``... Set by the stage: ``seed`` (from ``seed``) and, from ``iterations``, the SH
         schedule and the refinement window (``sh_degree_interval``, ``refine_start_iter``,
         ``refine_stop_iter``).
+    capacity: the Gaussian budget from the mapped area (:class:`pipeline.splat.capacity.CapacityConfig`):
+        ``per_m2`` Gaussians per m² of floor the SfM points cover, at least ``min_cap``, at most
+        ``train.cap_max``; ``per_m2 = 0`` trains ``train.cap_max`` Gaussians whatever the floor.
     seed: RNG seed.
     """
 
@@ -52,6 +81,7 @@ class SplatStageConfig:
     train: TrainConfig = field(
         default_factory=_train,
         metadata={FIXED: ("seed", "sh_degree_interval", "refine_start_iter", "refine_stop_iter")})
+    capacity: CapacityConfig = field(default_factory=CapacityConfig)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -63,10 +93,12 @@ class SplatStageConfig:
         if t.backend not in BACKENDS:
             raise ConfigError(f"splat.train.backend: {t.backend!r} is not one of {', '.join(BACKENDS)}")
 
-    def train_config(self) -> TrainConfig:
-        """The training config the stage runs: ``train`` with the seed and the schedule set from ``iterations``."""
+    def train_config(self, cap_max: int | None = None) -> TrainConfig:
+        """The training config the stage runs: ``train`` with the seed, the schedule set from ``iterations`` and
+        the budget ``cap_max`` (default ``train.cap_max``; the stage passes the capacity rule's)."""
         t = self.train
-        return dataclasses.replace(t, seed=self.seed, sh_degree_interval=max(1, t.iterations // (t.sh_degree + 2)),
+        return dataclasses.replace(t, seed=self.seed, cap_max=t.cap_max if cap_max is None else int(cap_max),
+                                   sh_degree_interval=max(1, t.iterations // (t.sh_degree + 2)),
                                    refine_start_iter=min(500, t.iterations // 4),
                                    refine_stop_iter=int(t.iterations * 0.8))
 
@@ -94,6 +126,7 @@ def _perceptual_fn() -> Any:
 def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
     import torch
 
+    from pipeline.splat.capacity import budget, mapped_area_m2
     from pipeline.splat.ply import storage_report, write_compact, write_ply
     from pipeline.splat.train import train
 
@@ -117,7 +150,9 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
     K[1] *= H / sf.height
     viewmats = np.linalg.inv(T_metric).astype(np.float32)
     Ks = np.repeat(K[None].astype(np.float32), len(sel), axis=0)
-    tcfg = cfg.train_config()
+    area = mapped_area_m2(xyz, cfg.capacity.cell_m, cfg.capacity.min_points)
+    c = cfg.capacity
+    tcfg = cfg.train_config(budget(area, c.per_m2, c.min_cap, cfg.train.cap_max))
     with ctx.progress(tcfg.iterations, "splat training") as advance:
         res = train(images, viewmats, Ks, xyz.astype(np.float32), sf.rgb, tcfg,
                     on_step=lambda *a, **k: advance(), perceptual=_perceptual_fn())
@@ -142,8 +177,11 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
     with ctx.writer() as w:
         write_splat(w, ply, gsc, info, K, W, H, list(zip(times, T_metric, strict=True)), curve, eval_curve, heldout,
                     {"train_config": dataclasses.asdict(tcfg),
+                     "capacity": {"mapped_area_m2": area, "cap_max": tcfg.cap_max,
+                                  "rule": dataclasses.asdict(cfg.capacity)},
                      "heldout": {k: v for k, v in res.eval.items() if isinstance(v, (int, float, str))}})
-    ctx.log(f"{res.model.num_gaussians} Gaussians, held-out PSNR {info.heldout_psnr:.2f} dB SSIM "
-            f"{info.heldout_ssim:.3f} perceptual {res.eval.get('perceptual', float('nan')):.3f}, "
+    ctx.log(f"{res.model.num_gaussians} Gaussians (budget {tcfg.cap_max}, {area:.0f} m2 mapped), held-out PSNR "
+            f"{info.heldout_psnr:.2f} dB SSIM {info.heldout_ssim:.3f} "
+            f"perceptual {res.eval.get('perceptual', float('nan')):.3f}, "
             f"{res.elapsed_s:.0f} s, PLY {rep.ply_bytes / 1e6:.1f} MB")
 

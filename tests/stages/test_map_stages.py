@@ -61,6 +61,28 @@ def test_splat_trains_and_writes_a_standard_ply(cache: Path, capsys: pytest.Capt
     assert b"f_dc_0" in head and b"rot_3" in head and b"scale_2" in head and b"opacity" in head
 
 
+def test_splat_budget_follows_the_mapped_area(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+    import math
+
+    from pipeline.splat.capacity import mapped_area_m2
+    from pipeline.splat.ply import read_ply
+
+    with McapReader(_artefact("sfm", cache, P, capsys)) as r:
+        sf = read_sfm(r)
+    area = mapped_area_m2((sf.sim3[:3, :3] @ sf.xyz.T).T + sf.sim3[:3, 3], 0.5, 3)
+    assert 5 < area < 60, area  # the tiny env's room, walls included, in metres
+    args = [*P, "-p", "splat.train.iterations=30", "-p", "splat.train.eval_every=1000",
+            "-p", "splat.capacity.per_m2=20", "-p", "splat.capacity.min_cap=100"]
+    assert main(["run", "splat", *args, "--cache", str(cache)]) == 0
+    with McapReader(_artefact("splat", cache, args, capsys)) as r:
+        meta = {k: json.loads(v) for k, v in r.metadata()["gsplatvnm.splat"].items() if k != "frame"}
+        n = read_ply(r.sidecar("splat.ply")).num_gaussians
+    assert meta["capacity"]["mapped_area_m2"] == pytest.approx(area)
+    assert meta["capacity"]["cap_max"] == meta["train_config"]["cap_max"] == math.ceil(20 * area)
+    assert n == min(math.ceil(20 * area), len(sf.xyz))  # 30 steps: no growth, the SfM points cut to the budget
+
+
 def test_sfm_failure_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # Five frames cannot make a COLMAP model (the mapper needs 10 registered images).
     rc = main(["run", "sfm", "-p", "env=tiny", "-p", "db_size=5", "-p", "width=96", "-p", "height=54",

@@ -26,10 +26,11 @@ _WALL_CLOCK = ("elapsed_s",)  # curve keys that are wall-clock timings (kept out
 
 def _train() -> TrainConfig:
     # The library's defaults are gsplat's GPU schedule (3000 steps, SH degree 3); the stage's are the CPU budget:
-    # 2000 steps, SH degree 1, a faster MCMC growth to reach the cap within them, held-out views every 500.
+    # 3000 steps, SH degree 1, a faster MCMC growth to reach the budget within them, held-out views every 500.
+    # cap_max is the ceiling of the capacity rule (CapacityConfig), not the budget itself.
     from pipeline.splat.train import TrainConfig
 
-    return TrainConfig(iterations=2000, sh_degree=1, mcmc_grow_factor=1.3, eval_every=500)
+    return TrainConfig(iterations=3000, sh_degree=1, cap_max=200_000, mcmc_grow_factor=1.3, eval_every=500)
 
 
 BACKENDS = ("auto", "cpu", "torch", "gsplat")
@@ -47,9 +48,12 @@ class CapacityConfig:
     min_points: SfM points a cell needs to count as mapped (one stray point does not map a cell).
 
     ``train.cap_max`` stays the ceiling: the budget is ``min(max(per_m2 * area, min_cap), train.cap_max)``.
+    1000 per m² with 3000 iterations was chosen on val-wide-0/300 (108 m² mapped of a 211 m² floor): 107,750
+    Gaussians, 28.67 dB held out, where 750 per m² gave 28.20 dB and at 2000 iterations 27.57 dB, and the old
+    fixed 20,000 gave 26.43 dB (datasets/results/capacity-2026-12-24).
     """
 
-    per_m2: float = 0.0
+    per_m2: float = 1000.0
     min_cap: int = 5_000
     cell_m: float = 0.5
     min_points: int = 3

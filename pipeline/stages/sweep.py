@@ -197,6 +197,9 @@ class DemoConfig(SweepConfig):
 
     Args:
         iterations: splat training steps.
+        gaussians: the splat's fixed Gaussian budget (the capacity rule off: ``splat.capacity.per_m2=0``), the
+            default of 20,000 being the budget every map had before the rule, so a cold demo stays within
+            minutes; 0 = the capacity rule as in a sweep.
         pairing: SfM pairing.
     """
 
@@ -205,14 +208,22 @@ class DemoConfig(SweepConfig):
     trials: int = 4
     max_steps: int = 500
     iterations: int = 1500
+    gaussians: int = 20_000
     pairing: str = "sequential+odometry"
 
 
-@stage("demo", config=DemoConfig,
-       deps=lambda cfg: cells(cfg, {"splat.train.iterations": str(cfg.iterations), "sfm.colmap.pairing": cfg.pairing}),
+def _demo_params(cfg: DemoConfig) -> dict[str, str]:
+    p = {"splat.train.iterations": str(cfg.iterations), "sfm.colmap.pairing": cfg.pairing}
+    if cfg.gaussians > 0:
+        p |= {"splat.capacity.per_m2": "0", "splat.train.cap_max": str(cfg.gaussians)}
+    return p
+
+
+@stage("demo", config=DemoConfig, deps=lambda cfg: cells(cfg, _demo_params(cfg)),
        topics=SWEEP_TOPICS, code=("pipeline.report",), libs=("polars", "matplotlib"),
        description="end-to-end demo on the small env: every method, a few trials, the report")
 def demo_stage(ctx: StageContext, cfg: DemoConfig) -> None:
     _write(ctx, cfg, _collect(ctx), "GSplatVNM demo (small env)",
            f"{cfg.trials} trials per method, DB {cfg.db_sizes[0]}, max {cfg.max_steps} steps, "
-           f"{cfg.iterations} splat iterations.")
+           f"{cfg.iterations} splat iterations, "
+           + (f"{cfg.gaussians} Gaussians." if cfg.gaussians > 0 else "Gaussians by the capacity rule."))

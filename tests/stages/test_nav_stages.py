@@ -379,3 +379,23 @@ def test_localize_diagnose_and_db_coverage_tools(cache: Path, tmp_path: Path,
     assert "4 of 4 queries covered" in capsys.readouterr().out, "every DB camera is near enough"
     assert cov.main([*args, "--radius", "0.0001", "--yaw", "0.01"]) == 0
     assert "0 of 4 queries covered" in capsys.readouterr().out
+
+
+def test_map_cells_tool_tabulates_the_cached_maps(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """tools/map_cells.py: one row per localisation of each cached splat, read from the artefacts."""
+    from tests.conftest import load_tool
+
+    cells = load_tool("map_cells")
+    assert cells.main(["--cache", str(cache)]) == 0
+    table = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| tiny |")]
+    assert len(table) == 1, table  # one splat, localised once (the oracle's targets need no localisation)
+    cols = [c.strip() for c in table[0].strip("|").split("|")]
+    with McapReader(_artefact("splat", cache, P, capsys)) as r:
+        info = r.first("/splat/info", pb.SplatInfo)
+    with McapReader(_artefact("localize", cache, P, capsys)) as r:
+        est = r.read_all("/localize/estimates", pb.PoseEstimate)
+    assert cols[1] == "40" and int(cols[4]) == info.num_gaussians
+    assert int(cols[3]) == 6000  # the rule's 1000 per m² over the room, capped at the test's cap_max
+    assert float(cols[2]) > 5  # the tiny room's mapped floor, m²
+    assert cols[12] == "4" and int(cols[13]) == sum(e.pe_success for e in est)
+    assert cells.main(["--cache", str(cache), "--env", "nowhere"]) == 2

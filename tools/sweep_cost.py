@@ -10,6 +10,11 @@ seconds per episode by method), then prices each stage the sweep would still run
 list) and prints a table in worker-hours with the wall time for each worker count. Unit costs are those of the
 machine and load the timings came from (two stages sharing two cores here). Stages with no measurement of their
 kind are listed as unpriced.
+
+A splat's cost grows with its Gaussians, and under the capacity rule (``splat.capacity.per_m2``) its budget is
+known only once its SfM points are: a splat is priced at the measured seconds per step and Gaussian times its
+iterations and the budget its rule gives for the mapped area of the cached splat of the same env whose DB size
+is nearest (the mapped floor grows with the DB), or the ceiling ``train.cap_max`` when the env has none.
 """
 
 from __future__ import annotations
@@ -50,11 +55,36 @@ def _field(ms: Mapping[str, dict[str, Any]], m: dict[str, Any], name: str) -> An
     return None
 
 
-def unit_costs(ms: Mapping[str, dict[str, Any]]) -> dict[str, Any]:
-    """Measured unit costs: ``sfm[(mapper)] = [(db_size, s)]``, and mean seconds per step/query/episode."""
+def splat_maps(cache: Cache) -> dict[str, tuple[str, int, int, float]]:
+    """``{key: (env, db_size, gaussians, mapped area m² or nan)}`` of the cache's splat artefacts."""
+    import json
+
+    from pipeline.io.schemas import pb
+
+    ms = _manifests(cache)
+    out: dict[str, tuple[str, int, int, float]] = {}
+    for art in cache.iter_artefacts():
+        if art.stage != "splat":
+            continue
+        try:
+            with art.open() as r:
+                n = int(r.first("/splat/info", pb.SplatInfo).num_gaussians)
+                cap = json.loads(r.metadata().get("gsplatvnm.splat", {}).get("capacity", "{}"))
+        except Exception:  # noqa: BLE001  (an unreadable artefact is left out of the prices, not fatal)
+            continue
+        m = ms[art.key]
+        out[art.key] = (str(_field(ms, m, "env")), int(_field(ms, m, "db_size")), n,
+                        float(cap.get("mapped_area_m2", float("nan"))))
+    return out
+
+
+def unit_costs(ms: Mapping[str, dict[str, Any]], gaussians: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """Measured unit costs: ``sfm[(mapper)] = [(db_size, s)]``, and mean seconds per step/query/episode
+    (``splat step`` per training step; ``splat Gaussian-step`` per step and Gaussian, for the splats whose
+    Gaussians ``gaussians`` gives by key)."""
     sfm: dict[str, list[tuple[int, float]]] = defaultdict(list)
     per: dict[str, list[float]] = defaultdict(list)
-    for m in ms.values():
+    for key, m in ms.items():
         s, stage = float(m["timings"]["seconds"]), m["stage"]
         if stage == "sfm":
             mapper = _field(ms, m, "colmap.mapper") or _field(ms, m, "mapper")  # or a manifest before #19
@@ -62,11 +92,26 @@ def unit_costs(ms: Mapping[str, dict[str, Any]]) -> dict[str, Any]:
         elif stage == "splat":
             iterations = _field(ms, m, "train.iterations") or _field(ms, m, "iterations")  # or a manifest before #19
             per["splat step"].append(s / int(iterations))
+            if gaussians and gaussians.get(key):
+                per["splat Gaussian-step"].append(s / int(iterations) / gaussians[key])
         elif stage == "localize":
             per["localize query"].append(s / (2 * int(_field(ms, m, "trials"))))
         elif stage in ("targets", "rollout"):
             per[f"{stage} episode {_field(ms, m, 'method')}"].append(s / int(_field(ms, m, "trials")))
     return {"sfm": dict(sfm), **{k: sum(v) / len(v) for k, v in per.items()}}
+
+
+def splat_budget(node: Any, maps: Mapping[str, tuple[str, int, int, float]]) -> int:
+    """The Gaussian budget a splat node will train: its capacity rule over the mapped area of the cached splat of
+    the same env with the nearest DB size, or its ceiling ``train.cap_max`` (rule off, or no such splat)."""
+    from pipeline.splat.capacity import budget
+
+    cfg = node.config
+    env, db = str(_node_field(node, "env")), int(_node_field(node, "db_size"))
+    areas = [(abs(d - db), a) for e, d, _, a in maps.values() if e == env and a == a]
+    if cfg.capacity.per_m2 <= 0 or not areas:
+        return int(cfg.train.cap_max)
+    return budget(min(areas)[1], cfg.capacity.per_m2, cfg.capacity.min_cap, cfg.train.cap_max)
 
 
 def sfm_seconds(points: list[tuple[int, float]], n: int) -> float:
@@ -101,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cache = Cache(a.cache)
     ms = _manifests(cache)
-    units = unit_costs(ms)
+    maps = splat_maps(cache)
+    units = unit_costs(ms, {k: v[2] for k, v in maps.items()})
     totals: dict[str, float] = defaultdict(float)
     counts: dict[str, int] = defaultdict(int)
     unpriced: dict[str, int] = defaultdict(int)
@@ -119,7 +165,10 @@ def main(argv: list[str] | None = None) -> int:
             if pts:
                 seconds = sfm_seconds(pts, int(_node_field(node, "db_size")))
         elif stage == "splat":
-            seconds = units["splat step"] * cfg.train.iterations if "splat step" in units else None
+            if "splat Gaussian-step" in units:
+                seconds = units["splat Gaussian-step"] * cfg.train.iterations * splat_budget(node, maps)
+            elif "splat step" in units:
+                seconds = units["splat step"] * cfg.train.iterations
         elif stage == "localize":
             seconds = units["localize query"] * 2 * trials if "localize query" in units else None
         elif stage in ("targets", "rollout"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +64,6 @@ def test_splat_trains_and_writes_a_standard_ply(cache: Path, capsys: pytest.Capt
 
 def test_splat_budget_follows_the_mapped_area(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import json
-    import math
 
     from pipeline.splat.capacity import mapped_area_m2
     from pipeline.splat.ply import read_ply
@@ -81,6 +81,30 @@ def test_splat_budget_follows_the_mapped_area(cache: Path, capsys: pytest.Captur
     assert meta["capacity"]["mapped_area_m2"] == pytest.approx(area)
     assert meta["capacity"]["cap_max"] == meta["train_config"]["cap_max"] == math.ceil(20 * area)
     assert n == min(math.ceil(20 * area), len(sf.xyz))  # 30 steps: no growth, the SfM points cut to the budget
+
+
+def test_sweep_cost_prices_a_splat_by_its_budget(cache: Path) -> None:
+    """tools/sweep_cost.py prices a splat per step and Gaussian, with the budget its capacity rule gives over the
+    mapped area of the env's cached splat nearest in DB size (the ceiling when the env has none)."""
+    from pipeline.core.cache import Cache
+    from pipeline.core.graph import resolve
+    from pipeline.core.stage import load_stages
+    from tests.conftest import load_tool
+
+    cost = load_tool("sweep_cost")
+    args = [*P, "-p", "splat.train.iterations=30", "-p", "splat.train.eval_every=1000",
+            "-p", "splat.capacity.per_m2=20", "-p", "splat.capacity.min_cap=100"]
+    assert main(["run", "splat", *args, "--cache", str(cache)]) == 0
+    maps = cost.splat_maps(Cache(cache))
+    assert {(e, d) for e, d, _, _ in maps.values()} == {("tiny", 40)} and len(maps) >= 2
+    area = next(a for _, _, _, a in maps.values())
+    load_stages()
+    node = resolve("splat", {"env": "tiny", "db_size": "80", "splat.capacity.per_m2": "1000",
+                             "splat.train.cap_max": "100000"})
+    assert cost.splat_budget(node, maps) == math.ceil(1000 * area)  # DB 40 is the nearest cached one
+    assert cost.splat_budget(resolve("splat", {"env": "small", "splat.train.cap_max": "7000"}), maps) == 7000
+    units = cost.unit_costs(cost._manifests(Cache(cache)), {k: v[2] for k, v in maps.items()})
+    assert units["splat Gaussian-step"] > 0 and units["splat step"] > units["splat Gaussian-step"] * 100
 
 
 def test_sfm_failure_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

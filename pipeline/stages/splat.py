@@ -131,6 +131,7 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
     import torch
 
     from pipeline.splat.capacity import budget, mapped_area_m2
+    from pipeline.splat.model import drop_invisible
     from pipeline.splat.ply import storage_report, write_compact, write_ply
     from pipeline.splat.train import train
 
@@ -161,12 +162,13 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
         res = train(images, viewmats, Ks, xyz.astype(np.float32), sf.rgb, tcfg,
                     on_step=lambda *a, **k: advance(), perceptual=_perceptual_fn())
     ply = ctx.path(PLY)
-    write_ply(res.model, ply)
+    model, invisible = drop_invisible(res.model)  # opacity < 1/255: in no render, so not in the PLY either
+    write_ply(model, ply)
     gsc = ctx.path(COMPACT)
-    write_compact(res.model, gsc)
-    rep = storage_report(res.model)
+    write_compact(model, gsc)
+    rep = storage_report(model)
     info = pb.SplatInfo(
-        timestamp=timestamp(0), num_gaussians=res.model.num_gaussians, sh_degree=res.model.sh_degree,
+        timestamp=timestamp(0), num_gaussians=model.num_gaussians, sh_degree=model.sh_degree,
         ply_bytes=rep.ply_bytes, compact_bytes=rep.compact_bytes,
         iterations=tcfg.iterations, heldout_psnr=float(res.eval.get("psnr", float("nan"))),
         heldout_ssim=float(res.eval.get("ssim", float("nan"))), backend=tcfg.backend,
@@ -181,10 +183,11 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
     with ctx.writer() as w:
         write_splat(w, ply, gsc, info, K, W, H, list(zip(times, T_metric, strict=True)), curve, eval_curve, heldout,
                     {"train_config": dataclasses.asdict(tcfg),
-                     "capacity": {"mapped_area_m2": area, "cap_max": tcfg.cap_max,
+                     "capacity": {"mapped_area_m2": area, "cap_max": tcfg.cap_max, "invisible_dropped": invisible,
                                   "rule": dataclasses.asdict(cfg.capacity)},
                      "heldout": {k: v for k, v in res.eval.items() if isinstance(v, (int, float, str))}})
-    ctx.log(f"{res.model.num_gaussians} Gaussians (budget {tcfg.cap_max}, {area:.0f} m2 mapped), held-out PSNR "
+    ctx.log(f"{model.num_gaussians} Gaussians (budget {tcfg.cap_max}, {area:.0f} m2 mapped, {invisible} invisible "
+            f"dropped), held-out PSNR "
             f"{info.heldout_psnr:.2f} dB SSIM {info.heldout_ssim:.3f} "
             f"perceptual {res.eval.get('perceptual', float('nan')):.3f}, "
             f"{res.elapsed_s:.0f} s, PLY {rep.ply_bytes / 1e6:.1f} MB")

@@ -147,3 +147,29 @@ def test_bad_inputs_and_config(scene) -> None:
         small_cfg(mcmc_grow_factor=0.9)
     res = train(images[:2], viewmats[:2], Ks[:2], xyz, rgb, small_cfg(iterations=2, holdout_every=0))
     assert res.eval == {} and res.renders.shape == (0, H, W, 3) and len(res.curve) == 2
+
+
+@pytest.mark.parametrize("backend", ["cpu", "torch"])
+def test_dropping_invisible_gaussians_leaves_every_render_as_it_was(backend: str) -> None:
+    """Gaussians with opacity under the rasterizers' alpha threshold (1/255) are in no pixel: dropping them
+    changes no render, bit for bit, and a model without such Gaussians is returned as it is."""
+    from pipeline.splat.model import drop_invisible
+
+    n = 400
+    g = torch.Generator().manual_seed(3)
+    opacity = 0.05 + 0.95 * torch.rand(n, generator=g)
+    opacity[::3] = torch.rand(len(opacity[::3]), generator=g) / 255 * 0.99  # a third just under the threshold
+    model = GaussianModel(
+        means=torch.rand(n, 3, generator=g) * 2 - 1, log_scales=torch.log(0.05 + 0.1 * torch.rand(n, 3, generator=g)),
+        quats=torch.randn(n, 4, generator=g), opacity_logits=torch.logit(opacity.clamp(1e-6, 1 - 1e-6)),
+        sh0=rgb_to_sh0(torch.rand(n, 3, generator=g))[:, None], shN=torch.zeros(n, 3, 3))
+    kept, dropped = drop_invisible(model)
+    assert dropped == len(opacity[::3]) and kept.num_gaussians == n - dropped
+    K = intrinsics_from_fov(W, H, 60.0).astype(np.float32)
+    views = np.stack([np.linalg.inv(look_at([3.0 * math.cos(a), 3.0 * math.sin(a), 0.8], [0, 0, 0]))
+                      for a in np.linspace(0, 2 * math.pi, 6, endpoint=False)]).astype(np.float32)
+    before, _ = render(model, views, np.repeat(K[None], 6, axis=0), W, H, backend=backend)
+    after, _ = render(kept, views, np.repeat(K[None], 6, axis=0), W, H, backend=backend)
+    assert before.abs().sum() > 0 and torch.equal(before, after)
+    again, none = drop_invisible(kept)
+    assert none == 0 and again is kept

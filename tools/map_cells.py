@@ -16,7 +16,6 @@ Nothing is computed: it reads the artefacts and their manifests.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -45,6 +44,7 @@ def _upstream(ms: dict[str, dict[str, Any]], key: str, stage: str) -> str | None
 
 def rows(cache_dir: Path, envs: list[str] | None = None) -> list[str]:
     """The table's rows (without the header), sorted by env, DB size and Gaussians."""
+    from pipeline.artefacts.splat import read_info, read_metadata
     from pipeline.core.cache import Cache
     from pipeline.io.schemas import pb
 
@@ -52,6 +52,7 @@ def rows(cache_dir: Path, envs: list[str] | None = None) -> list[str]:
     arts = {a.key: a for a in cache.iter_artefacts() if a.stage != "?"}
     ms = {k: dict(a.manifest) for k, a in arts.items()}
     out: list[tuple[tuple[Any, ...], str]] = []
+    db_bytes_of: dict[str, int] = {}  # explore key -> bytes of its DB images (maps of one DB read them once)
     for key, art in arts.items():
         if art.stage != "splat":
             continue
@@ -61,16 +62,15 @@ def rows(cache_dir: Path, envs: list[str] | None = None) -> list[str]:
             continue
         db = int(ms[ex]["components"]["config"]["db_size"]) if ex else 0
         with art.open() as r:
-            info = r.first("/splat/info", pb.SplatInfo)
-            meta = {k: json.loads(v) for k, v in r.metadata().get("gsplatvnm.splat", {}).items() if k != "frame"}
+            info, meta = read_info(r), read_metadata(r)
         heldout = meta.get("heldout", {})
         cap = meta.get("capacity", {})
         area = f"{cap['mapped_area_m2']:.0f}" if "mapped_area_m2" in cap else "-"
         budget = str(cap.get("cap_max", meta.get("train_config", {}).get("cap_max", "-")))
-        db_bytes = 0
-        if ex:
+        if ex and ex not in db_bytes_of:
             with arts[ex].open() as r:
-                db_bytes = sum(len(m.data) for _, m in r.messages("/camera/image"))
+                db_bytes_of[ex] = sum(len(m.data) for _, m in r.messages("/camera/image"))
+        db_bytes = db_bytes_of.get(ex, 0) if ex else 0
         base = (f"| {env} | {db} | {area} | {budget} | {info.num_gaussians} | {info.iterations} | "
                 f"{info.heldout_psnr:.2f} | {info.heldout_ssim:.3f} | {float(heldout.get('perceptual', 'nan')):.3f} | "
                 f"{info.ply_bytes / 1e6:.1f} | {db_bytes / 1e6:.1f} | "

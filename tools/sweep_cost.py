@@ -55,21 +55,19 @@ def _field(ms: Mapping[str, dict[str, Any]], m: dict[str, Any], name: str) -> An
     return None
 
 
-def splat_maps(cache: Cache) -> dict[str, tuple[str, int, int, float]]:
-    """``{key: (env, db_size, gaussians, mapped area m² or nan)}`` of the cache's splat artefacts."""
-    import json
+def splat_maps(cache: Cache, ms: Mapping[str, dict[str, Any]]) -> dict[str, tuple[str, int, int, float]]:
+    """``{key: (env, db_size, gaussians, mapped area m² or nan)}`` of the cache's splat artefacts (``ms``: its
+    manifests, :func:`_manifests`)."""
+    from pipeline.artefacts.splat import read_info, read_metadata
 
-    from pipeline.io.schemas import pb
-
-    ms = _manifests(cache)
     out: dict[str, tuple[str, int, int, float]] = {}
     for art in cache.iter_artefacts():
         if art.stage != "splat":
             continue
         try:
             with art.open() as r:
-                n = int(r.first("/splat/info", pb.SplatInfo).num_gaussians)
-                cap = json.loads(r.metadata().get("gsplatvnm.splat", {}).get("capacity", "{}"))
+                n = int(read_info(r).num_gaussians)
+                cap = read_metadata(r).get("capacity", {})
         except Exception:  # noqa: BLE001  (an unreadable artefact is left out of the prices, not fatal)
             continue
         m = ms[art.key]
@@ -146,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cache = Cache(a.cache)
     ms = _manifests(cache)
-    maps = splat_maps(cache)
+    maps = splat_maps(cache, ms)
     units = unit_costs(ms, {k: v[2] for k, v in maps.items()})
     totals: dict[str, float] = defaultdict(float)
     counts: dict[str, int] = defaultdict(int)

@@ -76,6 +76,12 @@ def load_splat(reader: McapReader) -> Any:
     return read_ply(reader.sidecar(PLY))
 
 
+def read_metadata(reader: McapReader) -> dict[str, Any]:
+    """The decoded ``gsplatvnm.splat`` record: ``frame``, ``train_config``, ``capacity`` (mapped area, budget,
+    invisible Gaussians dropped, the rule) and ``heldout`` metrics."""
+    return reader.decoded_metadata(METADATA)
+
+
 def read_info(reader: McapReader) -> pb.SplatInfo:
     """The SplatInfo summary (Gaussians, PLY bytes, held-out PSNR/SSIM)."""
     return reader.first("/splat/info", pb.SplatInfo)

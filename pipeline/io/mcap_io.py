@@ -282,7 +282,12 @@ class McapReader:
 
     def artefact_info(self) -> dict[str, Any]:
         """The decoded ``gsplatvnm.artefact`` record (JSON values decoded)."""
-        raw = self.metadata().get(ARTEFACT_METADATA, {})
+        return self.decoded_metadata(ARTEFACT_METADATA)
+
+    def decoded_metadata(self, name: str) -> dict[str, Any]:
+        """The metadata record ``name`` with its JSON-encoded values decoded (plain strings stay strings; ``{}``
+        when the record is absent)."""
+        raw = self.metadata().get(name, {})
         out: dict[str, Any] = {}
         for k, v in raw.items():
             try:

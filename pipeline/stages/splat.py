@@ -75,7 +75,8 @@ class SplatStageConfig:
         ``holdout_every``... Set by the stage: ``seed`` (from ``seed``) and, from ``iterations``, the SH
         schedule and the refinement window (``sh_degree_interval``, ``refine_start_iter``,
         ``refine_stop_iter``).
-    capacity: the Gaussian budget from the mapped area (:class:`pipeline.splat.capacity.CapacityConfig`):
+    capacity: the Gaussian budget from the mapped area (:class:`CapacityConfig`, the rule in
+        :mod:`pipeline.splat.capacity`):
         ``per_m2`` Gaussians per m² of floor the SfM points cover, at least ``min_cap``, at most
         ``train.cap_max``; ``per_m2 = 0`` trains ``train.cap_max`` Gaussians whatever the floor.
     seed: RNG seed.
@@ -155,8 +156,8 @@ def splat_stage(ctx: StageContext, cfg: SplatStageConfig) -> None:
     K[1] *= H / sf.height
     viewmats = np.linalg.inv(T_metric).astype(np.float32)
     Ks = np.repeat(K[None].astype(np.float32), len(sel), axis=0)
-    area = mapped_area_m2(xyz, cfg.capacity.cell_m, cfg.capacity.min_points)
     c = cfg.capacity
+    area = mapped_area_m2(xyz, c.cell_m, c.min_points)
     tcfg = cfg.train_config(budget(area, c.per_m2, c.min_cap, cfg.train.cap_max))
     with ctx.progress(tcfg.iterations, "splat training") as advance:
         res = train(images, viewmats, Ks, xyz.astype(np.float32), sf.rgb, tcfg,

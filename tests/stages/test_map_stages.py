@@ -63,8 +63,7 @@ def test_splat_trains_and_writes_a_standard_ply(cache: Path, capsys: pytest.Capt
 
 
 def test_splat_budget_follows_the_mapped_area(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    import json
-
+    from pipeline.artefacts.splat import read_metadata
     from pipeline.splat.capacity import mapped_area_m2
     from pipeline.splat.ply import read_ply
 
@@ -76,7 +75,7 @@ def test_splat_budget_follows_the_mapped_area(cache: Path, capsys: pytest.Captur
             "-p", "splat.capacity.per_m2=20", "-p", "splat.capacity.min_cap=100"]
     assert main(["run", "splat", *args, "--cache", str(cache)]) == 0
     with McapReader(_artefact("splat", cache, args, capsys)) as r:
-        meta = {k: json.loads(v) for k, v in r.metadata()["gsplatvnm.splat"].items() if k != "frame"}
+        meta = read_metadata(r)
         n = read_ply(r.sidecar("splat.ply")).num_gaussians
     assert meta["capacity"]["mapped_area_m2"] == pytest.approx(area)
     assert meta["capacity"]["cap_max"] == meta["train_config"]["cap_max"] == math.ceil(20 * area)
@@ -95,7 +94,8 @@ def test_sweep_cost_prices_a_splat_by_its_budget(cache: Path) -> None:
     args = [*P, "-p", "splat.train.iterations=30", "-p", "splat.train.eval_every=1000",
             "-p", "splat.capacity.per_m2=20", "-p", "splat.capacity.min_cap=100"]
     assert main(["run", "splat", *args, "--cache", str(cache)]) == 0
-    maps = cost.splat_maps(Cache(cache))
+    manifests = cost._manifests(Cache(cache))
+    maps = cost.splat_maps(Cache(cache), manifests)
     assert {(e, d) for e, d, _, _ in maps.values()} == {("tiny", 40)} and len(maps) >= 2
     area = next(a for _, _, _, a in maps.values())
     load_stages()
@@ -103,7 +103,7 @@ def test_sweep_cost_prices_a_splat_by_its_budget(cache: Path) -> None:
                              "splat.train.cap_max": "100000"})
     assert cost.splat_budget(node, maps) == math.ceil(1000 * area)  # DB 40 is the nearest cached one
     assert cost.splat_budget(resolve("splat", {"env": "small", "splat.train.cap_max": "7000"}), maps) == 7000
-    units = cost.unit_costs(cost._manifests(Cache(cache)), {k: v[2] for k, v in maps.items()})
+    units = cost.unit_costs(manifests, {k: v[2] for k, v in maps.items()})
     assert units["splat Gaussian-step"] > 0 and units["splat step"] > units["splat Gaussian-step"] * 100
 
 

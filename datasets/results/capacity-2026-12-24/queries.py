@@ -16,24 +16,15 @@ import pipeline.core.isa  # noqa: F401
 
 
 def dump(cache_dir: Path) -> None:
+    from pipeline.artefacts.splat import read_info
     from pipeline.core.cache import Cache
     from pipeline.io.schemas import pb
 
+    sys.path.insert(0, str(Path(__file__).resolve().parents[3] / "tools"))
+    from map_cells import _upstream as up  # the same walk up the inputs as the maps table
+
     arts = {a.key: a for a in Cache(cache_dir).iter_artefacts() if a.stage != "?"}
     ms = {k: dict(a.manifest) for k, a in arts.items()}
-
-    def inputs(k: str) -> list[str]:
-        return [r.get("key") if isinstance(r, dict) else r for r in ms[k].get("inputs", {}).values()]
-
-    def up(k: str, stage: str) -> str | None:
-        for i in inputs(k):
-            if i in ms:
-                if ms[i]["stage"] == stage:
-                    return i
-                f = up(i, stage)
-                if f:
-                    return f
-        return None
 
     w = csv.writer(sys.stdout)
     w.writerow(["env", "db_size", "gaussians", "psnr", "episode", "role", "pe_success", "confidence", "ambiguous",
@@ -41,9 +32,9 @@ def dump(cache_dir: Path) -> None:
     for k, a in sorted(arts.items()):
         if a.stage != "localize":
             continue
-        sp, ex, sc = up(k, "splat"), up(k, "explore"), up(k, "scene")
+        sp, ex, sc = up(ms, k, "splat"), up(ms, k, "explore"), up(ms, k, "scene")
         with arts[sp].open() as r:
-            info = r.first("/splat/info", pb.SplatInfo)
+            info = read_info(r)
         env = ms[sc]["components"]["config"]["env"]
         db = ms[ex]["components"]["config"]["db_size"]
         with a.open() as r:

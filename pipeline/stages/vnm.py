@@ -69,7 +69,7 @@ class VnmStageConfig:
     num_scenes: training scenes train-0 .. train-(num_scenes-1), one recording each.
     wide_scenes: with data=track, also train-wide-0 .. train-wide-(wide_scenes-1), one expert drive of traj_len
         frames each (floors at the evaluation envs' scale, ``[variants.wide]`` of ``datasets/scenes/train.toml``;
-        DAgger rounds still drive in train-<k> only).
+        DAgger rounds drive there only with ``dagger_wide_scenes``).
     corridor_scenes: the same with train-corridor-0 .. train-corridor-(corridor_scenes-1) (rooms along a corridor,
         ``[variants.corridor]``).
     traj_len: images per recording (0.5 s apart).
@@ -98,7 +98,10 @@ class VnmStageConfig:
         labels every visited state, and training goes on from the round r-1 weights on all data so far for
         dagger_steps steps (instead of ``train.steps``). With ``init`` set, round 0 is that checkpoint itself
         (DAgger on top of a shipped model), not a model trained from it.
-    dagger_scenes: DAgger: training scenes the previous round's model drives in.
+    dagger_scenes: DAgger: training scenes (train-<k>) the previous round's model drives in.
+    dagger_wide_scenes, dagger_corridor_scenes: DAgger: also train-wide-<k> / train-corridor-<k> scenes the
+        previous round's model drives in (0: none), so its states come from the floors where it fails (the
+        corridor family: overshooting doors). A round needs at least one DAgger scene of any family.
     dagger_frames: DAgger: frames recorded per scene.
     dagger_steps: DAgger: training steps of a round.
     resume_dir: keep the training state in this folder (``vnm-<key>.pt``, every checkpoint_every steps) and
@@ -134,6 +137,8 @@ class VnmStageConfig:
     track_label_min_speed: float = 0.0
     rounds: int = 0
     dagger_scenes: int = 32
+    dagger_wide_scenes: int = 0
+    dagger_corridor_scenes: int = 0
     dagger_frames: int = 300
     dagger_steps: int = 2000
     resume_dir: str = ""
@@ -171,7 +176,12 @@ class VnmStageConfig:
         check_range("vnm", "checkpoint_every", self.checkpoint_every, 1, 10_000_000)
         if self.time_budget_s and not self.resume_dir.strip():
             raise ConfigError("vnm.time_budget_s: needs vnm.resume_dir (where the paused state is kept)")
-        check_range("vnm", "dagger_scenes", self.dagger_scenes, 1, 10_000)
+        check_range("vnm", "dagger_scenes", self.dagger_scenes, 0, 10_000)
+        for variant, n in self.dagger_variant_scenes():
+            check_range("vnm", f"dagger_{variant}_scenes", n, 0, 10_000)
+        if self.rounds and not self.dagger_scenes + sum(n for _, n in self.dagger_variant_scenes()):
+            raise ConfigError("vnm.dagger_scenes: a DAgger round needs at least one scene to drive in "
+                              "(dagger_scenes, dagger_wide_scenes or dagger_corridor_scenes)")
         check_range("vnm", "dagger_frames", self.dagger_frames, 16, 100_000)
         check_range("vnm", "dagger_steps", self.dagger_steps, 1, 10_000_000)
         if self.rounds and self.data != "track":
@@ -192,6 +202,10 @@ class VnmStageConfig:
     def variant_scenes(self) -> tuple[tuple[str, int], ...]:
         """(variant, scene count) of the scene-family variants whose expert drives join the training data."""
         return (("wide", self.wide_scenes), ("corridor", self.corridor_scenes))
+
+    def dagger_variant_scenes(self) -> tuple[tuple[str, int], ...]:
+        """(variant, scene count) of the scene-family variants the DAgger rounds also drive in."""
+        return (("wide", self.dagger_wide_scenes), ("corridor", self.dagger_corridor_scenes))
 
     @property
     def trains(self) -> bool:
@@ -234,7 +248,8 @@ def _previous(cfg: VnmStageConfig, r: int) -> dict[str, str]:
     """The parameters of DAgger round r's previous model: round r - 1; round 0 is ``init`` itself when set."""
     p = {"vnm.rounds": str(r - 1)}
     if r == 1 and cfg.init.strip():
-        p["vnm.checkpoint"] = cfg.init
+        # A loaded checkpoint brings its own action range: the training-only field goes back to its default.
+        p.update({"vnm.checkpoint": cfg.init, "vnm.action_range": "nomad"})
     return p
 
 
@@ -259,6 +274,9 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
             prev = {**_previous(cfg, r), "trackdata.tracks.off_path": cfg.track_off_path, **_labels(cfg)}
             deps.update({f"dagger{r}-{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", **prev)
                          for k in range(cfg.dagger_scenes)})
+            for variant, n in cfg.dagger_variant_scenes():
+                deps.update({f"dagger{r}-{variant}{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy",
+                                                                   f"train-{variant}", **prev) for k in range(n)})
         if cfg.rounds:
             deps["previous"] = Dep("vnm", _previous(cfg, cfg.rounds))
         return deps
@@ -408,7 +426,9 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
         mpu = cfg.metres_per_unit or SIM_METRIC_WAYPOINT_SPACING * ws
         if cfg.data == "track":
             names = [f"train-{k}" for k in range(max(cfg.num_scenes, cfg.dagger_scenes if cfg.rounds else 0))]
-            names += [f"train-{variant}-{k}" for variant, n in cfg.variant_scenes() for k in range(n)]
+            names += [f"train-{variant}-{k}" for (variant, n), (_, dn) in
+                      zip(cfg.variant_scenes(), cfg.dagger_variant_scenes(), strict=True)
+                      for k in range(max(n, dn if cfg.rounds else 0))]
         else:
             names = sorted({t.name.split("/")[0] for t in trajs}, key=lambda n: int(n.split("-")[1]))
         prov: dict[str, Any] = {"source": "trained", "train_scenes": names, "data": cfg.data,

@@ -69,6 +69,24 @@ def test_dagger_on_top_of_a_checkpoint_takes_it_as_round_zero() -> None:
                for n in topo_order(root) if n.name == "trackdata"), "expert and DAgger drives share the labels"
 
 
+def test_dagger_drives_in_the_corridor_family_when_asked() -> None:
+    """vnm.dagger_corridor_scenes puts the previous model's drives in train-corridor-<k> (where it overshoots
+    doors), beside or instead of train-<k>; a round with no DAgger scene at all is refused."""
+    load_stages()
+    params = {"vnm.checkpoint": "none", "vnm.init": "datasets/checkpoints/nomad.pt", "vnm.data": "track",
+              "vnm.action_range": "kinematic", "vnm.num_scenes": "2", "vnm.rounds": "1", "vnm.dagger_scenes": "0",
+              "vnm.dagger_corridor_scenes": "3"}
+    root = resolve("vnm", params)
+    policy = sorted((n.config.env, n.config.seed) for n in topo_order(root)
+                    if n.name == "trackdata" and n.config.driver == "policy")
+    assert policy == [("train-corridor-0", 1000), ("train-corridor-1", 1001), ("train-corridor-2", 1002)]
+    expert = {n.config.env for n in topo_order(root) if n.name == "trackdata" and n.config.driver == "expert"}
+    assert expert == {"train-0", "train-1"}, "DAgger scenes add no expert drives"
+    assert {"dagger1-corridor0", "dagger1-corridor2"} <= set(root.inputs)
+    with pytest.raises(ConfigError, match="vnm.dagger_scenes"):
+        resolve("vnm", {**params, "vnm.dagger_corridor_scenes": "0"})
+
+
 def test_the_expert_s_drives_are_keyed_without_the_model_s_code() -> None:
     """Changing NoMaD must not invalidate the expert's drives (every recipe's training data); DAgger's drives,
     which the model drives, cover its code."""

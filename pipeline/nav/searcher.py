@@ -91,8 +91,14 @@ def pose_searcher(model: Any, cam: SplatCamera, coarse_cam: SplatCamera, T_db: N
     ells = EllipsoidSet.from_splat(model, cfg.confidence_scale, cfg.opacity_min)
     collide = make_collision_fn(ells.in_band(0.1, 1.2), cam.rig.height, cfg.robot_radius)
     scfg = replace(cfg.search, seed=cfg.seed)
+    render_model = model  # the collision ellipsoids above keep every Gaussian; the renders may leave faint ones out
+    if cfg.render_opacity_min > 0:
+        from pipeline.splat.model import prune_opacity
+
+        render_model, _ = prune_opacity(model, cfg.render_opacity_min)
     coarse_metric = EfficientNetPerceptual(PerceptualConfig(size=(cfg.coarse_height, cfg.coarse_width)))
-    out = PoseSearcher(cam=cam, coarse_cam=coarse_cam, act=model.activated(), metric=metric, desc_model=desc_model,
+    out = PoseSearcher(cam=cam, coarse_cam=coarse_cam, act=render_model.activated(), metric=metric,
+                       desc_model=desc_model,
                        coarse_metric=coarse_metric, collide=collide, db_poses=db_poses, db_desc=db_desc, scfg=scfg,
                        batch_size=scfg.batch_size)
     if coarse and scfg.grid_spacing > 0:  # the coarse lattice is the same for every query: render it once

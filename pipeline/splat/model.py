@@ -216,7 +216,17 @@ def drop_invisible(model: GaussianModel) -> tuple[GaussianModel, int]:
     """
     from pipeline.splat._project import ALPHA_THRESHOLD
 
-    keep = torch.sigmoid(model.opacity_logits) >= ALPHA_THRESHOLD * 0.999
+    return prune_opacity(model, ALPHA_THRESHOLD * 0.999)
+
+
+def prune_opacity(model: GaussianModel, opacity_min: float) -> tuple[GaussianModel, int]:
+    """The model without its Gaussians of opacity below ``opacity_min``, and how many were dropped.
+
+    Below the rasterizers' alpha threshold this changes no render (:func:`drop_invisible`); above it, it is
+    lossy: the faint Gaussians no longer tint the pixels they cover, and rendering gets cheaper. The pose search
+    uses it for its many renders (``localize.render_opacity_min``).
+    """
+    keep = torch.sigmoid(model.opacity_logits) >= opacity_min
     dropped = int((~keep).sum())
     if dropped == 0:
         return model, 0

@@ -55,6 +55,9 @@ class LocalizeConfig:
     robot_radius: collision sphere radius (m) at the camera height.
     confidence_scale: ellipsoid semi-axes = confidence_scale x Gaussian scales.
     opacity_min: Gaussians below this opacity are ignored by the collision term (as in ``plan``).
+    render_opacity_min: Gaussians below this opacity are left out of the search's renders (lossy: faint
+        Gaussians no longer tint their pixels; the render cost falls with the Gaussians kept). 0 renders the
+        splat as trained.
     min_confidence: an estimate whose confidence (the search's, :mod:`pipeline.nav.posesearch`) is below this is
         flagged ``ambiguous`` and counted in the stage's log; the estimate itself is still the best trial, and the
         methods use it as before. 0.65 was chosen on val-wide-0/300 (20 queries, three splats): all 13 estimates
@@ -77,6 +80,7 @@ class LocalizeConfig:
     robot_radius: float = ROBOT_RADIUS
     confidence_scale: float = 1.0
     opacity_min: float = 0.5
+    render_opacity_min: float = 0.0
     min_confidence: float = 0.65
     success_radius: float | None = None
     yaw_threshold_deg: float = 30.0
@@ -92,6 +96,7 @@ class LocalizeConfig:
         check_range("localize", "search.grid_yaws", self.search.grid_yaws, 1, 360)
         check_range("localize", "search.grid_keep", self.search.grid_keep, 1, 1000)
         check_range("localize", "min_confidence", self.min_confidence, 0.0, 1.0)
+        check_range("localize", "render_opacity_min", self.render_opacity_min, 0.0, 1.0)
         check_range("localize", "coarse_height", self.coarse_height, 32, 4096)
         check_range("localize", "coarse_width", self.coarse_width, 32, 4096)
         if self.metric == "lpips" and not (self.lpips_trunk and self.lpips_lin):

@@ -399,3 +399,29 @@ def test_map_cells_tool_tabulates_the_cached_maps(cache: Path, capsys: pytest.Ca
     assert float(cols[2]) > 5  # the tiny room's mapped floor, m²
     assert cols[12] == "4" and int(cols[13]) == sum(e.pe_success for e in est)
     assert cells.main(["--cache", str(cache), "--env", "nowhere"]) == 2
+
+
+def test_search_renders_can_leave_faint_gaussians_out(cache: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """localize.render_opacity_min: the pose search renders only the Gaussians at or above it (a lossy speed-up),
+    while its collision ellipsoids still come from the whole splat; 0 renders the splat as trained."""
+    import torch
+
+    from pipeline.artefacts.explore import read_explore
+    from pipeline.artefacts.splat import load_splat, pose_searcher
+    from pipeline.stages.localize import LocalizeConfig
+
+    with McapReader(_artefact("explore", cache, P, capsys)) as r:
+        ex = read_explore(r)
+    with McapReader(_artefact("splat", cache, P, capsys)) as r:
+        model = load_splat(r)
+        opacity = torch.sigmoid(model.opacity_logits)
+        cut = float(opacity.median())
+        full = pose_searcher(r, ex, LocalizeConfig(), coarse=False, model=model)
+        culled = pose_searcher(r, ex, LocalizeConfig(render_opacity_min=cut), coarse=False, model=model)
+    assert len(full.act["means"]) == model.num_gaussians
+    assert len(culled.act["means"]) == int((opacity >= cut).sum()) < model.num_gaussians
+    assert float(culled.act["opacities"].min()) >= cut
+    poses = full.db_poses[:4]
+    a, b = full.cam.render(full.act, poses), culled.cam.render(culled.act, poses)
+    assert a.shape == b.shape and not np.array_equal(a, b), "leaving Gaussians out changes the renders"
+    assert np.array_equal(np.asarray(full.collide(poses)), np.asarray(culled.collide(poses)))

@@ -15,7 +15,7 @@ from pipeline.geometry import matrix_to_pose2d
 from pipeline.io.mcap_io import McapReader
 from pipeline.io.schemas import pb
 from pipeline.stages.plan import PlanConfig
-from tests.conftest import clearance_excess_along, show_manifest
+from tests.conftest import clearance_excess_along, load_tool, show_manifest
 
 P = ["-p", "env=tiny", "-p", "db_size=40", "-p", "explore.frontier.initial_spin=false", "-p", "explore.depth=true",
      "-p", "splat.train.iterations=600", "-p", "splat.train.cap_max=6000", "-p", "trials=2",
@@ -425,3 +425,13 @@ def test_search_renders_can_leave_faint_gaussians_out(cache: Path, capsys: pytes
     a, b = full.cam.render(full.act, poses), culled.cam.render(culled.act, poses)
     assert a.shape == b.shape and not np.array_equal(a, b), "leaving Gaussians out changes the renders"
     assert np.array_equal(np.asarray(full.collide(poses)), np.asarray(culled.collide(poses)))
+
+    bench = load_tool("bench_search_render")
+    splat = _artefact("splat", cache, P, capsys)
+    assert bench.main([str(splat), "--opacity-min", "0", str(cut), "--batches", "1", "--batch", "2"]) == 0
+    out = capsys.readouterr().out
+    rows = [line.split("|")[1:-1] for line in out.splitlines() if line.startswith(f"| {cut:g} ")]
+    assert len(rows) == 1 and int(rows[0][1]) == int((opacity >= cut).sum()), out
+    assert "| 0 | " in out and "identical" in out
+    assert bench.main([str(splat.with_name("missing.mcap"))]) == 2
+    assert "missing.mcap" in capsys.readouterr().err

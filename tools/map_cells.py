@@ -3,8 +3,9 @@
 For each cached ``splat`` artefact: its env and DB size, the floor area its SfM points map and the Gaussian
 budget the capacity rule gave (``splat.capacity``), the Gaussians trained, held-out PSNR / SSIM / perceptual
 distance, the PLY's bytes beside the DB images' bytes (what ``no-itg`` stores; ``itg`` adds its graph, tens of
-kB), the training time; then for each ``localize`` artefact built on it: queries found (position and heading
-within the PE radius), PE-SR (start and goal both), seconds per query and queries flagged ambiguous.
+kB), the training time and the commit it was trained at; then for each ``localize`` artefact built on it: its
+settings that differ from the defaults, queries found (position and heading within the PE radius), PE-SR (start
+and goal both), seconds per query and queries flagged ambiguous.
 
 Usage::
 
@@ -23,11 +24,12 @@ from typing import Any
 import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
 
 HEADER = ("| env | DB | mapped m² | budget | Gaussians | iterations | PSNR dB | SSIM | perceptual | PLY MB "
-          "| DB images MB | train s | queries | found | PE-SR | s / query | ambiguous |")
+          "| DB images MB | train s | commit | localize settings | queries | found | PE-SR | s / query | ambiguous |")
 
 
 def _inputs(m: dict[str, Any]) -> list[str]:
-    return [ref.get("key") if isinstance(ref, dict) else ref for ref in m.get("inputs", {}).values()]
+    keys = (ref.get("key") if isinstance(ref, dict) else ref for ref in m.get("inputs", {}).values())
+    return [k for k in keys if isinstance(k, str)]
 
 
 def _upstream(ms: dict[str, dict[str, Any]], key: str, stage: str) -> str | None:
@@ -40,6 +42,23 @@ def _upstream(ms: dict[str, dict[str, Any]], key: str, stage: str) -> str | None
             if found:
                 return found
     return None
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def changed_settings(config: dict[str, Any]) -> str:
+    """The localize settings of a manifest's config that differ from :class:`LocalizeConfig`'s defaults."""
+    from pipeline.config import config_to_dict
+    from pipeline.stages.localize import LocalizeConfig
+
+    default = _flat(config_to_dict(LocalizeConfig()))
+    got = _flat(config)
+    return ", ".join(f"{k}={got[k]}" for k in sorted(got) if k in default and got[k] != default[k]) or "defaults"
 
 
 def rows(cache_dir: Path, envs: list[str] | None = None) -> list[str]:
@@ -74,12 +93,13 @@ def rows(cache_dir: Path, envs: list[str] | None = None) -> list[str]:
         base = (f"| {env} | {db} | {area} | {budget} | {info.num_gaussians} | {info.iterations} | "
                 f"{info.heldout_psnr:.2f} | {info.heldout_ssim:.3f} | {float(heldout.get('perceptual', 'nan')):.3f} | "
                 f"{info.ply_bytes / 1e6:.1f} | {db_bytes / 1e6:.1f} | "
-                f"{float(ms[key]['timings'].get('seconds', 0)):.0f}")
+                f"{float(ms[key]['timings'].get('seconds', 0)):.0f} | "
+                f"{str(ms[key].get('git', {}).get('commit', '-'))[:7]}")
         locs = [k for k, m in ms.items() if m["stage"] == "localize" and key in _inputs(m)]
         sort = (env, db, info.num_gaussians)
         if not locs:
-            out.append((sort, base + " | - | - | - | - | - |"))
-        for lk in sorted(locs):
+            out.append((sort, base + " | - | - | - | - | - | - |"))
+        for lk in sorted(locs, key=lambda k: changed_settings(ms[k]["components"]["config"])):
             with arts[lk].open() as r:
                 est = r.read_all("/localize/estimates", pb.PoseEstimate)
             both: dict[int, bool] = {}
@@ -87,7 +107,8 @@ def rows(cache_dir: Path, envs: list[str] | None = None) -> list[str]:
                 both[e.episode] = both.get(e.episode, True) and e.pe_success
             n = len(est)
             secs = float(ms[lk]["timings"].get("seconds", 0)) / max(n, 1)
-            out.append((sort, base + f" | {n} | {sum(e.pe_success for e in est)} | "
+            settings = changed_settings(ms[lk]["components"]["config"])
+            out.append((sort, base + f" | {settings} | {n} | {sum(e.pe_success for e in est)} | "
                               f"{sum(both.values())}/{len(both)} = {sum(both.values()) / max(len(both), 1):.2f} | "
                               f"{secs:.1f} | {sum(e.ambiguous for e in est)} |"))
     return [row for _, row in sorted(out, key=lambda t: t[0])]

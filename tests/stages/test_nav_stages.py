@@ -397,7 +397,8 @@ def test_map_cells_tool_tabulates_the_cached_maps(cache: Path, capsys: pytest.Ca
     assert cols[1] == "40" and int(cols[4]) == info.num_gaussians
     assert int(cols[3]) == 6000  # the rule's 1000 per m² over the room, capped at the test's cap_max
     assert float(cols[2]) > 5  # the tiny room's mapped floor, m²
-    assert cols[12] == "4" and int(cols[13]) == sum(e.pe_success for e in est)
+    assert (cols[12] == "-" or len(cols[12]) == 7) and cols[13] == "search.n_trials=48", cols  # commit; settings
+    assert cols[14] == "4" and int(cols[15]) == sum(e.pe_success for e in est)
     assert cells.main(["--cache", str(cache), "--env", "nowhere"]) == 2
 
 

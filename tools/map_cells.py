@@ -17,6 +17,7 @@ Nothing is computed: it reads the artefacts and their manifests.
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 from typing import Any
@@ -44,20 +45,19 @@ def _upstream(ms: dict[str, dict[str, Any]], key: str, stage: str) -> str | None
     return None
 
 
-def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-    return out
+@functools.cache
+def _localize_defaults() -> dict[str, Any]:
+    from pipeline.config import config_to_dict, flatten
+    from pipeline.stages.localize import LocalizeConfig
+
+    return flatten(config_to_dict(LocalizeConfig()))
 
 
 def changed_settings(config: dict[str, Any]) -> str:
     """The localize settings of a manifest's config that differ from :class:`LocalizeConfig`'s defaults."""
-    from pipeline.config import config_to_dict
-    from pipeline.stages.localize import LocalizeConfig
+    from pipeline.config import flatten
 
-    default = _flat(config_to_dict(LocalizeConfig()))
-    got = _flat(config)
+    default, got = _localize_defaults(), flatten(config)
     return ", ".join(f"{k}={got[k]}" for k in sorted(got) if k in default and got[k] != default[k]) or "defaults"
 
 
@@ -95,11 +95,12 @@ def rows(cache_dir: Path, envs: list[str] | None = None) -> list[str]:
                 f"{info.ply_bytes / 1e6:.1f} | {db_bytes / 1e6:.1f} | "
                 f"{float(ms[key]['timings'].get('seconds', 0)):.0f} | "
                 f"{str(ms[key].get('git', {}).get('commit', '-'))[:7]}")
-        locs = [k for k, m in ms.items() if m["stage"] == "localize" and key in _inputs(m)]
+        locs = sorted((changed_settings(m["components"]["config"]), k) for k, m in ms.items()
+                      if m["stage"] == "localize" and key in _inputs(m))
         sort = (env, db, info.num_gaussians)
         if not locs:
             out.append((sort, base + " | - | - | - | - | - | - |"))
-        for lk in sorted(locs, key=lambda k: changed_settings(ms[k]["components"]["config"])):
+        for settings, lk in locs:
             with arts[lk].open() as r:
                 est = r.read_all("/localize/estimates", pb.PoseEstimate)
             both: dict[int, bool] = {}
@@ -107,7 +108,6 @@ def rows(cache_dir: Path, envs: list[str] | None = None) -> list[str]:
                 both[e.episode] = both.get(e.episode, True) and e.pe_success
             n = len(est)
             secs = float(ms[lk]["timings"].get("seconds", 0)) / max(n, 1)
-            settings = changed_settings(ms[lk]["components"]["config"])
             out.append((sort, base + f" | {settings} | {n} | {sum(e.pe_success for e in est)} | "
                               f"{sum(both.values())}/{len(both)} = {sum(both.values()) / max(len(both), 1):.2f} | "
                               f"{secs:.1f} | {sum(e.ambiguous for e in est)} |"))

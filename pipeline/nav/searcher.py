@@ -98,9 +98,8 @@ def pose_searcher(model: Any, cam: SplatCamera, coarse_cam: SplatCamera, T_db: N
         render_model, _ = prune_opacity(model, cfg.render_opacity_min)
     coarse_metric = EfficientNetPerceptual(PerceptualConfig(size=(cfg.coarse_height, cfg.coarse_width)))
     out = PoseSearcher(cam=cam, coarse_cam=coarse_cam, act=render_model.activated(), metric=metric,
-                       desc_model=desc_model,
-                       coarse_metric=coarse_metric, collide=collide, db_poses=db_poses, db_desc=db_desc, scfg=scfg,
-                       batch_size=scfg.batch_size)
+                       desc_model=desc_model, coarse_metric=coarse_metric, collide=collide, db_poses=db_poses,
+                       db_desc=db_desc, scfg=scfg, batch_size=scfg.batch_size)
     if coarse and scfg.grid_spacing > 0:  # the coarse lattice is the same for every query: render it once
         t0 = time.perf_counter()
         out.bank = build_coarse_bank(out._coarse_render, coarse_metric, collide, db_poses, scfg)

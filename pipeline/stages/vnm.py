@@ -249,7 +249,7 @@ def _previous(cfg: VnmStageConfig, r: int) -> dict[str, str]:
     p = {"vnm.rounds": str(r - 1)}
     if r == 1 and cfg.init.strip():
         # A loaded checkpoint brings its own action range: the training-only field goes back to its default.
-        p.update({"vnm.checkpoint": cfg.init, "vnm.action_range": "nomad"})
+        p.update({"vnm.checkpoint": cfg.init, "vnm.action_range": VnmStageConfig.action_range})
     return p
 
 
@@ -272,11 +272,10 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
                                                            **noise) for k in range(n)})
         for r in range(1, cfg.rounds + 1):  # DAgger: the states of the round r-1 policy
             prev = {**_previous(cfg, r), "trackdata.tracks.off_path": cfg.track_off_path, **_labels(cfg)}
-            deps.update({f"dagger{r}-{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", **prev)
-                         for k in range(cfg.dagger_scenes)})
-            for variant, n in cfg.dagger_variant_scenes():
+            for variant, n in (("", cfg.dagger_scenes), *cfg.dagger_variant_scenes()):
+                family = f"train-{variant}" if variant else "train"
                 deps.update({f"dagger{r}-{variant}{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy",
-                                                                   f"train-{variant}", **prev) for k in range(n)})
+                                                                   family, **prev) for k in range(n)})
         if cfg.rounds:
             deps["previous"] = Dep("vnm", _previous(cfg, cfg.rounds))
         return deps
@@ -426,9 +425,9 @@ def vnm_stage(ctx: StageContext, cfg: VnmStageConfig) -> None:
         mpu = cfg.metres_per_unit or SIM_METRIC_WAYPOINT_SPACING * ws
         if cfg.data == "track":
             names = [f"train-{k}" for k in range(max(cfg.num_scenes, cfg.dagger_scenes if cfg.rounds else 0))]
-            names += [f"train-{variant}-{k}" for (variant, n), (_, dn) in
-                      zip(cfg.variant_scenes(), cfg.dagger_variant_scenes(), strict=True)
-                      for k in range(max(n, dn if cfg.rounds else 0))]
+            dagger = dict(cfg.dagger_variant_scenes()) if cfg.rounds else {}
+            names += [f"train-{variant}-{k}" for variant, n in cfg.variant_scenes()
+                      for k in range(max(n, dagger.get(variant, 0)))]
         else:
             names = sorted({t.name.split("/")[0] for t in trajs}, key=lambda n: int(n.split("-")[1]))
         prov: dict[str, Any] = {"source": "trained", "train_scenes": names, "data": cfg.data,

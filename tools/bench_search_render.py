@@ -36,9 +36,14 @@ from pipeline.splat.model import prune_opacity
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    """PSNR (dB) of uint8 images ``a`` against ``b``; inf when identical."""
-    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
-    return float("inf") if mse == 0 else 10.0 * np.log10(255.0 ** 2 / mse)
+    """PSNR (dB) of a batch of uint8 renders ``a`` (B, H, W, 3) against ``b`` over all their pixels at once
+    (:func:`pipeline.splat.metrics.psnr` at peak 255, the batch stacked into one image); inf when identical."""
+    from pipeline.splat.metrics import psnr as psnr_t
+
+    def stacked(x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(x.reshape(-1, *x.shape[-2:])).double()
+
+    return float(psnr_t(stacked(a), stacked(b), max_val=255.0))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001  (one line naming the file)
         print(f"error: {args.splat}: {e}", file=sys.stderr)
         return 2
-    cuts = [(om, prune_opacity(model, om)[0].activated() if om > 0 else model.activated()) for om in args.opacity_min]
+    cuts = [(om, prune_opacity(model, om)[0].activated()) for om in args.opacity_min]
     db = np.array([matrix_to_pose2d(T) for T in T_db])
     rng = np.random.default_rng(args.seed)
     times: dict[float, list[float]] = {om: [] for om, _ in cuts}

@@ -244,6 +244,11 @@ def _track_dep(cfg: VnmStageConfig, k: int, seed: int, frames: int, driver: str,
                              "trackdata.height": str(cfg.data_height), "trackdata.driver": driver, **extra})
 
 
+def _families(n: int, variants: tuple[tuple[str, int], ...]) -> tuple[tuple[str, str, int], ...]:
+    """(dep-name tag, scene family, scene count) of ``n`` train-<k> scenes (tag "") and of each variant's."""
+    return (("", "train", n), *((v, f"train-{v}", m) for v, m in variants))
+
+
 def _previous(cfg: VnmStageConfig, r: int) -> dict[str, str]:
     """The parameters of DAgger round r's previous model: round r - 1; round 0 is ``init`` itself when set."""
     p = {"vnm.rounds": str(r - 1)}
@@ -266,16 +271,14 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
                  "trackdata.tracks.noise_w": str(cfg.track_noise_w),
                  "trackdata.tracks.burst_prob": str(cfg.track_burst_prob),
                  "trackdata.tracks.off_path": cfg.track_off_path, **_labels(cfg)}
-        deps = {f"track{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", **noise) for k in range(cfg.num_scenes)}
-        for variant, n in cfg.variant_scenes():
-            deps.update({f"track{variant}{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", f"train-{variant}",
-                                                           **noise) for k in range(n)})
+        deps = {f"track{tag}{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", family, **noise)
+                for tag, family, n in _families(cfg.num_scenes, cfg.variant_scenes()) for k in range(n)}
         for r in range(1, cfg.rounds + 1):  # DAgger: the states of the round r-1 policy
             prev = {**_previous(cfg, r), "trackdata.tracks.off_path": cfg.track_off_path, **_labels(cfg)}
-            for variant, n in (("", cfg.dagger_scenes), *cfg.dagger_variant_scenes()):
-                family = f"train-{variant}" if variant else "train"
-                deps.update({f"dagger{r}-{variant}{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy",
-                                                                   family, **prev) for k in range(n)})
+            deps.update({f"dagger{r}-{tag}{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", family,
+                                                            **prev)
+                         for tag, family, n in _families(cfg.dagger_scenes, cfg.dagger_variant_scenes())
+                         for k in range(n)})
         if cfg.rounds:
             deps["previous"] = Dep("vnm", _previous(cfg, cfg.rounds))
         return deps

@@ -90,6 +90,8 @@ class VnmStageConfig:
     track_off_path: how the expert labels a state far off the path (``trackdata.tracks.off_path``, also for DAgger
         states): ``goal`` (a fresh path to the goal, the shipped checkpoint's data) or ``rejoin`` (back to the
         path just ahead, towards the target views the goal images show).
+    dagger_off_path: the same for the DAgger states only (empty: ``track_off_path``), so that the learner's states
+        can be labelled back to the path while the expert drives keep the base recipe's labels.
     track_label_min_speed: least forward speed of the expert's labelling rollout (``trackdata.tracks.label_min_speed``,
         also for DAgger states, m/s): 0 labels an in-place turn of the robot's whole horizon as all-zero waypoints,
         NoMaD's "arrived"; > 0 labels it as a tight arc that says which way to turn.
@@ -135,6 +137,7 @@ class VnmStageConfig:
     track_burst_prob: float = 0.05
     track_off_path: Literal["goal", "rejoin"] = "goal"
     track_label_min_speed: float = 0.0
+    dagger_off_path: Literal["", "goal", "rejoin"] = ""
     rounds: int = 0
     dagger_scenes: int = 32
     dagger_wide_scenes: int = 0
@@ -274,7 +277,8 @@ def _deps(cfg: VnmStageConfig) -> dict[str, Dep]:
         deps = {f"track{tag}{k}": _track_dep(cfg, k, k, cfg.traj_len, "expert", family, **noise)
                 for tag, family, n in _families(cfg.num_scenes, cfg.variant_scenes()) for k in range(n)}
         for r in range(1, cfg.rounds + 1):  # DAgger: the states of the round r-1 policy
-            prev = {**_previous(cfg, r), "trackdata.tracks.off_path": cfg.track_off_path, **_labels(cfg)}
+            prev = {**_previous(cfg, r), "trackdata.tracks.off_path": cfg.dagger_off_path or cfg.track_off_path,
+                    **_labels(cfg)}
             deps.update({f"dagger{r}-{tag}{k}": _track_dep(cfg, k, 1000 * r + k, cfg.dagger_frames, "policy", family,
                                                             **prev)
                          for tag, family, n in _families(cfg.dagger_scenes, cfg.dagger_variant_scenes())

@@ -87,6 +87,23 @@ def test_dagger_drives_in_the_corridor_family_when_asked() -> None:
         resolve("vnm", {**params, "vnm.dagger_corridor_scenes": "0"})
 
 
+def test_dagger_states_can_be_labelled_back_to_the_path_apart_from_the_expert_drives() -> None:
+    """vnm.dagger_off_path labels the DAgger states only; empty, they follow vnm.track_off_path."""
+    load_stages()
+    params = {"vnm.checkpoint": "none", "vnm.init": "datasets/checkpoints/nomad.pt", "vnm.data": "track",
+              "vnm.num_scenes": "2", "vnm.rounds": "1", "vnm.dagger_scenes": "0", "vnm.dagger_corridor_scenes": "2"}
+
+    def labels(extra: dict[str, str]) -> set[tuple[str, str]]:
+        return {(n.config.driver, n.config.tracks.off_path) for n in topo_order(resolve("vnm", {**params, **extra}))
+                if n.name == "trackdata"}
+
+    assert labels({"vnm.dagger_off_path": "rejoin"}) == {("expert", "goal"), ("policy", "rejoin")}
+    assert labels({"vnm.track_off_path": "rejoin"}) == {("expert", "rejoin"), ("policy", "rejoin")}
+    assert labels({}) == {("expert", "goal"), ("policy", "goal")}
+    with pytest.raises(ConfigError, match="dagger_off_path"):
+        resolve("vnm", {**params, "vnm.dagger_off_path": "home"})
+
+
 def test_the_expert_s_drives_are_keyed_without_the_model_s_code() -> None:
     """Changing NoMaD must not invalidate the expert's drives (every recipe's training data); DAgger's drives,
     which the model drives, cover its code."""

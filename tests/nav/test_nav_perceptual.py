@@ -65,6 +65,40 @@ def test_lite0_descriptor_retrieves_itself(lite0: EfficientNetPerceptual, render
         assert int(np.argmax(desc @ q)) == i
 
 
+def test_lite0_scores_each_target_as_a_fresh_metric_would(lite0: EfficientNetPerceptual) -> None:
+    """The last target's encoding is kept between calls: alternating targets (and a target edited in place)
+    must still give a fresh metric's values."""
+    a, b = _image(1), _image(2)
+    imgs = _corrupted(_image(3), (0.0, 0.1))
+    first = [lite0.distance(t, imgs) for t in (a, b, a)]
+    for t, d in zip((a, b, a), first, strict=True):
+        np.testing.assert_array_equal(d, EfficientNetPerceptual(lite0.cfg).distance(t, imgs))
+    np.testing.assert_array_equal(first[0], first[2])
+    assert not np.array_equal(first[0], first[1])
+    edited = a.astype(np.float32)
+    lite0.distance(edited, imgs)
+    edited[10:20] = 0.0
+    fresh = EfficientNetPerceptual(lite0.cfg).distance(edited, imgs)
+    np.testing.assert_array_equal(lite0.distance(edited, imgs), fresh)
+    assert not np.array_equal(lite0.distance(edited, imgs), first[0])
+
+
+@pytest.mark.parametrize("size", [(128, 224), (32, 64)])
+def test_lite0_channels_last_agrees_with_the_nchw_network(size: tuple[int, int]) -> None:
+    """The channels-last network (the default, faster on CPU) computes the NCHW network's distances, features
+    and descriptors, to float rounding."""
+    from pipeline.nav.perceptual import PerceptualConfig
+
+    cl, nchw = (EfficientNetPerceptual(PerceptualConfig(size=size, channels_last=c)) for c in (True, False))
+    assert cl.net is not nchw.net and cl.net._conv_stem.weight.is_contiguous(memory_format=torch.channels_last)
+    imgs = np.stack([_image(s) for s in range(5)])
+    np.testing.assert_allclose(cl.distance(imgs[0], imgs), nchw.distance(imgs[0], imgs), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(cl.descriptor(imgs), nchw.descriptor(imgs), atol=1e-6)
+    for f, g in zip(cl.features(imgs), nchw.features(imgs), strict=True):
+        assert f.is_contiguous()
+        torch.testing.assert_close(f, g, rtol=1e-4, atol=1e-5)
+
+
 def test_lite0_rejects_bad_images(lite0: EfficientNetPerceptual) -> None:
     with pytest.raises(NavInputError, match="images"):
         lite0.distance(_image(), np.zeros((2, 48, 64)))
@@ -157,3 +191,14 @@ def test_ssim_distance_properties() -> None:
     assert (
         small.distance(img, img[None, ::2, ::2])[0] < 0.5 * small.distance(img, _image(3)[None, ::2, ::2])[0]
     )
+
+
+def test_bench_perceptual_compares_the_layouts(capsys: pytest.CaptureFixture[str]) -> None:
+    from tests.conftest import load_tool
+
+    bench = load_tool("bench_perceptual")
+    assert bench.main(["--sizes", "32x64", "--batch", "2", "--batches", "2", "--image", "64x36"]) == 0
+    rows = [r.split("|")[1:-1] for r in capsys.readouterr().out.splitlines() if r.startswith("| 32x64")]
+    assert [r[1].strip() for r in rows] == ["nchw", "channels_last"]
+    assert float(rows[0][3]) == 1.0 and float(rows[1][3]) > 0 and float(rows[1][4]) < 1e-5
+    assert bench.main(["--batches", "1"]) == 2

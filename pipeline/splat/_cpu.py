@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from pipeline.splat._cpu_kernels import (
-    bin_gaussians,
+    bin_gaussians_by_camera,
     kernel_constants,
     raster_bwd,
     raster_fwd,
@@ -33,7 +33,7 @@ from pipeline.splat._project_kernels import project_bwd, project_fwd, sh_constan
 
 
 def bin_gaussians_cpu(proj: Projection, tiles_x: int, tiles_y: int) -> tuple[Tensor, Tensor]:
-    """Tile/Gaussian intersections sorted by (camera, tile, depth) (numba counting sort).
+    """Tile/Gaussian intersections sorted by (camera, tile, depth) (numba counting sort, cameras in parallel).
 
     Args:
         proj: projection of C cameras x N Gaussians.
@@ -44,13 +44,10 @@ def bin_gaussians_cpu(proj: Projection, tiles_x: int, tiles_y: int) -> tuple[Ten
         ``(isect_offsets (C * tiles_y * tiles_x + 1,), flatten_ids (I,))`` int64, like
         :func:`pipeline.splat._torch_ref.bin_gaussians_torch`.
     """
-    C, N = proj.visible.shape
-    vis = proj.visible.reshape(-1).numpy()
-    depth = proj.depths.detach().reshape(-1).numpy()
-    idx = np.flatnonzero(vis)
-    order = idx[np.argsort(depth[idx], kind="stable")].astype(np.int64)
+    vis = np.ascontiguousarray(proj.visible.numpy())
+    depth = np.ascontiguousarray(proj.depths.detach().numpy())
     rects = np.ascontiguousarray(proj.tile_rects.reshape(-1, 4).numpy())
-    offsets, ids = bin_gaussians(order, rects, N, tiles_x, tiles_x * tiles_y, C)
+    offsets, ids = bin_gaussians_by_camera(depth, vis, rects, tiles_x, tiles_x * tiles_y)
     return torch.from_numpy(offsets), torch.from_numpy(ids)
 
 

@@ -30,46 +30,56 @@ def kernel_constants(dtype: type[np.floating]) -> Arr:
     return np.array([0.5, MAX_ALPHA, ALPHA_THRESHOLD, TRANSMITTANCE_THRESHOLD, 1.0], dtype=dtype)
 
 
-@numba.njit(cache=True, nogil=True)
-def bin_gaussians(
-    order: NDArray[np.int64],
+@numba.njit(cache=True, parallel=True, nogil=True)
+def bin_gaussians_by_camera(
+    depths: Arr,
+    visible: NDArray[np.bool_],
     rects: NDArray[np.int64],
-    n_per_cam: int,
     tiles_x: int,
     n_t: int,
-    n_cams: int,
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Counting-sort intersections by tile, keeping the depth order of ``order``.
+    """Counting-sort the tile intersections of every camera's visible Gaussians by tile, in depth order within a
+    tile; the cameras in parallel.
+
+    A camera's tiles hold only its own Gaussians, so each camera sorts its visible Gaussians by depth (stable:
+    ties in Gaussian order) and fills its own tile lists: the same arrays as one global stable depth sort of
+    all ``camera * N + gaussian`` indices followed by a serial counting sort
+    (:func:`pipeline.splat._torch_ref.bin_gaussians_torch`).
 
     Args:
-        order: (V,) flat ``camera * N + gaussian`` indices of visible Gaussians sorted by depth.
+        depths: (C, N) camera-frame depths.
+        visible: (C, N) bool.
         rects: (C * N, 4) int64 half-open tile ranges ``(tx0, tx1, ty0, ty1)``.
-        n_per_cam: N.
         tiles_x: tiles per row.
-        n_t: tiles per camera (tiles_x * tiles_y).
-        n_cams: C.
+        n_t: tiles per camera.
 
     Returns:
         ``(isect_offsets (C * n_t + 1,), flatten_ids (I,))``.
     """
-    n_tiles_total = n_cams * n_t
-    offsets = np.zeros(n_tiles_total + 1, dtype=np.int64)
-    for g in order:
-        base = (g // n_per_cam) * n_t
-        for ty in range(rects[g, 2], rects[g, 3]):
-            for tx in range(rects[g, 0], rects[g, 1]):
-                offsets[base + ty * tiles_x + tx + 1] += 1
-    for t in range(n_tiles_total):
+    n_cams, n = depths.shape
+    offsets = np.zeros(n_cams * n_t + 1, dtype=np.int64)
+    for c in numba.prange(n_cams):  # counts: each camera writes its own tiles only
+        base = c * n_t + 1
+        for g in range(n):
+            if visible[c, g]:
+                r = c * n + g
+                for ty in range(rects[r, 2], rects[r, 3]):
+                    for tx in range(rects[r, 0], rects[r, 1]):
+                        offsets[base + ty * tiles_x + tx] += 1
+    for t in range(n_cams * n_t):
         offsets[t + 1] += offsets[t]
-    fill = offsets[:-1].copy()
-    ids = np.empty(offsets[n_tiles_total], dtype=np.int64)
-    for g in order:
-        base = (g // n_per_cam) * n_t
-        for ty in range(rects[g, 2], rects[g, 3]):
-            for tx in range(rects[g, 0], rects[g, 1]):
-                t = base + ty * tiles_x + tx
-                ids[fill[t]] = g
-                fill[t] += 1
+    ids = np.empty(offsets[n_cams * n_t], dtype=np.int64)
+    for c in numba.prange(n_cams):
+        idx = np.flatnonzero(visible[c])
+        order = idx[np.argsort(depths[c][idx], kind="mergesort")]
+        fill = offsets[c * n_t:(c + 1) * n_t].copy()
+        for g in order:
+            r = c * n + g
+            for ty in range(rects[r, 2], rects[r, 3]):
+                for tx in range(rects[r, 0], rects[r, 1]):
+                    t = ty * tiles_x + tx
+                    ids[fill[t]] = r
+                    fill[t] += 1
     return offsets, ids
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 
@@ -202,6 +203,12 @@ def test_torch_and_numba_binning_agree() -> None:
     for t in range(off_c.numel() - 1):
         seg = d[ids_c[off_c[t] : off_c[t + 1]]]
         assert bool((seg[1:] >= seg[:-1]).all())
+    # Depth ties (the cameras bin in parallel, each sorting its own Gaussians) keep index order, as in torch.
+    tied = dataclasses.replace(proj, depths=torch.round(proj.depths.detach() * 2) / 2)
+    assert int(torch.unique(tied.depths[tied.visible]).numel()) < int(tied.visible.sum()) // 4
+    off_t, ids_t = bin_gaussians_torch(tied, 3, 2)
+    off_c, ids_c = bin_gaussians_cpu(tied, 3, 2)
+    assert torch.equal(off_t, off_c) and torch.equal(ids_t, ids_c)
 
 
 def test_deterministic_outputs_and_gradients() -> None:

@@ -28,7 +28,9 @@ _TRUNKS: dict[tuple[int, int, int], Any] = {}
 def _lite0(size_hw: tuple[int, int]) -> Any:
     from pipeline.nav.perceptual import _load_lite0
 
-    return _load_lite0(size_hw, None)
+    # NCHW, as the shipped checkpoint was trained and measured with: the channels-last network the pose search
+    # uses rounds differently in the last bits, which the closed loop would amplify.
+    return _load_lite0(size_hw, None, False)
 
 
 class FrozenLite0Trunk:

@@ -322,3 +322,17 @@ def test_goal_corr_needs_the_frozen_encoder() -> None:
     assert any(k.startswith("vision_encoder.goal_corr_encoder.") for k in m.state_dict())
     assert not any(k.startswith("vision_encoder.goal_corr_encoder.")
                    for k in build_model_seeded(NomadConfig.lite(), 0).state_dict())
+
+
+def test_frozen_trunk_keeps_the_nchw_network_of_the_shipped_checkpoint() -> None:
+    """The VNM's frozen Lite0 trunk stays NCHW when the pose search's perceptual network runs channels-last: the
+    layouts round differently (~1e-5 in these features), and the shipped checkpoint's closed-loop results were
+    measured with the NCHW features."""
+    from pipeline.nav.perceptual import EfficientNetPerceptual, PerceptualConfig
+    from pipeline.vnm.frozen import FrozenLite0Trunk
+
+    trunk = FrozenLite0Trunk((64, 36), 4)
+    assert not trunk.net._conv_stem.weight.is_contiguous(memory_format=torch.channels_last)
+    search = EfficientNetPerceptual(PerceptualConfig(size=(36, 64)))
+    assert search.net is not trunk.net
+    assert search.net._conv_stem.weight.is_contiguous(memory_format=torch.channels_last)

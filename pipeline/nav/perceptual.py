@@ -127,7 +127,7 @@ class PerceptualConfig:
 
 
 @functools.lru_cache(maxsize=4)
-def _load_lite0(size: tuple[int, int], weights_path: str | None, channels_last: bool = True) -> Any:
+def _load_lite0(size: tuple[int, int], weights_path: str | None, *, channels_last: bool) -> Any:
     from efficientnet_lite_pytorch import EfficientNet
 
     if weights_path is None:
@@ -163,7 +163,7 @@ class EfficientNetPerceptual:
             WeightsFileError: if the weights file is missing or does not match the network.
         """
         self.cfg = cfg or PerceptualConfig()
-        self.net: Any = _load_lite0(tuple(self.cfg.size), self.cfg.weights_path, self.cfg.channels_last)
+        self.net: Any = _load_lite0(tuple(self.cfg.size), self.cfg.weights_path, channels_last=self.cfg.channels_last)
         self._layout = torch.channels_last if self.cfg.channels_last else torch.contiguous_format
         self._last_target: tuple[torch.Tensor, list[torch.Tensor]] | None = None
 
@@ -222,7 +222,7 @@ class EfficientNetPerceptual:
         if tgt.shape[0] != 1:
             raise NavInputError(f"target: expected one image, got a batch of {tgt.shape[0]}")
         last = self._last_target
-        if last is None or last[0].shape != tgt.shape or not torch.equal(last[0], tgt):
+        if last is None or not torch.equal(last[0], tgt):  # False for another shape too
             # A copy of its own: the caller may edit the image in place before the next call.
             last = self._last_target = (tgt.clone(), [_unit(t) for t in self._forward(tgt)])
         return last[1]

@@ -30,7 +30,7 @@ def _lite0(size_hw: tuple[int, int]) -> Any:
 
     # NCHW, as the shipped checkpoint was trained and measured with: the channels-last network the pose search
     # uses rounds differently in the last bits, which the closed loop would amplify.
-    return _load_lite0(size_hw, None, False)
+    return _load_lite0(size_hw, None, channels_last=False)
 
 
 class FrozenLite0Trunk:

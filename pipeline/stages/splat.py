@@ -28,9 +28,13 @@ def _train() -> TrainConfig:
     # The library's defaults are gsplat's GPU schedule (3000 steps, SH degree 3); the stage's are the CPU budget:
     # 3000 steps, SH degree 1, a faster MCMC growth to reach the budget within them, held-out views every 500.
     # cap_max is the ceiling of the capacity rule (CapacityConfig), not the budget itself.
+    # opacity_reg 0.003, not gsplat's 0.01: chosen on val-wide-0/300, where 0.01 gave 28.67 dB held out and 0.003
+    # 28.98 dB with a fifth fewer blends per pixel in the pose search's renders; the L1 pull on opacity leaves a
+    # haze of large faint Gaussians (0.05: 27.23 dB, a fifth more blends). datasets/results/opacity-reg-2026-12-25.
     from pipeline.splat.train import TrainConfig
 
-    return TrainConfig(iterations=3000, sh_degree=1, cap_max=200_000, mcmc_grow_factor=1.3, eval_every=500)
+    return TrainConfig(iterations=3000, sh_degree=1, cap_max=200_000, mcmc_grow_factor=1.3, eval_every=500,
+                       opacity_reg=0.003)
 
 
 BACKENDS = ("auto", "cpu", "torch", "gsplat")
@@ -94,6 +98,7 @@ class SplatStageConfig:
         check_range("splat", "train.iterations", t.iterations, 1, 1_000_000)
         check_range("splat", "train.cap_max", t.cap_max, 100, 10_000_000)
         check_range("splat", "train.sh_degree", t.sh_degree, 0, 3)
+        check_range("splat", "train.opacity_reg", t.opacity_reg, 0.0, 10.0)
         check_range("splat", "train_scale", self.train_scale, 0.05, 1.0)
         if t.backend not in BACKENDS:
             raise ConfigError(f"splat.train.backend: {t.backend!r} is not one of {', '.join(BACKENDS)}")

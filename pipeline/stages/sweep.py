@@ -201,6 +201,9 @@ class DemoConfig(SweepConfig):
             default of 20,000 being the budget every map had before the rule, so a cold demo stays within
             minutes; 0 = the capacity rule as in a sweep.
         pairing: SfM pairing.
+        opacity_reg: the splat's MCMC opacity regulariser: 0.01, the value the demo's measured map was trained
+            with (the splat stage's default has been 0.003 since datasets/results/opacity-reg-2026-12-25, chosen
+            for maps under the capacity rule), so the demo's map and outcome stay those measured.
     """
 
     envs: tuple[str, ...] = ("small",)
@@ -210,10 +213,12 @@ class DemoConfig(SweepConfig):
     iterations: int = 1500
     gaussians: int = 20_000
     pairing: str = "sequential+odometry"
+    opacity_reg: float = 0.01
 
 
 def _demo_params(cfg: DemoConfig) -> dict[str, str]:
-    p = {"splat.train.iterations": str(cfg.iterations), "sfm.colmap.pairing": cfg.pairing}
+    p = {"splat.train.iterations": str(cfg.iterations), "sfm.colmap.pairing": cfg.pairing,
+         "splat.train.opacity_reg": str(cfg.opacity_reg)}
     if cfg.gaussians > 0:
         p |= {"splat.capacity.per_m2": "0", "splat.train.cap_max": str(cfg.gaussians)}
     return p

@@ -116,3 +116,18 @@ def test_sfm_failure_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixt
     from pipeline.core.cache import Cache
 
     assert {a.stage for a in Cache(tmp_path / "c").iter_artefacts()} == {"scene", "explore"}
+
+
+def test_opacity_regulariser_is_checked_and_the_demo_keeps_its_own(tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from pipeline.core.cache import Cache
+    from pipeline.stages.splat import SplatStageConfig
+    from pipeline.stages.sweep import DemoConfig, _demo_params
+
+    assert SplatStageConfig().train.opacity_reg == 0.003
+    assert main(["run", "splat", *P, "-p", "splat.train.opacity_reg=-0.1", "--cache", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "splat.train.opacity_reg: -0.1 is outside" in err[0], err
+    assert list(Cache(tmp_path / "c").iter_artefacts()) == []
+    # The demo's map stays the one its results were measured with, whatever the stage's default.
+    assert _demo_params(DemoConfig())["splat.train.opacity_reg"] == "0.01"

@@ -101,6 +101,9 @@ def main(cache: str, counts: bool) -> None:
     settle_threads()
     found = [Path(p).parent / m["artefact_name"] for p in glob.glob(f"{cache}/objects/*/*/manifest.json")
              if (m := json.load(open(p)))["stage"] == "splat"]
+    if len(found) != 1:  # glob order is arbitrary: with two maps it would time whichever came first
+        sys.exit(f"render_profile.py: {cache} holds {len(found)} splat artefacts, not one: "
+                 + ", ".join(str(f) for f in found))
     with McapReader(found[0]) as r:
         act = load_splat(r).activated()
         cam = splat_camera(r, "cpu", 1.0)

@@ -13,6 +13,12 @@ Usage::
 
 Prints one Markdown table (one row per query) and the counts of each verdict. The parameters must name the
 cached ``localize`` target exactly as it was run (the stage is not re-run; a missing target is an error).
+
+``--sweep`` says, for each query, where the search's candidates stood against the truth: the rank of the truth's
+basin among the coarse lattice's distinct basins (the sweep hands the first ``search.grid_keep`` of them to the
+fine search), and whether one of the retrieval seeds lies in it. It builds the coarse lattice once (as the stage
+does) and re-scores it per query; a search failure whose truth basin ranks past ``grid_keep`` and holds no seed was
+never offered to the fine search.
 """
 
 from __future__ import annotations
@@ -35,14 +41,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--images", default="", metavar="DIR",
                     help="also write DIR/<episode>-<role>.png per query: the query, the render at the truth and the "
                          "render at the estimate, side by side")
+    ap.add_argument("--sweep", action="store_true",
+                    help="also give the rank of the truth's basin in the coarse sweep and whether a retrieval seed "
+                         "lies in it (builds the coarse lattice: minutes on a large map)")
     args = ap.parse_args(argv)
 
 
     from PIL import Image
 
     from pipeline.artefacts import episodes as episodes_art
+    from pipeline.artefacts.explore import read_explore
     from pipeline.artefacts.sfm import world_from_splat
-    from pipeline.artefacts.splat import load_splat, splat_camera
+    from pipeline.artefacts.splat import load_splat, pose_searcher, splat_camera
     from pipeline.config import parse_assignments
     from pipeline.core.cache import Cache
     from pipeline.core.graph import resolve
@@ -61,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         params = parse_assignments(args.params)
         root = resolve("localize", params)
         cache = Cache(args.cache)
-        nodes = {"localize": root, **{n: root.inputs[n] for n in ("splat", "episodes", "sfm")}}
+        names = ("splat", "episodes", "sfm") + (("explore",) if args.sweep else ())
+        nodes = {"localize": root, **{n: root.inputs[n] for n in names}}
         arts = {}
         runner = Runner(cache, None)
         for name, node in nodes.items():
@@ -71,14 +82,19 @@ def main(argv: list[str] | None = None) -> int:
             if art is None:
                 raise PipelineError(f"{name} is not cached in {args.cache} for these parameters")
             arts[name] = art
-    except PipelineError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except PipelineError as err:
+        print(f"error: {err}", file=sys.stderr)
         return 2
     cfg = root.config
     assert isinstance(cfg, LocalizeConfig)
+    searcher = None
     with McapReader(arts["splat"].mcap) as r:
-        act = load_splat(r).activated()
+        model = load_splat(r)
+        act = model.activated()
         cam = splat_camera(r, cfg.backend, cfg.render_scale)
+        if args.sweep:
+            with McapReader(arts["explore"].mcap) as re:
+                searcher = pose_searcher(r, read_explore(re), cfg, coarse=True, model=model)
     with McapReader(arts["sfm"].mcap) as r:
         world_from = world_from_splat(r)
     with McapReader(arts["episodes"].mcap) as r:
@@ -103,8 +119,10 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = Path(args.images) if args.images else None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-    print("| episode | role | PE ok | loss at estimate | loss at truth | verdict |")
-    print("|---|---|---|---|---|---|")
+    sweep_cols = " truth basin rank (of distinct) | seed in it |" if searcher is not None else ""
+    print("| episode | role | PE ok | loss at estimate | loss at truth | verdict |" + sweep_cols)
+    print("|---|---|---|---|---|---|" + ("---|---|" if searcher is not None else ""))
+    ranks: dict[str, list[int]] = {"ok": [], "search": [], "map": []}
     for e in estimates:
         truth = to_splat(e.truth.x, e.truth.y, e.truth.yaw)
         est = np.array([e.estimate.x, e.estimate.y, e.estimate.yaw])
@@ -116,11 +134,48 @@ def main(argv: list[str] | None = None) -> int:
             Image.fromarray(np.ascontiguousarray(strip, dtype=np.uint8)).save(out_dir / f"{e.episode}-{e.role}.png")
         verdict = "ok" if e.pe_success else ("search" if loss_truth < loss_est else "map")
         counts[verdict] += 1
+        extra = ""
+        if searcher is not None:
+            rank, seeded = _sweep_standing(searcher, target, truth)
+            ranks[verdict].append(rank)
+            extra = f" {rank if rank > 0 else 'none'} | {'yes' if seeded else 'no'} |"
         print(f"| {e.episode} | {e.role} | {'yes' if e.pe_success else 'no'} | {loss_est:.3f} | {loss_truth:.3f} | "
-              f"{verdict} |")
+              f"{verdict} |" + extra)
     print(f"\n{counts['ok']} found, {counts['search']} search failures (the truth scores better), "
           f"{counts['map']} map failures (the truth scores worse than the wrong estimate)")
+    if searcher is not None:
+        keep = searcher.scfg.grid_keep
+        for v in ("search", "map"):
+            within = sum(1 for k in ranks[v] if 0 < k <= keep)
+            print(f"{v} failures: truth basin within the sweep's {keep} kept basins for {within} of {len(ranks[v])}; "
+                  f"ranks {sorted(ranks[v])}")
     return 0
+
+
+def _sweep_standing(searcher: object, target: NDArray[np.uint8], truth: NDArray[np.float64]) -> tuple[int, bool]:
+    """(rank of the truth's basin among the coarse lattice's distinct basins, 1-based, 0 when no lattice pose
+    lies in it; whether a retrieval seed lies in it), with the basins as :func:`_coarse_sweep` picks them."""
+    import math
+
+    from pipeline.nav.posesearch import _distinct_starts, _wrap, retrieve
+
+    s = searcher  # a pipeline.nav.searcher.PoseSearcher
+    cfg = s.scfg  # type: ignore[attr-defined]
+    radius = max(cfg.basin_radius, cfg.grid_spacing)
+    yaw_tol = max(math.radians(cfg.basin_yaw_deg), math.pi / cfg.grid_yaws)
+
+    def near(q: NDArray[np.float64]) -> NDArray[np.bool_]:
+        q = np.atleast_2d(q)
+        return (np.hypot(q[:, 0] - truth[0], q[:, 1] - truth[1]) <= radius) & (
+            np.abs(np.asarray(_wrap(q[:, 2] - truth[2]))) <= yaw_tol)
+
+    bank = s.bank  # type: ignore[attr-defined]
+    losses = s.coarse_metric.distance_to_features(target, bank.features)  # type: ignore[attr-defined]
+    starts = _distinct_starts(bank.poses, losses, len(bank.poses), radius, yaw_tol)
+    hit = near(bank.poses[starts])
+    rank = int(np.argmax(hit)) + 1 if hit.any() else 0
+    seeds = retrieve(s.desc_model.descriptor(target)[0], s.db_desc, cfg.n_seeds)  # type: ignore[attr-defined]
+    return rank, bool(near(s.db_poses[seeds]).any())  # type: ignore[attr-defined]
 
 
 if __name__ == "__main__":

@@ -374,6 +374,30 @@ def test_localize_diagnose_and_db_coverage_tools(cache: Path, tmp_path: Path,
         w = splat_camera(r).width
     assert all(Image.open(p).size[0] == 3 * w for p in strips)
 
+    # --sweep: the truth basin's rank among the coarse lattice's distinct basins, and whether a seed lies in it
+    assert diag.main([*args, "--sweep"]) == 0
+    out = capsys.readouterr().out
+    rows = [ln.strip("|").split("|") for ln in out.splitlines() if ln.startswith("| 0 |") or ln.startswith("| 1 |")]
+    assert len(rows) == 4 and all(len(r) == 8 for r in rows), rows
+    assert all(r[6].strip() == "none" or int(r[6]) >= 1 for r in rows)
+    assert all(r[7].strip() in ("yes", "no") for r in rows)
+    assert "search failures: truth basin within the sweep's" in out and "map failures: truth basin" in out
+
+    # on the map itself: a lattice pose's own render puts its basin first; a pose off the lattice has none
+    import numpy as np
+
+    from pipeline.artefacts.explore import read_explore
+    from pipeline.artefacts.splat import load_splat, pose_searcher
+    from pipeline.stages.localize import LocalizeConfig
+
+    with McapReader(_artefact("explore", cache, P, capsys)) as re, \
+            McapReader(_artefact("splat", cache, P, capsys)) as r:
+        searcher = pose_searcher(r, read_explore(re), LocalizeConfig(), coarse=True, model=load_splat(r))
+    q = searcher.bank.poses[len(searcher.bank.poses) // 2]
+    view = searcher.cam.render(searcher.act, q[None])[0]
+    assert diag._sweep_standing(searcher, view, q)[0] == 1
+    assert diag._sweep_standing(searcher, view, q + np.array([100.0, 100.0, 0.0]))[0] == 0
+
     cov = load_tool("db_coverage")
     assert cov.main([*args, "--radius", "100", "--yaw", "180"]) == 0
     assert "4 of 4 queries covered" in capsys.readouterr().out, "every DB camera is near enough"

@@ -16,9 +16,11 @@ cached ``localize`` target exactly as it was run (the stage is not re-run; a mis
 
 ``--sweep`` says, for each query, where the search's candidates stood against the truth: the rank of the truth's
 basin among the coarse lattice's distinct basins (the sweep hands the first ``search.grid_keep`` of them to the
-fine search), and whether one of the retrieval seeds lies in it. It builds the coarse lattice once (as the stage
-does) and re-scores it per query; a search failure whose truth basin ranks past ``grid_keep`` and holds no seed was
-never offered to the fine search.
+fine search; ``outside (d m)`` when the truth lies d m outside the search's bounds, ``dropped`` when the lattice
+cells near it were dropped as colliding), whether one of the retrieval seeds lies in it, and whether the truth
+itself collides in the map (its loss in the search then carries the collision penalty, which the losses in this
+table leave out). It builds the coarse lattice once (as the stage does) and re-scores it per query; a search
+failure whose truth basin ranks past ``grid_keep`` and holds no seed was never offered to the fine search.
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.io.mcap_io import McapReader
     from pipeline.io.schemas import pb
     from pipeline.nav.perceptual import EfficientNetPerceptual
+    from pipeline.nav.posesearch import search_bounds
     from pipeline.stages.localize import LocalizeConfig
 
     try:
@@ -119,10 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = Path(args.images) if args.images else None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-    sweep_cols = " truth basin rank (of distinct) | seed in it |" if searcher is not None else ""
+    sweep_cols = " truth basin rank (of distinct) | seed in it | truth collides |" if searcher is not None else ""
     print("| episode | role | PE ok | loss at estimate | loss at truth | verdict |" + sweep_cols)
-    print("|---|---|---|---|---|---|" + ("---|---|" if searcher is not None else ""))
-    ranks: dict[str, list[int]] = {"ok": [], "search": [], "map": []}
+    print("|---|---|---|---|---|---|" + ("---|---|---|" if searcher is not None else ""))
+    ranks: dict[str, list[int]] = {"ok": [], "search": [], "map": []}  # -1 outside the bounds, 0 dropped
     for e in estimates:
         truth = to_splat(e.truth.x, e.truth.y, e.truth.yaw)
         est = np.array([e.estimate.x, e.estimate.y, e.estimate.yaw])
@@ -138,7 +141,11 @@ def main(argv: list[str] | None = None) -> int:
         if searcher is not None:
             rank, seeded = _sweep_standing(searcher, target, truth)
             ranks[verdict].append(rank)
-            extra = f" {rank if rank > 0 else 'none'} | {'yes' if seeded else 'no'} |"
+            collides = bool(searcher.collide(truth[None])[0])
+            lo, hi = search_bounds(searcher.db_poses, searcher.scfg)
+            beyond = float(np.hypot(*np.maximum(np.maximum(lo - truth[:2], truth[:2] - hi), 0.0)))
+            where = {0: "dropped", -1: f"outside ({beyond:.2f} m)"}.get(rank, str(rank))
+            extra = f" {where} | {'yes' if seeded else 'no'} | {'yes' if collides else 'no'} |"
         print(f"| {e.episode} | {e.role} | {'yes' if e.pe_success else 'no'} | {loss_est:.3f} | {loss_truth:.3f} | "
               f"{verdict} |" + extra)
     print(f"\n{counts['ok']} found, {counts['search']} search failures (the truth scores better), "
@@ -148,16 +155,18 @@ def main(argv: list[str] | None = None) -> int:
         for v in ("search", "map"):
             within = sum(1 for k in ranks[v] if 0 < k <= keep)
             print(f"{v} failures: truth basin within the sweep's {keep} kept basins for {within} of {len(ranks[v])}; "
-                  f"ranks {sorted(ranks[v])}")
+                  f"{ranks[v].count(-1)} outside the bounds, {ranks[v].count(0)} in dropped cells; ranks "
+                  f"{sorted(k for k in ranks[v] if k > 0)}")
     return 0
 
 
 def _sweep_standing(searcher: object, target: NDArray[np.uint8], truth: NDArray[np.float64]) -> tuple[int, bool]:
-    """(rank of the truth's basin among the coarse lattice's distinct basins, 1-based, 0 when no lattice pose
-    lies in it; whether a retrieval seed lies in it), with the basins as :func:`_coarse_sweep` picks them."""
+    """(rank of the truth's basin among the coarse lattice's distinct basins, 1-based: 0 when no lattice pose
+    lies in it, -1 when the truth is outside the search's bounds; whether a retrieval seed lies in it), with the
+    basins as :func:`_coarse_sweep` picks them."""
     import math
 
-    from pipeline.nav.posesearch import _distinct_starts, _wrap, retrieve
+    from pipeline.nav.posesearch import _distinct_starts, _wrap, retrieve, search_bounds
 
     s = searcher  # a pipeline.nav.searcher.PoseSearcher
     cfg = s.scfg  # type: ignore[attr-defined]
@@ -173,7 +182,9 @@ def _sweep_standing(searcher: object, target: NDArray[np.uint8], truth: NDArray[
     losses = s.coarse_metric.distance_to_features(target, bank.features)  # type: ignore[attr-defined]
     starts = _distinct_starts(bank.poses, losses, len(bank.poses), radius, yaw_tol)
     hit = near(bank.poses[starts])
-    rank = int(np.argmax(hit)) + 1 if hit.any() else 0
+    lo, hi = search_bounds(s.db_poses, cfg)  # type: ignore[attr-defined]
+    inside = bool(np.all(truth[:2] >= lo) and np.all(truth[:2] <= hi))
+    rank = int(np.argmax(hit)) + 1 if hit.any() else (0 if inside else -1)
     seeds = retrieve(s.desc_model.descriptor(target)[0], s.db_desc, cfg.n_seeds)  # type: ignore[attr-defined]
     return rank, bool(near(s.db_poses[seeds]).any())  # type: ignore[attr-defined]
 

@@ -378,9 +378,9 @@ def test_localize_diagnose_and_db_coverage_tools(cache: Path, tmp_path: Path,
     assert diag.main([*args, "--sweep"]) == 0
     out = capsys.readouterr().out
     rows = [ln.strip("|").split("|") for ln in out.splitlines() if ln.startswith("| 0 |") or ln.startswith("| 1 |")]
-    assert len(rows) == 4 and all(len(r) == 8 for r in rows), rows
-    assert all(r[6].strip() == "none" or int(r[6]) >= 1 for r in rows)
-    assert all(r[7].strip() in ("yes", "no") for r in rows)
+    assert len(rows) == 4 and all(len(r) == 9 for r in rows), rows
+    assert all(r[6].strip().startswith("outside (") or r[6].strip() == "dropped" or int(r[6]) >= 1 for r in rows)
+    assert all(r[7].strip() in ("yes", "no") and r[8].strip() in ("yes", "no") for r in rows)
     assert "search failures: truth basin within the sweep's" in out and "map failures: truth basin" in out
 
     # on the map itself: a lattice pose's own render puts its basin first; a pose off the lattice has none
@@ -396,7 +396,7 @@ def test_localize_diagnose_and_db_coverage_tools(cache: Path, tmp_path: Path,
     q = searcher.bank.poses[len(searcher.bank.poses) // 2]
     view = searcher.cam.render(searcher.act, q[None])[0]
     assert diag._sweep_standing(searcher, view, q)[0] == 1
-    assert diag._sweep_standing(searcher, view, q + np.array([100.0, 100.0, 0.0]))[0] == 0
+    assert diag._sweep_standing(searcher, view, q + np.array([100.0, 100.0, 0.0]))[0] == -1, "outside the bounds"
 
     cov = load_tool("db_coverage")
     assert cov.main([*args, "--radius", "100", "--yaw", "180"]) == 0

@@ -31,10 +31,12 @@ if TYPE_CHECKING:
 
 def _search() -> PoseSearchConfig:
     # The stage runs the coarse-to-fine lattice sweep before TPE (grid_spacing 0.5 m); the library's default
-    # (0: off) is the paper's pure TPE search, which its tests and benchmarks measure.
+    # (0: off) is the paper's pure TPE search, which its tests and benchmarks measure. The box is the DB cameras'
+    # bounding box grown by 1.5 m (the library's 0.5 m clipped out queries the DB sees from inside: on val-0/300
+    # and val-1/300, 15 of 17 search failures lay outside it; datasets/results/search-bounds-2026-12-25).
     from pipeline.nav.posesearch import PoseSearchConfig
 
-    return PoseSearchConfig(grid_spacing=0.5)
+    return PoseSearchConfig(grid_spacing=0.5, bounds_margin=1.5)
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,9 @@ class LocalizeConfig:
         together), ``n_seeds`` (DB images enqueued by retrieval; 0 = the paper's pure TPE), ``refine_fraction``
         (share of the trials spent on local refinement; 0 = pure TPE), ``grid_spacing`` (lattice step, m, of the
         coarse-to-fine sweep run before TPE: 0.5 here; 0 = off, the paper's search and the library's default),
-        ``grid_yaws``, ``grid_keep``... Set by the stage: ``seed`` (from ``seed``).
+        ``grid_yaws``, ``grid_keep``, ``bounds_margin`` (growth, m, of the DB cameras' bounding box that bounds the
+        search: 1.5 here, the library's 0.5 clips out queries past the outermost DB camera)... Set by the stage:
+        ``seed`` (from ``seed``).
     coarse_scale: render scale of the coarse sweep (fraction of the splat's training resolution).
     coarse_height, coarse_width: working resolution of the coarse sweep's EfficientNet distance (a low one
         widens the loss basin).

@@ -28,11 +28,15 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pipeline.core.isa  # noqa: F401  (first: pins the CPU instruction set numpy and torch load with)
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from pipeline.nav.searcher import PoseSearcher
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,7 +70,6 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.io.mcap_io import McapReader
     from pipeline.io.schemas import pb
     from pipeline.nav.perceptual import EfficientNetPerceptual
-    from pipeline.nav.posesearch import search_bounds
     from pipeline.stages.localize import LocalizeConfig
 
     try:
@@ -139,11 +142,9 @@ def main(argv: list[str] | None = None) -> int:
         counts[verdict] += 1
         extra = ""
         if searcher is not None:
-            rank, seeded = _sweep_standing(searcher, target, truth)
+            rank, seeded, beyond = _sweep_standing(searcher, target, truth)
             ranks[verdict].append(rank)
             collides = bool(searcher.collide(truth[None])[0])
-            lo, hi = search_bounds(searcher.db_poses, searcher.scfg)
-            beyond = float(np.hypot(*np.maximum(np.maximum(lo - truth[:2], truth[:2] - hi), 0.0)))
             where = {0: "dropped", -1: f"outside ({beyond:.2f} m)"}.get(rank, str(rank))
             extra = f" {where} | {'yes' if seeded else 'no'} | {'yes' if collides else 'no'} |"
         print(f"| {e.episode} | {e.role} | {'yes' if e.pe_success else 'no'} | {loss_est:.3f} | {loss_truth:.3f} | "
@@ -160,33 +161,30 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _sweep_standing(searcher: object, target: NDArray[np.uint8], truth: NDArray[np.float64]) -> tuple[int, bool]:
+def _sweep_standing(s: PoseSearcher, target: NDArray[np.uint8],
+                    truth: NDArray[np.float64]) -> tuple[int, bool, float]:
     """(rank of the truth's basin among the coarse lattice's distinct basins, 1-based: 0 when no lattice pose
-    lies in it, -1 when the truth is outside the search's bounds; whether a retrieval seed lies in it), with the
-    basins as :func:`_coarse_sweep` picks them."""
-    import math
+    lies in it, -1 when the truth is outside the search's bounds; whether a retrieval seed lies in it; how far
+    the truth lies outside the bounds, m, 0 inside), with the basins as the coarse sweep picks them."""
+    from pipeline.nav.posesearch import _distinct_starts, _wrap, retrieve, search_bounds, sweep_basin
 
-    from pipeline.nav.posesearch import _distinct_starts, _wrap, retrieve, search_bounds
-
-    s = searcher  # a pipeline.nav.searcher.PoseSearcher
-    cfg = s.scfg  # type: ignore[attr-defined]
-    radius = max(cfg.basin_radius, cfg.grid_spacing)
-    yaw_tol = max(math.radians(cfg.basin_yaw_deg), math.pi / cfg.grid_yaws)
+    cfg = s.scfg
+    radius, yaw_tol = sweep_basin(cfg)
 
     def near(q: NDArray[np.float64]) -> NDArray[np.bool_]:
         q = np.atleast_2d(q)
         return (np.hypot(q[:, 0] - truth[0], q[:, 1] - truth[1]) <= radius) & (
             np.abs(np.asarray(_wrap(q[:, 2] - truth[2]))) <= yaw_tol)
 
-    bank = s.bank  # type: ignore[attr-defined]
-    losses = s.coarse_metric.distance_to_features(target, bank.features)  # type: ignore[attr-defined]
+    bank = s.bank
+    losses = s.coarse_metric.distance_to_features(target, bank.features)
     starts = _distinct_starts(bank.poses, losses, len(bank.poses), radius, yaw_tol)
     hit = near(bank.poses[starts])
-    lo, hi = search_bounds(s.db_poses, cfg)  # type: ignore[attr-defined]
-    inside = bool(np.all(truth[:2] >= lo) and np.all(truth[:2] <= hi))
-    rank = int(np.argmax(hit)) + 1 if hit.any() else (0 if inside else -1)
-    seeds = retrieve(s.desc_model.descriptor(target)[0], s.db_desc, cfg.n_seeds)  # type: ignore[attr-defined]
-    return rank, bool(near(s.db_poses[seeds]).any())  # type: ignore[attr-defined]
+    lo, hi = search_bounds(s.db_poses, cfg)
+    beyond = float(np.hypot(*np.maximum(np.maximum(lo - truth[:2], truth[:2] - hi), 0.0)))
+    rank = int(np.argmax(hit)) + 1 if hit.any() else (0 if beyond == 0.0 else -1)
+    seeds = retrieve(s.desc_model.descriptor(target)[0], s.db_desc, cfg.n_seeds)
+    return rank, bool(near(s.db_poses[seeds]).any()), beyond
 
 
 if __name__ == "__main__":

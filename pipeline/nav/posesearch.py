@@ -228,6 +228,12 @@ def sweep_lattice(lo: F64, hi: F64, spacing: float, n_yaws: int, collision_fn: C
     return np.column_stack([np.repeat(cells[:, :2], n_yaws, axis=0), np.tile(yaws, len(cells))])
 
 
+def sweep_basin(cfg: PoseSearchConfig) -> tuple[float, float]:
+    """The coarse sweep's basin: ``(xy radius, yaw half-width in rad)`` within which two lattice poses count as one
+    basin (at least one lattice step and one heading step, so neighbours of a cell merge)."""
+    return max(cfg.basin_radius, cfg.grid_spacing), max(math.radians(cfg.basin_yaw_deg), math.pi / cfg.grid_yaws)
+
+
 def _coarse_sweep(
     target: ImageBatch,
     render_fn: RenderFn,
@@ -267,8 +273,8 @@ def _coarse_sweep(
                 for k in range(0, len(grid), cfg.batch_size)
             ]
         )
-    yaw_tol = max(math.radians(cfg.basin_yaw_deg), math.pi / cfg.grid_yaws)
-    starts = _distinct_starts(grid, losses, cfg.grid_keep, max(cfg.basin_radius, cfg.grid_spacing), yaw_tol)
+    radius, yaw_tol = sweep_basin(cfg)
+    starts = _distinct_starts(grid, losses, cfg.grid_keep, radius, yaw_tol)
     best_q = grid[starts].copy()
     best_l = losses[starts].copy()
     n_eval = len(grid)

@@ -9,7 +9,8 @@ splat seconds per training step, localisation seconds per query, target seconds 
 seconds per episode by method), then prices each stage the sweep would still run (``pipeline run sweep -n``'s
 list) and prints a table in worker-hours with the wall time for each worker count. Unit costs are those of the
 machine and load the timings came from (two stages sharing two cores here). Stages with no measurement of their
-kind are listed as unpriced.
+kind are listed as unpriced. The nodes already cached are listed with the time they took when they ran, so the
+last line prices the whole target: what is still to run plus what the cache holds.
 
 A splat's cost grows with its Gaussians, and under the capacity rule (``splat.capacity.per_m2``) its budget is
 known only once its SfM points are: a splat is priced at the measured seconds per step and Gaussian times its
@@ -48,7 +49,7 @@ def _field(ms: Mapping[str, dict[str, Any]], m: dict[str, Any], name: str) -> An
         return cfg[leaf]
     for ref in m.get("inputs", {}).values():
         key = ref.get("key") if isinstance(ref, dict) else ref
-        if key in ms:
+        if isinstance(key, str) and key in ms:
             v = _field(ms, ms[key], name)
             if v is not None:
                 return v
@@ -149,16 +150,18 @@ def main(argv: list[str] | None = None) -> int:
     totals: dict[str, float] = defaultdict(float)
     counts: dict[str, int] = defaultdict(int)
     unpriced: dict[str, int] = defaultdict(int)
-    cached = 0
-    for item in Runner(cache, None, verbose=False).plan(root):
+    items = Runner(cache, None, verbose=False).plan(root)
+    cached = sum(item.action != "run" for item in items)  # cached, or not needed (what uses it is cached by recipe)
+    spent = measured(items, ms)
+    for item in items:
         node, cfg, stage = item.node, item.node.config, item.node.name
-        if item.action != "run":  # cached, or not needed (what uses it is cached by recipe)
-            cached += 1
+        if item.action != "run":
             continue
         trials = int(_node_field(node, "trials") or 0)
-        label, seconds = stage, None
+        if stage not in PRICED:
+            continue  # seconds to minutes
+        label, seconds = _label(node), None
         if stage == "sfm":
-            label = f"sfm ({cfg.colmap.mapper})"
             pts = units["sfm"].get(cfg.colmap.mapper)
             if pts:
                 seconds = sfm_seconds(pts, int(_node_field(node, "db_size")))
@@ -170,12 +173,8 @@ def main(argv: list[str] | None = None) -> int:
         elif stage == "localize":
             seconds = units["localize query"] * 2 * trials if "localize query" in units else None
         elif stage in ("targets", "rollout"):
-            method = _node_field(node, "method")
-            label = f"{stage} ({method})"
-            k = f"{stage} episode {method}"
+            k = f"{stage} episode {_node_field(node, 'method')}"
             seconds = units[k] * trials if k in units else None
-        else:
-            continue  # scene, explore, episodes, plan, evaluate, vnm (shipped checkpoint): seconds to minutes
         if seconds is None:
             unpriced[label] += 1
         else:
@@ -190,8 +189,39 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wall with {w:>2} workers (perfect packing): {total / w:.1f} h")
     for k, n in sorted(unpriced.items()):
         print(f"unpriced (no measurement of this kind): {k} x{n}")
-    print(f"already cached: {cached} nodes")
+    done = sum(spent.values()) / 3600
+    print(f"already cached: {cached} nodes, {done:.2f} worker-h measured in them"
+          + (f" ({', '.join(f'{k} {v / 3600:.2f}' for k, v in sorted(spent.items()))})" if spent else ""))
+    print(f"the whole target: {total + done:.2f} worker-h (still to run + measured in the cache)")
     return 0
+
+
+PRICED = ("sfm", "splat", "localize", "targets", "rollout")
+"""The stages priced here; the others (scene, explore, episodes, plan, evaluate, vnm) take seconds to minutes."""
+
+
+def measured(items: list[Any], ms: Mapping[str, dict[str, Any]]) -> dict[str, float]:
+    """Seconds the cached priced nodes of a plan took when they ran (their manifests' timings), by table row.
+
+    Args:
+        items: ``Runner.plan`` items.
+        ms: the cache's manifests (:func:`_manifests`).
+    """
+    spent: dict[str, float] = defaultdict(float)
+    for item in items:
+        if item.action == "cached" and item.key in ms and item.node.name in PRICED:
+            spent[_label(item.node)] += float(ms[item.key]["timings"]["seconds"])
+    return dict(spent)
+
+
+def _label(node: Any) -> str:
+    """The table row a priced node counts in: ``sfm (mapper)``, ``targets (method)``, ``rollout (method)`` or the
+    stage's name."""
+    if node.name == "sfm":
+        return f"sfm ({node.config.colmap.mapper})"
+    if node.name in ("targets", "rollout"):
+        return f"{node.name} ({_node_field(node, 'method')})"
+    return str(node.name)
 
 
 def _node_field(node: Any, name: str) -> Any:

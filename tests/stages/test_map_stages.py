@@ -105,6 +105,15 @@ def test_sweep_cost_prices_a_splat_by_its_budget(cache: Path) -> None:
     assert cost.splat_budget(resolve("splat", {"env": "small", "splat.train.cap_max": "7000"}), maps) == 7000
     units = cost.unit_costs(manifests, {k: v[2] for k, v in maps.items()})
     assert units["splat Gaussian-step"] > 0 and units["splat step"] > units["splat Gaussian-step"] * 100
+    # The cached nodes of a plan count with the time they took: here the splat just trained and its SfM.
+    from pipeline.config import parse_assignments
+    from pipeline.core.runner import Runner
+
+    items = Runner(Cache(cache), None, verbose=False).plan(resolve("splat", parse_assignments(args[1::2])))
+    splat_key = next(i.key for i in items if i.node.name == "splat")
+    spent = cost.measured(items, manifests)
+    assert spent["splat"] == float(manifests[splat_key]["timings"]["seconds"]) > 0
+    assert set(spent) <= {"splat", "sfm (incremental)"}
 
 
 def test_sfm_failure_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

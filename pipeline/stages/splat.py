@@ -26,14 +26,17 @@ _WALL_CLOCK = ("elapsed_s",)  # curve keys that are wall-clock timings (kept out
 
 def _train() -> TrainConfig:
     # The library's defaults are gsplat's GPU schedule (3000 steps, SH degree 3); the stage's are the CPU budget:
-    # 3000 steps, SH degree 1, a faster MCMC growth to reach the budget within them, held-out views every 500.
+    # 4000 steps, SH degree 1, a faster MCMC growth to reach the budget within them, held-out views every 500.
+    # 4000, not 3000: by a rule fixed before the runs, on val-0/300 and val-1/300 it found 63 of 80 start/goal
+    # queries against 60 (5 gained, 2 lost; McNemar p = 0.45, within noise), PE-SR 25 against 24 of 40 episodes,
+    # +0.6 dB held out on both, at about 1.4 times the training time. datasets/results/iterations-2026-12-25.
     # cap_max is the ceiling of the capacity rule (CapacityConfig), not the budget itself.
     # opacity_reg 0.003, not gsplat's 0.01: chosen on val-wide-0/300, where 0.01 gave 28.67 dB held out and 0.003
     # 28.98 dB with a fifth fewer blends per pixel in the pose search's renders; the L1 pull on opacity leaves a
     # haze of large faint Gaussians (0.05: 27.23 dB, a fifth more blends). datasets/results/opacity-reg-2026-12-25.
     from pipeline.splat.train import TrainConfig
 
-    return TrainConfig(iterations=3000, sh_degree=1, cap_max=200_000, mcmc_grow_factor=1.3, eval_every=500,
+    return TrainConfig(iterations=4000, sh_degree=1, cap_max=200_000, mcmc_grow_factor=1.3, eval_every=500,
                        opacity_reg=0.003)
 
 
@@ -52,9 +55,9 @@ class CapacityConfig:
     min_points: SfM points a cell needs to count as mapped (one stray point does not map a cell).
 
     ``train.cap_max`` stays the ceiling: the budget is ``min(max(per_m2 * area, min_cap), train.cap_max)``.
-    1000 per m² with 3000 iterations was chosen on val-wide-0/300 (108 m² mapped of a 211 m² floor): 107,750
-    Gaussians, 28.67 dB held out, where 750 per m² gave 28.20 dB and at 2000 iterations 27.57 dB, and the old
-    fixed 20,000 gave 26.43 dB (datasets/results/capacity-2026-12-24).
+    1000 per m² (at 3000 iterations, the default then) was chosen on val-wide-0/300 (108 m² mapped of a 211 m²
+    floor): 107,750 Gaussians, 28.67 dB held out, where 750 per m² gave 28.20 dB and at 2000 iterations 27.57 dB,
+    and the old fixed 20,000 gave 26.43 dB (datasets/results/capacity-2026-12-24).
     """
 
     per_m2: float = 1000.0

@@ -123,8 +123,8 @@ def test_the_stage_defaults_drive_the_libraries_as_before() -> None:
         mppi=MPPIConfig(horizon=8, num_samples=512, dt=0.5, lambda_=0.02, seed=seed))
     t = SplatStageConfig().train_config()
     assert (t.iterations, t.sh_degree, t.cap_max, t.mcmc_grow_factor, t.eval_every, t.holdout_every) == (
-        3000, 1, 200_000, 1.3, 500, 8)
-    assert (t.sh_degree_interval, t.refine_start_iter, t.refine_stop_iter) == (1000, 500, 2400)
+        4000, 1, 200_000, 1.3, 500, 8)
+    assert (t.sh_degree_interval, t.refine_start_iter, t.refine_stop_iter) == (1333, 500, 3200)
     assert SplatStageConfig().capacity.per_m2 == 1000.0
     v = VnmStageConfig().train
     assert (v.steps, v.batch_size, v.lr, v.warmup_steps, v.alpha, v.goal_mask_prob) == (2000, 32, 3e-4, 50, 1e-4, 0.5)

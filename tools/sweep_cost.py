@@ -157,9 +157,9 @@ def main(argv: list[str] | None = None) -> int:
         node, cfg, stage = item.node, item.node.config, item.node.name
         if item.action != "run":
             continue
-        trials = int(_node_field(node, "trials") or 0)
         if stage not in PRICED:
             continue  # seconds to minutes
+        trials = int(_node_field(node, "trials") or 0)
         label, seconds = _label(node), None
         if stage == "sfm":
             pts = units["sfm"].get(cfg.colmap.mapper)

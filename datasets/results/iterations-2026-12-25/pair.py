@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import sys
 
-from scipy.stats import binomtest
-
 
 def _found(path: str) -> dict[tuple[int, str], bool]:
     from pipeline.artefacts.localize import read_estimates
@@ -23,11 +21,9 @@ def _found(path: str) -> dict[tuple[int, str], bool]:
         return {k: bool(e.pe_success) for k, e in read_estimates(r).items()}
 
 
-def _p(b: int, c: int) -> float:
-    return 1.0 if b + c == 0 else float(binomtest(b, b + c, 0.5).pvalue)
-
-
 def main(args: list[str]) -> int:
+    from pipeline.report import mcnemar_p
+
     if not args or len(args) % 3:
         print(__doc__, file=sys.stderr)
         return 2
@@ -46,11 +42,11 @@ def main(args: list[str]) -> int:
         only_b = sum(b[k] and not a[k] for k in a)
         fa, fb = sum(a.values()), sum(b.values())
         print(f"| {cell} | {fa} → {fb} / {len(a)} | {pe_a} → {pe_b} / {len(eps)} | {only_a} / {only_b} | "
-              f"{_p(only_a, only_b):.3f} |")
+              f"{mcnemar_p(only_a, only_b):.3f} |")
         for j, v in enumerate((len(a), fa, fb, pe_a, pe_b, len(eps), only_a, only_b)):
             tot[j] += v
     n, fa, fb, pa, pb, ne, oa, ob = tot
-    print(f"| **all** | **{fa} → {fb} / {n}** | {pa} → {pb} / {ne} | {oa} / {ob} | {_p(oa, ob):.3f} |")
+    print(f"| **all** | **{fa} → {fb} / {n}** | {pa} → {pb} / {ne} | {oa} / {ob} | {mcnemar_p(oa, ob):.3f} |")
     return 0
 
 

@@ -17,7 +17,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[3] / "tools"))
 
 import map_cells  # noqa: E402  (tools/ is not a package)
-from scipy.stats import binomtest  # noqa: E402
+
+from pipeline.report import mcnemar_p  # noqa: E402
 
 
 def main(caches: list[str]) -> int:
@@ -56,8 +57,7 @@ def main(caches: list[str]) -> int:
             assert d.keys() == w.keys(), cell
             only = {"default": sum(d[q].pe_success and not w[q].pe_success for q in d),
                     "wide": sum(w[q].pe_success and not d[q].pe_success for q in d)}
-            n_disc = only["default"] + only["wide"]
-            p = binomtest(only["wide"], n_disc).pvalue if n_disc else 1.0
+            p = mcnemar_p(only["default"], only["wide"])
             for name in ("default", "wide"):
                 est, tm = arms[name]
                 eps = sorted({q[0] for q in est})
@@ -68,8 +68,7 @@ def main(caches: list[str]) -> int:
                 tot[name][2] += only[name]
                 print(f"| {cell} | {name} | {found}/{len(est)} | {both}/{len(eps)} | {only[name]} | {p:.3f} | "
                       f"{float(tm.get('search_s_per_query', 0)):.1f} | {float(tm.get('coarse_bank_s', 0)):.0f} |")
-    disc = tot["default"][2] + tot["wide"][2]
-    p = binomtest(tot["wide"][2], disc).pvalue if disc else 1.0
+    p = mcnemar_p(tot["default"][2], tot["wide"][2])
     for name, (found, both, only) in tot.items():
         print(f"| **all** | {name} | {found} | {both} | {only} | {p:.3f} | | |")
     return 0

@@ -1,10 +1,17 @@
 """Numba kernels of the ``cpu`` rasterizer: binning, forward compositing and its hand-written backward.
 
 Each raster kernel runs one tile per ``prange`` iteration and loops Gaussians (front to back) outside pixels,
-visiting only the pixels of the Gaussian's ``alpha >= 1/255`` box inside the tile. Per-pixel state (T, and
+visiting only the rows of the Gaussian's ``alpha >= 1/255`` box inside the tile. Per-pixel state (T, and
 in the backward the running sum of composited features) lives in tile-local arrays, so the backward replays
-the forward in the same order with the same arithmetic -- no division to undo transmittance, no atomics:
-every intersection belongs to exactly one tile and gets its own gradient row.
+the forward in the same order -- no division to undo transmittance, no atomics: every intersection belongs to
+exactly one tile and gets its own gradient row.
+
+The forward evaluates whole tile rows of the box branch-free (pixels outside the box, below the alpha
+threshold or already saturated get alpha 0, which leaves T and the features exactly as they were), so LLVM
+vectorises it; ``exp`` is :func:`_exp_neg`, a polynomial that vectorises where libm's does not. The backward
+keeps libm's ``exp``: the two differ by at most a few float32 ulps (about 1e-7 relative), which perturbs the
+replayed transmittance, and so the gradient, at that level only; which contributions count comes from the
+forward's per-pixel ends (``out_last``), not from the replayed alphas.
 
 Arrays are float32 or float64 (one compiled specialisation each, cached on disk by ``cache=True``).
 """
@@ -15,6 +22,8 @@ import math
 
 import numba
 import numpy as np
+from numba import types
+from numba.extending import overload
 from numpy.typing import NDArray
 
 from pipeline.splat._project import ALPHA_THRESHOLD, MAX_ALPHA, TRANSMITTANCE_THRESHOLD
@@ -24,10 +33,58 @@ IArr = NDArray[np.int64]
 
 _A_T = ALPHA_THRESHOLD
 
+_TAYLOR = tuple(1.0 / math.factorial(k) for k in range(16))
+"""1/k! for k = 0..15: the Taylor coefficients of :func:`_exp_neg`."""
+
 
 def kernel_constants(dtype: type[np.floating]) -> Arr:
-    """The ``consts`` argument of the raster kernels for ``dtype`` (float32 or float64)."""
-    return np.array([0.5, MAX_ALPHA, ALPHA_THRESHOLD, TRANSMITTANCE_THRESHOLD, 1.0], dtype=dtype)
+    """The ``consts`` argument of the raster kernels for ``dtype`` (float32 or float64).
+
+    ``[0.5, MAX_ALPHA, ALPHA_THRESHOLD, TRANSMITTANCE_THRESHOLD, 1, 6]``; the last is the sigma beyond which no
+    contribution passes the alpha threshold (``exp(-6) = 0.0025 < 1/255`` for opacities <= 1), the clip of the
+    argument of :func:`_exp_neg`.
+    """
+    return np.array([0.5, MAX_ALPHA, ALPHA_THRESHOLD, TRANSMITTANCE_THRESHOLD, 1.0, 6.0], dtype=dtype)
+
+
+def _exp_neg(s: float) -> float:
+    """``exp(-s)`` for ``0 <= s <= 6``, in the type of ``s`` (see the numba overload below)."""
+    return math.exp(-s)
+
+
+def _exp_neg_f64(s):  # type: ignore[no-untyped-def]
+    """``exp(-s/8)`` by its degree-15 Taylor polynomial in float64, squared three times."""
+    u = -(np.float64(s) * 0.125)
+    p = _TAYLOR[15]
+    for j in range(14, -1, -1):
+        p = p * u + _TAYLOR[j]
+    p = p * p
+    p = p * p
+    return p * p
+
+
+# numba compares the overload's signature with the implementations' textually: no annotations on either.
+@overload(_exp_neg, inline="always")
+def _exp_neg_impl(s):  # type: ignore[no-untyped-def]
+    """Branch-free ``exp(-s)``, so that loops calling it vectorise (libm's scalar ``exp`` call stops LLVM's
+    vectoriser, and numba finds no SVML here).
+
+    Over ``[0, 6]`` the truncation error of the polynomial is below 5e-16 relative and the three squarings
+    multiply the rounding error by 8: 1e-14 relative in float64 (measured), and float32 arguments get the
+    float64 result rounded once (6e-8 relative, within an ulp).
+    """
+    inner = numba.njit(inline="always")(_exp_neg_f64)
+    if isinstance(s, types.Float) and s.bitwidth == 32:
+
+        def impl32(s):  # type: ignore[no-untyped-def]
+            return np.float32(inner(s))
+
+        return impl32
+
+    def impl64(s):  # type: ignore[no-untyped-def]
+        return inner(s)
+
+    return impl64
 
 
 @numba.njit(cache=True, parallel=True, nogil=True)
@@ -121,8 +178,8 @@ def raster_fwd(
         out_f: (C, H, W, D) output features (written).
         out_t: (C, H, W) output final transmittance (written).
         out_last: (C, H, W) int64 exclusive end index of each pixel's contributors (written).
-        consts: (5,) ``[0.5, MAX_ALPHA, ALPHA_THRESHOLD, TRANSMITTANCE_THRESHOLD, 1]`` in the array dtype, so
-            that float32 inputs are composited in float32 arithmetic (see :func:`kernel_constants`).
+        consts: (6,) :func:`kernel_constants` in the array dtype, so that float32 inputs are composited in
+            float32 arithmetic.
         pcx: (W,) pixel-centre x coordinates ``j + 0.5`` in the array dtype.
         pcy: (H,) pixel-centre y coordinates ``i + 0.5``.
     """
@@ -131,11 +188,14 @@ def raster_fwd(
     a_thr = consts[2]
     t_min = consts[3]
     one = consts[4]
+    s_clip = consts[5]
+    zero = one - one
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
     n_t = tiles_x * tiles_y
     D = feat.shape[1]
     n_per_cam = opac.shape[0]
+    dt = out_f.dtype
     for t in numba.prange(n_cams * n_t):
         cam = t // n_t
         tt = t - cam * n_t
@@ -148,10 +208,18 @@ def raster_fwd(
         npx = tw * (y1 - y0)
         start = offsets[t]
         end = offsets[t + 1]
-        T = np.ones(npx, dtype=out_f.dtype)
-        acc = np.zeros((npx, D), dtype=out_f.dtype)
+        T = np.ones(npx, dtype=dt)
+        live = np.ones(npx, dtype=dt)  # 1 until the pixel saturates, then 0
+        acc = np.zeros((D, npx), dtype=dt)
         last = np.full(npx, end, dtype=np.int64)
-        done = np.zeros(npx, dtype=np.bool_)
+        w_buf = np.empty(npx, dtype=dt)
+        cx = np.empty(npx, dtype=dt)  # the tile's pixel centres and columns, row-major
+        cy = np.empty(npx, dtype=dt)
+        col = np.empty(npx, dtype=np.int64)
+        for i in range(npx):
+            col[i] = i % tw
+            cx[i] = pcx[x0 + i % tw]
+            cy[i] = pcy[y0 + i // tw]
         n_done = 0
         for k in range(start, end):
             if n_done == npx:
@@ -163,44 +231,54 @@ def raster_fwd(
             cb = conic[g, 1]
             cc = conic[g, 2]
             o = opac[g % n_per_cam]
-            # Pixels with sigma beyond ln(255 o) (+ margin) are below the alpha threshold: skip exp there.
-            sig_max = math.log(max(o, 1e-30) / _A_T) + 1e-5
             px_lo = max(x0, int(math.ceil(gx - ext[g, 0] - 0.5)))
             px_hi = min(x1 - 1, int(math.floor(gx + ext[g, 0] - 0.5)))
             py_lo = max(y0, int(math.ceil(gy - ext[g, 1] - 0.5)))
             py_hi = min(y1 - 1, int(math.floor(gy + ext[g, 1] - 0.5)))
-            for py in range(py_lo, py_hi + 1):
-                dy = gy - pcy[py]
-                row = (py - y0) * tw - x0
-                for px in range(px_lo, px_hi + 1):
-                    i = row + px
-                    if done[i]:
-                        continue
-                    dx = gx - pcx[px]
-                    sigma = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if sigma < 0.0 or sigma > sig_max:
-                        continue
-                    alpha = min(a_max, o * math.exp(-sigma))
-                    if alpha < a_thr:
-                        continue
-                    Ti = T[i]
-                    next_t = Ti * (one - alpha)
-                    if next_t <= t_min:
-                        done[i] = True
-                        n_done += 1
-                        last[i] = k
-                        continue
-                    w = alpha * Ti
-                    for d in range(D):
-                        acc[i, d] += w * feat[g, d]
-                    T[i] = next_t
+            if px_hi < px_lo or py_hi < py_lo:
+                continue
+            j_lo = px_lo - x0
+            j_hi = px_hi - x0
+            # The box's whole tile rows as one contiguous span: one slice per Gaussian, a long branch-free loop.
+            i0 = (py_lo - y0) * tw
+            n_i = (py_hi - py_lo + 1) * tw
+            T_s = T[i0:i0 + n_i]
+            live_s = live[i0:i0 + n_i]
+            last_s = last[i0:i0 + n_i]
+            cx_s = cx[i0:i0 + n_i]
+            cy_s = cy[i0:i0 + n_i]
+            col_s = col[i0:i0 + n_i]
+            n_term = 0
+            for j in range(n_i):
+                dx = gx - cx_s[j]
+                dy = gy - cy_s[j]
+                sigma = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                alpha = min(a_max, o * _exp_neg(min(max(sigma, zero), s_clip)))
+                c = col_s[j]
+                ok = (sigma >= zero) & (alpha >= a_thr) & (c >= j_lo) & (c <= j_hi)
+                a = alpha * live_s[j] if ok else zero
+                Ti = T_s[j]
+                next_t = Ti * (one - a)
+                term = (a > zero) & (next_t <= t_min)  # saturates here: not composited, ends the pixel
+                a = zero if term else a
+                w_buf[j] = a * Ti
+                T_s[j] = Ti if term else next_t
+                live_s[j] = zero if term else live_s[j]
+                last_s[j] = k if term else last_s[j]
+                n_term += 1 if term else 0
+            n_done += n_term
+            for d in range(D):
+                f = feat[g, d]
+                acc_s = acc[d, i0:i0 + n_i]
+                for j in range(n_i):
+                    acc_s[j] += w_buf[j] * f
         for i in range(npx):
             py = y0 + i // tw
             px = x0 + i % tw
             out_t[cam, py, px] = T[i]
             out_last[cam, py, px] = last[i]
             for d in range(D):
-                out_f[cam, py, px, d] = acc[i, d]
+                out_f[cam, py, px, d] = acc[d, i]
 
 
 @numba.njit(cache=True, parallel=True, nogil=True)

@@ -248,3 +248,25 @@ def test_cpu_backend_bytes_do_not_depend_on_numba_thread_count() -> None:
     for other in runs[1:]:
         for x, y in zip(runs[0], other, strict=True):
             assert x.dtype == y.dtype and x.numpy().tobytes() == y.numpy().tobytes()
+
+
+def test_the_compositing_exp_matches_libm_within_an_ulp_or_so() -> None:
+    """The forward kernel's vectorisable exp(-s) (:func:`pipeline.splat._cpu_kernels._exp_neg`) over the sigma
+    range it sees, [0, 6]: float32 within 1.5 ulp of the exact value, float64 within 1e-13 relative."""
+    import numba
+
+    from pipeline.splat._cpu_kernels import _exp_neg
+
+    @numba.njit
+    def ev(s: np.ndarray) -> np.ndarray:
+        out = np.empty_like(s)
+        for i in range(s.shape[0]):
+            out[i] = _exp_neg(s[i])
+        return out
+
+    for dtype, tol in ((np.float32, 1.5 * np.finfo(np.float32).eps), (np.float64, 1e-13)):
+        s = np.linspace(0.0, 6.0, 60001).astype(dtype)
+        got = ev(s)
+        assert got.dtype == dtype
+        exact = np.exp(-s.astype(np.float64))
+        assert np.max(np.abs(got.astype(np.float64) - exact) / exact) < tol, dtype

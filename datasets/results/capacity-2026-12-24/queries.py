@@ -47,6 +47,8 @@ def dump(cache_dir: Path) -> None:
 def compare(path: Path) -> None:
     from scipy.stats import binomtest
 
+    from pipeline.report import mcnemar_p
+
     rows = list(csv.DictReader(path.open()))
     cells: dict[tuple[str, str], dict[int, dict[tuple[int, str], dict[str, str]]]] = defaultdict(dict)
     for r in rows:
@@ -72,11 +74,11 @@ def compare(path: Path) -> None:
             (ga, a), (gb, b) = sorted(eps.items())
             only_a = sum(a[e] and not b[e] for e in a)
             only_b = sum(b[e] and not a[e] for e in a)
-            p = binomtest(min(only_a, only_b), only_a + only_b).pvalue if only_a + only_b else 1.0
+            p = mcnemar_p(only_a, only_b)
             qa, qb = maps[ga], maps[gb]
             qa_only = sum(qa[x]["pe_success"] == "1" and qb[x]["pe_success"] == "0" for x in qa)
             qb_only = sum(qb[x]["pe_success"] == "1" and qa[x]["pe_success"] == "0" for x in qa)
-            pq = binomtest(min(qa_only, qb_only), qa_only + qb_only).pvalue if qa_only + qb_only else 1.0
+            pq = mcnemar_p(qa_only, qb_only)
             print(f"paired episodes (PE both): only {ga} {only_a}, only {gb} {only_b}, exact McNemar p = {p:.3f}; "
                   f"queries: only {ga} {qa_only}, only {gb} {qb_only}, p = {pq:.3f} (start and goal of an episode "
                   "are not independent)")

@@ -52,8 +52,9 @@ def _exp_neg(s: float) -> float:
     return math.exp(-s)
 
 
-def _exp_neg_f64(s):  # type: ignore[no-untyped-def]
-    """``exp(-s/8)`` by its degree-15 Taylor polynomial in float64, squared three times."""
+@numba.njit(cache=True, inline="always")
+def _exp_neg_f64(s: float) -> float:
+    """``exp(-s)``: ``exp(-s/8)`` by its degree-15 Taylor polynomial in float64, squared three times."""
     u = -(np.float64(s) * 0.125)
     p = _TAYLOR[15]
     for j in range(14, -1, -1):
@@ -73,16 +74,15 @@ def _exp_neg_impl(s):  # type: ignore[no-untyped-def]
     multiply the rounding error by 8: 1e-14 relative in float64 (measured), and float32 arguments get the
     float64 result rounded once (6e-8 relative, within an ulp).
     """
-    inner = numba.njit(inline="always")(_exp_neg_f64)
     if isinstance(s, types.Float) and s.bitwidth == 32:
 
         def impl32(s):  # type: ignore[no-untyped-def]
-            return np.float32(inner(s))
+            return np.float32(_exp_neg_f64(s))
 
         return impl32
 
     def impl64(s):  # type: ignore[no-untyped-def]
-        return inner(s)
+        return _exp_neg_f64(s)
 
     return impl64
 
